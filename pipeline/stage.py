@@ -1,0 +1,90 @@
+"""How a stage is declared.
+
+Each module under stages/ that is a pipeline step defines, at module level:
+
+    STAGE = {
+        "name": "smooth",                      # unique stage name
+        "inputs": ["poses", "trials"],         # artifact names it reads ("raw" = the raw recordings directory)
+        "outputs": ["smoothed_poses"],         # artifact names it writes (one Parquet table each)
+        "params": {"window": 16},              # every tunable number, with its default
+        "per_trial": True,                     # run once per trial, in parallel (see below)
+        "trials_from": "trials",               # per-trial only: whose trial_id values drive the fan-out
+        "files": [],                           # optional: non-table files it writes, relative paths
+    }
+
+    def run(tables: dict[str, pandas.DataFrame], params: dict) -> dict[str, pandas.DataFrame]:
+        ...
+
+`run` is a pure function: it never opens a path. It returns one DataFrame per declared output, and may also return
+- "exclusions": rows with columns EXCLUSION_COLUMNS (the runner fills "stage"), one per trial it dropped;
+- "files": {relative path: bytes} for the declared non-table files ("reports/..." paths go to the reports
+  directory, every other path is relative to the artifact root).
+
+Per-trial stages get every input table that has a "trial_id" column sliced to one trial (tables without it
+whole) and are mapped over trials with dask; the runner concatenates their outputs in trial order, so the
+result does not depend on the scheduler. A trial a per-trial stage excludes simply has no output rows.
+"""
+from __future__ import annotations
+
+import hashlib
+import importlib
+import inspect
+import sys
+import types
+from dataclasses import dataclass, field
+from typing import Callable
+
+EXCLUSION_COLUMNS = ["trial_id", "stage", "rule", "file", "value", "threshold", "reason"]
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    module: str
+    func: Callable
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    params: dict = field(default_factory=dict)
+    per_trial: bool = False
+    trials_from: str | None = None
+    files: tuple[str, ...] = ()
+
+    @classmethod
+    def from_module(cls, module_name: str) -> "Stage":
+        mod = importlib.import_module(module_name)
+        spec = mod.STAGE
+        return cls(
+            name=spec["name"],
+            module=module_name,
+            func=mod.run,
+            inputs=tuple(spec["inputs"]),
+            outputs=tuple(spec["outputs"]),
+            params=dict(spec.get("params", {})),
+            per_trial=bool(spec.get("per_trial", False)),
+            trials_from=spec.get("trials_from") or (spec["inputs"][0] if spec.get("per_trial") else None),
+            files=tuple(spec.get("files", ())),
+        )
+
+    def code_hash(self) -> str:
+        """Hash of the stage module's source and of every project module it uses, transitively."""
+        h = hashlib.sha256()
+        for name in sorted(_project_modules(sys.modules[self.module])):
+            h.update(name.encode())
+            h.update(inspect.getsource(sys.modules[name]).encode())
+        return h.hexdigest()
+
+
+def _project_modules(root: types.ModuleType) -> set[str]:
+    """The module and every stages.* module reachable from its globals (imported modules, functions, classes)."""
+    seen: set[str] = set()
+    todo = [root.__name__]
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in sys.modules:
+            continue
+        seen.add(name)
+        for value in vars(sys.modules[name]).values():
+            ref = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
+            if isinstance(ref, str) and ref.startswith("stages.") and ref not in seen:
+                todo.append(ref)
+    return seen

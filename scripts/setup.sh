@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Installs acqlib and everything it needs into the current Python environment.
+#   bash scripts/setup.sh          runtime only
+#   bash scripts/setup.sh test     runtime and test dependencies
+# scikit-learn-extra 0.3.0's wheels are built against NumPy 1 and fail to import under NumPy 2, so it is
+# built from its source distribution against the installed NumPy (no build isolation); that takes about a minute.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+extras=""
+[ "${1:-}" = "test" ] && extras="[test]"
+"$PY" -m pip install --upgrade "pip>=23" "setuptools>=68" wheel "cython>=3.0" "numpy>=2.0" "scipy>=1.11" "scikit-learn>=1.3"
+if ! "$PY" -c "import sklearn_extra.cluster" >/dev/null 2>&1; then
+    "$PY" -m pip install --no-build-isolation --no-binary scikit-learn-extra "scikit-learn-extra>=0.3.0"
+fi
+"$PY" -m pip install -e ".${extras}"

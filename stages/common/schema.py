@@ -1,0 +1,112 @@
+"""The 26-parameter acquisition schema: column names (the paper CSV's, exactly) and its forward model.
+
+The forward model is the one the paper's authors used to check their extraction (Appendix B): a straight
+line from the initial utensil transform to the target offset at constant orientation, then the grasp twist
+and the extraction twist, each applied from the pose where the previous phase ended, with the linear part
+in the approach frame and the angular part (XYZ Euler angles per second) in the utensil frame.
+The synthetic generator, the extraction diagnostics and the simulator all execute schema points through it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from stages.common import frames
+
+KEY_COLUMNS = ["Save Timestamp", "Participant", "Food", "Trial"]
+TIME_COLUMNS = [
+    "Trial_Start_Time", "Action_Start_Time", "Action_Contact_Time", "Action_Extraction_Time", "Action_End_Time",
+    "Trial_Duration",
+]
+FOOD_FRAME_COLUMNS = [f"Food_Reference_Frame_{k}_{a}" for k in ("Translation", "Rotation") for a in "XYZ"]
+XYZ = ("X", "Y", "Z")
+TARGET_OFFSET = [f"Pre_Grasp_Target_Offset_{a}" for a in XYZ]
+INITIAL_TRANSLATION = [f"Pre_Grasp_Initial_Utensil_Transform_Translation_{a}" for a in XYZ]
+INITIAL_ROTATION = [f"Pre_Grasp_Initial_Utensil_Transform_Rotation_{a}" for a in XYZ]
+APPROACH_ROTATION = [f"Approach_Frame_Rotation_{a}" for a in XYZ]
+GRASP_LINEAR = [f"Grasp_In_Food_Twist_Linear_{a}" for a in XYZ]
+GRASP_ANGULAR = [f"Grasp_In_Food_Twist_Angular_{a}" for a in XYZ]
+EXTRACTION_LINEAR = [f"Extraction_Out_Of_Food_Twist_Linear_{a}" for a in XYZ]
+EXTRACTION_ANGULAR = [f"Extraction_Out_Of_Food_Twist_Angular_{a}" for a in XYZ]
+
+SCHEMA_COLUMNS = (
+    TARGET_OFFSET + INITIAL_TRANSLATION + INITIAL_ROTATION + ["Pre_Grasp_Force_Threshold"] + APPROACH_ROTATION
+    + GRASP_LINEAR + GRASP_ANGULAR + ["Grasp_Force_Threshold", "Grasp_Torque_Threshold", "Grasp_Duration"]
+    + EXTRACTION_LINEAR + EXTRACTION_ANGULAR + ["Extraction_Duration"]
+)
+PAPER_COLUMNS = KEY_COLUMNS + TIME_COLUMNS + FOOD_FRAME_COLUMNS + SCHEMA_COLUMNS  # 45 columns
+
+# The 23 clustering features, in the order of the paper's medoid file (../shared/docs/action-library.md).
+CLUSTER_FEATURES = [
+    c for c in SCHEMA_COLUMNS if c not in TARGET_OFFSET and c not in APPROACH_ROTATION
+]
+
+# The paper's clustering script normalises these food-folder variants.
+FOOD_ALIASES = {
+    "bagels": "bagel",
+    "chicken": "chickentenders",
+    "doughnuthole": "donutholes",
+    "doughnutholes": "donutholes",
+    "mashedpotato": "mashedpotatoes",
+    "mashedpotatos": "mashedpotatoes",
+}
+
+
+def normalise_food(name: str) -> str:
+    n = str(name).strip().lower()
+    return FOOD_ALIASES.get(n, n)
+
+
+def approach_angle(initial_translation) -> float:
+    """Rotation of the approach frame about the food frame's +Z: +X points from the utensil toward the food."""
+    x, y = float(initial_translation[0]), float(initial_translation[1])
+    return float(np.arctan2(-y, -x))
+
+
+def food_transform(translation, rotation_xyz) -> np.ndarray:
+    """world <- food, from the paper CSV's Food_Reference_Frame_* values (translation, XYZ Euler)."""
+    return frames.make_transforms(translation, frames.from_xyz_euler(rotation_xyz))[0]
+
+
+def _row_vector(row, cols) -> np.ndarray:
+    return np.array([float(row[c]) for c in cols])
+
+
+def apply_twist(T_start: np.ndarray, T_world_approach: np.ndarray, linear, angular, duration: float,
+                fractions: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) reached after fractions (0..1] of a twist applied from T_start (world <- utensil).
+
+    Angular velocity is XYZ Euler angles per second in the utensil frame at the phase start; linear velocity
+    is in the approach frame, rotated into the utensil frame at the phase start.
+    """
+    s = np.asarray(fractions, dtype=float) * duration
+    R_start_approach = T_start[:3, :3].T @ T_world_approach[:3, :3]
+    delta = frames.make_transforms(
+        (np.asarray(linear, dtype=float)[None, :] * s[:, None]) @ R_start_approach.T,
+        frames.from_xyz_euler(np.asarray(angular, dtype=float)[None, :] * s[:, None]),
+    )
+    return T_start[None] @ delta
+
+
+def forward_path(row, T_world_food: np.ndarray, steps: int = 20) -> dict:
+    """Execute one schema point (a mapping with the schema column names) from a food frame (world <- food).
+
+    Returns world poses (N, 4, 4) of the utensil tip and a phase label per pose: 0 approach, 1 grasp, 2 extraction.
+    Phase boundaries: the first pose is the initial transform, the pose with index `steps` is the contact pose.
+    """
+    T_food_utensil = frames.make_transforms(_row_vector(row, INITIAL_TRANSLATION),
+                                            frames.from_xyz_euler(_row_vector(row, INITIAL_ROTATION)))[0]
+    T_start = T_world_food @ T_food_utensil
+    target_world = frames.apply(T_world_food, _row_vector(row, TARGET_OFFSET)[None])[0]
+    alpha = np.linspace(0.0, 1.0, steps + 1)
+    approach = np.repeat(T_start[None], steps + 1, axis=0)
+    approach[:, :3, 3] = (1 - alpha)[:, None] * T_start[:3, 3] + alpha[:, None] * target_world
+    T_world_approach = T_world_food @ frames.make_transforms(
+        np.zeros(3), frames.z_rotation(approach_angle(_row_vector(row, INITIAL_TRANSLATION))))[0]
+    frac = np.arange(1, steps + 1) / steps
+    grasp = apply_twist(approach[-1], T_world_approach, _row_vector(row, GRASP_LINEAR),
+                        _row_vector(row, GRASP_ANGULAR), float(row["Grasp_Duration"]), frac)
+    extraction = apply_twist(grasp[-1], T_world_approach, _row_vector(row, EXTRACTION_LINEAR),
+                             _row_vector(row, EXTRACTION_ANGULAR), float(row["Extraction_Duration"]), frac)
+    poses = np.concatenate([approach, grasp, extraction])
+    phase = np.concatenate([np.zeros(steps + 1, int), np.ones(steps, int), np.full(steps, 2)])
+    return {"poses": poses, "phase": phase, "T_world_approach": T_world_approach}
