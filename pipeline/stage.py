@@ -9,6 +9,7 @@ Each module under stages/ that is a pipeline step defines, at module level:
         "params": {"window": 16},              # every tunable number, with its default
         "per_trial": True,                     # run once per trial, in parallel (see below)
         "trials_from": "trials",               # per-trial only: whose trial_id values drive the fan-out
+        # or, to fan out over another key:  "partition_by": "food", "trials_from": "food_models"
         "files": [],                           # optional: non-table files it writes, relative paths
     }
 
@@ -23,6 +24,7 @@ Each module under stages/ that is a pipeline step defines, at module level:
 Per-trial stages get every input table that has a "trial_id" column sliced to one trial (tables without it
 whole) and are mapped over trials with dask; the runner concatenates their outputs in trial order, so the
 result does not depend on the scheduler. A trial a per-trial stage excludes simply has no output rows.
+"partition_by" generalises this to any key column (e.g. one task per food); per_trial is partition_by "trial_id".
 """
 from __future__ import annotations
 
@@ -47,12 +49,14 @@ class Stage:
     params: dict = field(default_factory=dict)
     per_trial: bool = False
     trials_from: str | None = None
+    partition_by: str = "trial_id"
     files: tuple[str, ...] = ()
 
     @classmethod
     def from_module(cls, module_name: str) -> "Stage":
         mod = importlib.import_module(module_name)
         spec = mod.STAGE
+        fan_out = bool(spec.get("per_trial", False) or spec.get("partition_by"))
         return cls(
             name=spec["name"],
             module=module_name,
@@ -60,8 +64,9 @@ class Stage:
             inputs=tuple(spec["inputs"]),
             outputs=tuple(spec["outputs"]),
             params=dict(spec.get("params", {})),
-            per_trial=bool(spec.get("per_trial", False)),
-            trials_from=spec.get("trials_from") or (spec["inputs"][0] if spec.get("per_trial") else None),
+            per_trial=fan_out,
+            trials_from=spec.get("trials_from") or (spec["inputs"][0] if fan_out else None),
+            partition_by=spec.get("partition_by", "trial_id"),
             files=tuple(spec.get("files", ())),
         )
 

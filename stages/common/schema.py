@@ -110,3 +110,20 @@ def forward_path(row, T_world_food: np.ndarray, steps: int = 20) -> dict:
     poses = np.concatenate([approach, grasp, extraction])
     phase = np.concatenate([np.zeros(steps + 1, int), np.ones(steps, int), np.full(steps, 2)])
     return {"poses": poses, "phase": phase, "T_world_approach": T_world_approach}
+
+
+def trial_id(participant, food, trial) -> str:
+    """The project's trial key, the same for the CSV layout, MCAP files and the paper CSV."""
+    return f"subject{int(participant)}_{food}/{trial}"
+
+
+def from_paper_csv(df):
+    """The paper CSV's rows as a `schema_points` table: same columns, normalised food names, plus trial_id.
+
+    Trials in the paper CSV are strings like "1_2021" (it was extracted from rosbags), so "Trial" stays a string.
+    """
+    out = df[PAPER_COLUMNS].copy()
+    out["Food"] = out["Food"].map(normalise_food)
+    out["Trial"] = out["Trial"].astype(str)
+    out.insert(0, "trial_id", [trial_id(p, f, t) for p, f, t in zip(out["Participant"], out["Food"], out["Trial"])])
+    return out.reset_index(drop=True)

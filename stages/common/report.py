@@ -1,0 +1,39 @@
+"""Small helpers for the HTML reports: self-contained pages with figures embedded as PNG."""
+from __future__ import annotations
+
+import base64
+import html
+import io
+
+import matplotlib
+
+matplotlib.use("Agg")  # reports are written headless
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def figure_png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight", metadata={"Software": None})
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def img_tag(png: bytes, alt: str = "") -> str:
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
+
+
+def table_html(df, float_format="{:.3g}".format, index=False) -> str:
+    return df.to_html(index=index, float_format=float_format, border=0, classes="tbl")
+
+
+def page(title: str, sections: list[tuple[str, str]]) -> bytes:
+    """A complete HTML page; sections are (heading, inner HTML)."""
+    body = "\n".join(f"<h2>{html.escape(h)}</h2>\n{content}" for h, content in sections)
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}}img{{max-width:100%}}
+.tbl{{border-collapse:collapse;font-size:90%}}.tbl td,.tbl th{{padding:2px 6px;border-bottom:1px solid #ddd}}</style>
+</head><body><h1>{html.escape(title)}</h1>
+{body}
+</body></html>
+""".encode()
