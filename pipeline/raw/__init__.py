@@ -24,3 +24,33 @@ trial_id is "subject{participant}_{food_raw}/{trial}" for both layouts.
 from __future__ import annotations
 
 RAW_TABLES = ["raw_trial", "raw_poses", "raw_wrenches", "raw_static", "raw_camera", "raw_images", "raw_problems"]
+
+from pathlib import Path  # noqa: E402
+
+
+def discover(raw_dir) -> list[dict]:
+    """Every trial on disk, CSV layout and MCAP files, sorted by trial_id then source."""
+    from pipeline.raw import csv_layout
+    found = csv_layout.discover(Path(raw_dir))
+    try:
+        from pipeline.raw import mcap_layout
+    except ImportError:  # the MCAP reader is optional until it exists
+        mcap_layout = None
+    if mcap_layout is not None:
+        found += mcap_layout.discover(Path(raw_dir))
+    found = sorted(found, key=lambda s: (s["trial_id"], s["source"], s["path"]))
+    # The same trial recorded twice (e.g. as CSV and as MCAP) is ingested once; the other copy is excluded by ingest.
+    first = {}
+    for s in found:
+        s["duplicate_of"] = first.setdefault(s["trial_id"], s["path"]) if s["trial_id"] in first else ""
+    return found
+
+
+def read(source: dict, params: dict | None = None):
+    if source["source"] == "mcap":
+        from pipeline.raw import mcap_layout as layout
+    else:
+        from pipeline.raw import csv_layout as layout
+    tables = layout.read(source, params or {})
+    tables["raw_trial"] = tables["raw_trial"].assign(duplicate_of=source.get("duplicate_of", ""))
+    return tables

@@ -1,0 +1,107 @@
+"""Fan-out of per-trial (per-key) work with dask: local processes by default, or a running dask.distributed cluster.
+
+Results come back in input order whatever the scheduler, so artifacts do not depend on how the work was spread.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import dask
+from dask.diagnostics import Callback
+
+
+class Progress:
+    """One status line on a terminal (nothing when stderr is not a terminal, e.g. in CI logs)."""
+
+    def __init__(self, label: str, total: int, stream=None):
+        self.label, self.total, self.done = label, total, 0
+        self.stream = stream or sys.stderr
+        self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.t0 = time.perf_counter()
+
+    def step(self, n: int = 1) -> None:
+        self.done += n
+        if self.live:
+            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
+            self.stream.write(f"\r  {self.label}: {self.done}/{self.total} ({rate:.1f}/s)   ")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.live:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class _DaskProgress(Callback):
+    def __init__(self, progress: Progress, keys: set):
+        super().__init__()
+        self.progress, self.keys = progress, keys
+
+    def _posttask(self, key, result, dsk, state, worker_id):
+        if key in self.keys:
+            self.progress.step()
+
+
+class Executor:
+    """Where fan-out work runs. scheduler: None (local processes), "synchronous", or a dask.distributed address."""
+
+    def __init__(self, scheduler: str | None = None, workers: int | None = None):
+        self.scheduler, self.workers = scheduler, workers
+        self._client = None
+        self._pool = None
+
+    @property
+    def description(self) -> str:
+        if self.scheduler and self.scheduler not in ("synchronous", "processes", "threads"):
+            return f"distributed:{self.scheduler}"
+        if self.workers == 1 or self.scheduler == "synchronous":
+            return "synchronous"
+        return f"processes:{self.workers or 'auto'}"
+
+    def client(self):
+        if self._client is None:
+            from distributed import Client
+            self._client = Client(self.scheduler)
+        return self._client
+
+    def pool(self):
+        """One process pool for the whole run: workers start (and import the stages) once, not once per stage."""
+        if self._pool is None:
+            import multiprocessing
+            import os
+            from concurrent.futures import ProcessPoolExecutor
+            ctx = multiprocessing.get_context(dask.config.get("multiprocessing.context", "spawn"))
+            self._pool = ProcessPoolExecutor(self.workers or os.cpu_count() or 1, mp_context=ctx)
+        return self._pool
+
+    def map(self, func, items: list, label: str = "tasks") -> list:
+        """[func(item) for item in items], in parallel, in order."""
+        progress = Progress(label, len(items))
+        try:
+            desc = self.description
+            if not items:
+                return []
+            if desc.startswith("distributed:"):
+                from distributed import as_completed
+                client = self.client()
+                futures = client.map(func, items, pure=False)
+                for _ in as_completed(futures):
+                    progress.step()
+                return client.gather(futures)
+            tasks = [dask.delayed(func, pure=False)(item) for item in items]
+            keys = {t.key for t in tasks}
+            kwargs = {"scheduler": "synchronous"} if desc == "synchronous" else {
+                "scheduler": "processes", "pool": self.pool()}
+            with _DaskProgress(progress, keys):
+                return list(dask.compute(*tasks, **kwargs))
+        finally:
+            progress.close()
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None

@@ -1,0 +1,382 @@
+"""The make-style runner: decides which stages are stale (content hashes, like DVC's lock file), runs them, writes
+artifacts atomically, and records every run in a manifest.
+
+A stage is stale when it never ran, its code changed, a parameter changed, an input's content changed, or one of its
+outputs is missing or was modified. Up-to-date stages are not touched; a stage that reruns but produces byte-identical
+outputs leaves the files (and so its descendants) alone.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from pipeline import graph, store
+from pipeline.execute import Executor
+from pipeline.stage import EXCLUSION_COLUMNS, Stage
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MANUAL_EXCLUSIONS = PROJECT_ROOT / "manifests" / "manual_exclusions.csv"
+
+
+@dataclass
+class RunConfig:
+    data: Path = Path("data")
+    raw: Path | None = None                 # default: <data>/raw
+    reports: Path = Path("reports")
+    manifests: Path = Path("manifests") / "runs"
+    scheduler: str | None = None            # a dask.distributed address, or None for local processes
+    workers: int | None = None
+    overrides: dict = field(default_factory=dict)   # {stage: {param: value}}
+    force: set = field(default_factory=set)
+    schema_csv: Path | None = None          # regression entry point: schema points from a paper-format CSV
+    manual_exclusions: Path = DEFAULT_MANUAL_EXCLUSIONS
+    masks: Path | None = None               # optional externally produced instance masks (label PNGs)
+
+    def __post_init__(self):
+        self.data = Path(self.data)
+        self.raw = Path(self.raw) if self.raw else self.data / "raw"
+        self.reports, self.manifests = Path(self.reports), Path(self.manifests)
+
+
+class UsageError(Exception):
+    """A mistake in how the runner was called (unknown stage, parameter or target)."""
+
+
+def parse_override(text: str) -> tuple[str, str, object]:
+    """'stage.param=value' -> (stage, param, value); value as JSON when it parses, else the string."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise UsageError(f"--set expects stage.param=value, got {text!r}")
+    key, raw = text.split("=", 1)
+    stage, param = key.split(".", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return stage, param, value
+
+
+def _canonical(obj) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)
+
+
+# ---------------------------------------------------------------- sources: inputs that no stage produces
+
+def _hash_tree(root: Path, cache: store.HashCache) -> str:
+    h = store.hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(cache(path).encode())
+    return h.hexdigest()
+
+
+class Sources:
+    """Hashes and contents of the runner-supplied inputs."""
+
+    def __init__(self, cfg: RunConfig, cache: store.HashCache):
+        self.cfg, self.cache = cfg, cache
+        self._hash: dict[str, str] = {}
+
+    def names(self) -> set[str]:
+        return graph.SOURCES | ({"schema_points"} if self.cfg.schema_csv else set())
+
+    def hash(self, name: str) -> str:
+        if name not in self._hash:
+            cfg = self.cfg
+            if name == "raw":
+                self._hash[name] = _hash_tree(cfg.raw, self.cache) if cfg.raw.is_dir() else "missing"
+            elif name == "manual_exclusions":
+                self._hash[name] = self.cache(cfg.manual_exclusions) or "missing"
+            elif name == "instance_masks":
+                self._hash[name] = _hash_tree(cfg.masks, self.cache) if cfg.masks else "none"
+            elif name == "schema_points":
+                self._hash[name] = self.cache(cfg.schema_csv) or "missing"
+        return self._hash[name]
+
+    def table(self, name: str) -> pd.DataFrame:
+        cfg = self.cfg
+        if name == "manual_exclusions":
+            if not cfg.manual_exclusions.exists():
+                return pd.DataFrame(columns=["participant", "food", "trial", "reason"])
+            return pd.read_csv(cfg.manual_exclusions, comment="#", dtype={"food": str, "reason": str})
+        if name == "instance_masks":
+            rows = []
+            if cfg.masks:
+                for p in sorted(Path(cfg.masks).rglob("*.png")):
+                    rel = p.relative_to(cfg.masks).with_suffix("")  # subject{N}_{food}/{trial}.png
+                    rows.append({"trial_id": str(rel), "png": p.read_bytes()})
+            return pd.DataFrame(rows, columns=["trial_id", "png"])
+        if name == "schema_points":
+            from stages.common.schema import from_paper_csv
+            return from_paper_csv(pd.read_csv(cfg.schema_csv))
+        raise KeyError(name)
+
+
+# ---------------------------------------------------------------- tasks run in workers (module-level: picklable)
+
+def _stage_task(item):
+    module, tables, params = item
+    return importlib.import_module(module).run(tables, params)
+
+
+def _ingest_task(item):
+    from pipeline import raw
+    module, source, params = item
+    return importlib.import_module(module).run(raw.read(source, params), params)
+
+
+# ---------------------------------------------------------------- the runner
+
+class Runner:
+    def __init__(self, cfg: RunConfig, log=print):
+        self.cfg = cfg
+        self.log = log
+        self.stages = graph.load_stages()
+        self.by_name = {s.name: s for s in self.stages}
+        self.lock = store.load_lock(cfg.data)
+        self.cache = store.HashCache(self.lock)
+        self.sources = Sources(cfg, self.cache)
+        if cfg.schema_csv:  # the paper CSV stands in for the extraction stages' schema_points
+            self.stages = [s for s in self.stages if "schema_points" not in s.outputs]
+            self.by_name = {s.name: s for s in self.stages}
+        self.producer = graph.producers(self.stages)
+        for stage, params in cfg.overrides.items():
+            if stage not in self.by_name:
+                raise UsageError(f"--set names unknown stage {stage!r} (stages: {', '.join(self.by_name)})")
+            unknown = set(params) - set(self.by_name[stage].params)
+            if unknown:
+                raise UsageError(f"stage {stage} has no parameter {sorted(unknown)[0]!r} "
+                                 f"(parameters: {', '.join(self.by_name[stage].params) or 'none'})")
+        for name in cfg.force:
+            if name not in self.by_name:
+                raise UsageError(f"--force names unknown stage {name!r}")
+
+    # --- graph
+
+    def params(self, stage: Stage) -> dict:
+        return {**stage.params, **self.cfg.overrides.get(stage.name, {})}
+
+    def plan(self, targets: list[str] | None) -> list[Stage]:
+        """The stages needed for the targets (stage or artifact names), in graph order."""
+        if not targets:
+            if self.cfg.schema_csv:
+                wanted = {s.name for s in self.stages if self._depends_on(s, "schema_points")}
+            else:
+                wanted = {s.name for s in self.stages}
+        else:
+            wanted = set()
+            for t in targets:
+                if t in self.by_name:
+                    wanted.add(t)
+                elif t in self.producer:
+                    wanted.add(self.producer[t].name)
+                else:
+                    raise UsageError(f"unknown target {t!r}: neither a stage nor an artifact")
+        needed, todo = set(), list(wanted)
+        while todo:
+            name = todo.pop()
+            if name in needed:
+                continue
+            needed.add(name)
+            for inp in self.by_name[name].inputs:
+                if inp in self.producer and inp not in self.sources.names():
+                    todo.append(self.producer[inp].name)
+        return [s for s in self.stages if s.name in needed]
+
+    def _depends_on(self, stage: Stage, artifact: str) -> bool:
+        if artifact in stage.inputs:
+            return True
+        return any(self._depends_on(self.producer[i], artifact) for i in stage.inputs if i in self.producer)
+
+    # --- staleness
+
+    def input_hash(self, name: str) -> str | None:
+        if name in self.sources.names():
+            return self.sources.hash(name)
+        return self.cache(store.table_path(self.cfg.data, name))
+
+    def stale_reasons(self, stage: Stage) -> list[str]:
+        entry = self.lock["stages"].get(stage.name)
+        if entry is None:
+            return ["never run"]
+        reasons = []
+        if stage.name in self.cfg.force:
+            reasons.append("forced")
+        if entry.get("code") != stage.code_hash():
+            reasons.append("code changed")
+        old, new = entry.get("params", {}), json.loads(_canonical(self.params(stage)))
+        changed = sorted(k for k in set(old) | set(new) if _canonical(old.get(k)) != _canonical(new.get(k)))
+        if changed:
+            reasons.append("params changed: " + ", ".join(changed))
+        for name in stage.inputs:
+            if entry.get("inputs", {}).get(name) != self.input_hash(name):
+                reasons.append(f"input {name} changed")
+        for name in stage.outputs:
+            h = self.cache(store.table_path(self.cfg.data, name))
+            if h is None:
+                reasons.append(f"output {name} missing")
+            elif h != entry.get("outputs", {}).get(name):
+                reasons.append(f"output {name} modified")
+        if self.cache(store.exclusions_path(self.cfg.data, stage.name)) != entry.get("exclusions"):
+            reasons.append("exclusions missing or modified")
+        for rel, digest in entry.get("files", {}).items():
+            if self.cache(self.file_path(rel)) != digest:
+                reasons.append(f"file {rel} missing or modified")
+        return reasons
+
+    def file_path(self, rel: str) -> Path:
+        if rel.startswith("reports/"):
+            return self.cfg.reports / rel[len("reports/"):]
+        return self.cfg.data / rel
+
+    def status(self, targets=None) -> list[tuple[str, list[str]]]:
+        """[(stage, reasons)] for the planned stages; an empty list of reasons means up to date.
+
+        A stage whose upstream is stale is reported stale too, since it will rerun once the upstream has.
+        """
+        out, stale_outputs = [], set()
+        for st in self.plan(targets):
+            reasons = self.stale_reasons(st)
+            upstream = [i for i in st.inputs if i in stale_outputs]
+            if upstream and not reasons:
+                reasons = [f"upstream {', '.join(upstream)} stale"]
+            if reasons:
+                stale_outputs.update(st.outputs)
+            out.append((st.name, reasons))
+        return out
+
+    # --- execution
+
+    def _load_inputs(self, stage: Stage) -> dict[str, pd.DataFrame]:
+        tables = {}
+        for name in stage.inputs:
+            if name == "raw":
+                continue
+            if name in self.sources.names():
+                tables[name] = self.sources.table(name)
+            else:
+                tables[name] = store.read_table(store.table_path(self.cfg.data, name))
+        return tables
+
+    def _execute(self, stage: Stage, executor: Executor) -> tuple[list[dict], int]:
+        params = self.params(stage)
+        if "raw" in stage.inputs:
+            from pipeline import raw
+            if not self.cfg.raw.is_dir():
+                raise UsageError(f"raw directory {self.cfg.raw} does not exist")
+            sources = raw.discover(self.cfg.raw)
+            items = [(stage.module, s, params) for s in sources]
+            return executor.map(_ingest_task, items, label=f"{stage.name} ({len(items)} trials)"), len(items)
+        tables = self._load_inputs(stage)
+        if not stage.per_trial:
+            return [stage.func(tables, params)], 1
+        key = stage.partition_by
+        driver = tables[stage.trials_from]
+        keys = sorted(driver[key].dropna().unique().tolist()) if key in driver else []
+        groups = {name: (df.groupby(key, sort=False).indices if key in df.columns else None)
+                  for name, df in tables.items()}
+        items = []
+        for k in keys:
+            part = {}
+            for name, df in tables.items():
+                idx = groups[name]
+                if idx is None:
+                    part[name] = df
+                else:
+                    part[name] = df.iloc[idx[k]].reset_index(drop=True) if k in idx else df.iloc[0:0]
+            items.append((stage.module, part, params))
+        return executor.map(_stage_task, items, label=f"{stage.name} ({len(items)} {key}s)"), len(items)
+
+    @staticmethod
+    def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
+        frames = [f for f in frames if f is not None]
+        nonempty = [f for f in frames if len(f)]
+        if nonempty:
+            return pd.concat(nonempty, ignore_index=True)
+        return frames[0].iloc[0:0].reset_index(drop=True) if frames else pd.DataFrame()
+
+    def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
+        t0 = time.perf_counter()
+        results, n_tasks = self._execute(stage, executor)
+        record = {"stage": stage.name, "ran": True, "reasons": reasons, "tasks": n_tasks,
+                  "scheduler": executor.description, "params": self.params(stage), "code": stage.code_hash(),
+                  "inputs": {n: self.input_hash(n) for n in stage.inputs}, "outputs": {}, "files": {}}
+        if not stage.per_trial:  # a per-trial stage returns no tables for a trial it excluded
+            missing = [o for o in stage.outputs if o not in results[0]]
+            if missing:
+                raise RuntimeError(f"stage {stage.name} returned no table for {missing}")
+        for name in stage.outputs:
+            df = self._concat([r.get(name) for r in results])
+            digest, _ = store.write_if_changed(store.table_path(self.cfg.data, name), store.parquet_bytes(df))
+            record["outputs"][name] = {"hash": digest, "rows": len(df),
+                                       "path": str(store.table_path(self.cfg.data, name))}
+        exc = self._concat([r.get("exclusions") for r in results])
+        exc = exc.reindex(columns=EXCLUSION_COLUMNS)
+        exc["stage"] = stage.name
+        exc = exc.fillna("").astype(str)
+        exc_hash, _ = store.write_if_changed(store.exclusions_path(self.cfg.data, stage.name), store.parquet_bytes(exc))
+        record["excluded"] = {"trials": int(exc["trial_id"].nunique()),
+                              "by_rule": {k: int(v) for k, v in exc["rule"].value_counts().sort_index().items()}}
+        for r in results:
+            for rel, data in sorted((r.get("files") or {}).items()):
+                digest, _ = store.write_if_changed(self.file_path(rel), data)
+                record["files"][rel] = digest
+        record["wall_time_s"] = round(time.perf_counter() - t0, 3)
+        self.lock["stages"][stage.name] = {
+            "code": record["code"], "params": json.loads(_canonical(record["params"])), "inputs": record["inputs"],
+            "outputs": {n: o["hash"] for n, o in record["outputs"].items()}, "exclusions": exc_hash,
+            "files": record["files"],
+        }
+        for rel in record["files"]:
+            self.cache(self.file_path(rel))
+        store.save_lock(self.cfg.data, self.lock)  # after every stage, so an interrupted run keeps finished stages
+        return record
+
+    def _materialise_schema_csv(self) -> dict:
+        """Regression entry point: the paper-format CSV becomes the schema_points artifact."""
+        df = self.sources.table("schema_points")
+        digest, _ = store.write_if_changed(store.table_path(self.cfg.data, "schema_points"), store.parquet_bytes(df))
+        return {"stage": "schema_csv", "ran": True, "inputs": {"schema_csv": str(self.cfg.schema_csv)},
+                "outputs": {"schema_points": {"hash": digest, "rows": len(df)}}}
+
+    def run(self, targets: list[str] | None = None) -> dict:
+        cfg = self.cfg
+        cfg.data.mkdir(parents=True, exist_ok=True)
+        started = datetime.now(timezone.utc)
+        manifest = {"started": started.isoformat(), "data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
+                    "targets": targets or [], "overrides": cfg.overrides, "forced": sorted(cfg.force), "stages": []}
+        if cfg.schema_csv:
+            manifest["stages"].append(self._materialise_schema_csv())
+        executor = Executor(cfg.scheduler, cfg.workers)
+        try:
+            for st in self.plan(targets):
+                # Inputs are hashed from disk here, after their producers ran: an upstream rerun that wrote
+                # identical bytes does not make this stage stale.
+                reasons = self.stale_reasons(st)
+                if not reasons:
+                    self.log(f"  {st.name}: up to date")
+                    manifest["stages"].append({"stage": st.name, "ran": False})
+                    continue
+                self.log(f"  {st.name}: running ({'; '.join(reasons)})")
+                record = self.run_stage(st, executor, reasons)
+                n_exc = record["excluded"]["trials"]
+                rows = ", ".join(f"{n} {o['rows']} rows" for n, o in record["outputs"].items())
+                self.log(f"  {st.name}: done in {record['wall_time_s']:.1f} s ({rows}"
+                         f"{f'; {n_exc} trials excluded' if n_exc else ''})")
+                manifest["stages"].append(record)
+        finally:
+            executor.close()
+            store.save_lock(cfg.data, self.lock)
+            manifest["finished"] = datetime.now(timezone.utc).isoformat()
+            manifest["executed"] = [s["stage"] for s in manifest["stages"] if s.get("ran")]
+            cfg.manifests.mkdir(parents=True, exist_ok=True)
+            name = f"run-{started.strftime('%Y%m%dT%H%M%S%fZ')}-{os.getpid()}.json"
+            store.write_atomic(cfg.manifests / name, json.dumps(manifest, indent=1, default=str).encode())
+            manifest["path"] = str(cfg.manifests / name)
+        return manifest

@@ -1,0 +1,198 @@
+"""Write one synthetic trial as a ROS 2 MCAP recording (mcap + mcap_ros2: ros2msg schemas, CDR messages, zstd chunks).
+
+The recording carries exactly what the CSV/PNG/JPG layout carries, so both layouts ingest to the same tables:
+- fork-tip pose: geometry_msgs/msg/PoseStamped in `world`, the dataset fork-tip convention (as the CSV), the CSV's
+  roll/pitch/yaw turned into a quaternion with stages.common.frames.rotation_from_file_euler (the CSV reader's own
+  conversion, so the quaternions are bit-identical); or, with topics {"pose": "/tf"}, tf2_msgs/msg/TFMessage
+  world -> fork_tip_frame;
+- wrench: geometry_msgs/msg/WrenchStamped;
+- /tf_static: one tf2_msgs/msg/TFMessage with every static row of the trial (world -> camera_color_optical_frame,
+  world -> MouthBody, ...), logged at the trial's first sample time;
+- colour: sensor_msgs/msg/Image rgb8 (or bgr8) carrying the pixels the CSV layout's JPEG decodes to (the synthetic
+  camera's output is JPEG-compressed in both layouts; see JPEG_QUALITY);
+- depth: sensor_msgs/msg/Image 16UC1 in mm; camera info: sensor_msgs/msg/CameraInfo with every colour frame.
+Header stamps are the sample times (UNIX s -> sec/nanosec); log_time = publish_time = stamp in ns. Messages are written in
+log-time order, so chunks do not overlap in time and an indexed reader streams one chunk at a time.
+Participant, food and trial go in an MCAP metadata record named METADATA_NAME, written first (a truncated file keeps it).
+"""
+from __future__ import annotations
+
+import heapq
+import tomllib
+from pathlib import Path
+
+import cv2
+import numpy as np
+from mcap_ros2.writer import Writer
+
+from pipeline.raw import ros2_msgdefs
+from pipeline.synth.model import Camera, SynthTrial
+from stages.common.frames import rotation_from_file_euler
+
+METADATA_NAME = "acqlib_trial"   # keys: participant, food, trial, trial_id (all strings)
+TOPICS_FILE = Path(__file__).resolve().parents[1] / "raw" / "topics.toml"
+# Quality of the JPEG the synthetic camera's colour frames go through (the CSV layout's {stamp}_rgb.jpg). Must equal the
+# CSV writer's, or the two layouts' colour pixels differ.
+JPEG_QUALITY = 95
+
+
+def default_topics() -> dict:
+    with open(TOPICS_FILE, "rb") as f:
+        return tomllib.load(f)
+
+
+def file_name(trial: SynthTrial) -> str:
+    return f"subject{trial.participant}_{trial.food}/{trial.trial}.mcap"
+
+
+def stamp_ns(t) -> np.ndarray:
+    """UNIX seconds (float64) -> integer ns, exact to the float: split off the whole seconds before scaling."""
+    t = np.asarray(t, dtype=np.float64)
+    sec = np.floor(t)
+    ns = np.rint((t - sec) * 1e9).astype(np.int64)   # t - sec is exact for floats of UNIX-time magnitude
+    return sec.astype(np.int64) * 1_000_000_000 + ns
+
+
+def _time(ns: int) -> dict:
+    return {"sec": int(ns // 1_000_000_000), "nanosec": int(ns % 1_000_000_000)}
+
+
+def _header(ns: int, frame_id: str) -> dict:
+    return {"stamp": _time(ns), "frame_id": frame_id}
+
+
+def jpeg_pixels(bgr: np.ndarray, quality: int | None = JPEG_QUALITY) -> np.ndarray:
+    """The pixels a JPEG of `bgr` decodes to (None: the raw pixels)."""
+    if quality is None:
+        return bgr
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def image_ns(trial: SynthTrial) -> np.ndarray:
+    """Image stems -> ns: integer arithmetic when the stem unit is a whole number of ns (no float round-off)."""
+    stems = np.array([int(s) for s, _, _ in trial.images], dtype=np.int64)
+    unit_ns = trial.stamp_unit * 1e9
+    if unit_ns >= 1 and abs(unit_ns - round(unit_ns)) < 1e-6:
+        return stems * int(round(unit_ns))
+    return stamp_ns(stems * trial.stamp_unit)
+
+
+def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = None,
+                colour_encoding: str = "rgb8", jpeg_quality: int | None = JPEG_QUALITY) -> Path:
+    """Write `trial` as one .mcap. `path` is the file (ending .mcap) or the raw dir (then subject{N}_{food}/{trial}.mcap
+    under it). `topics` overrides pipeline/raw/topics.toml; a topic set to None or "" is not recorded (a rig without
+    that sensor). Returns the file written."""
+    path = Path(path)
+    if path.suffix != ".mcap":
+        path = path / file_name(trial)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tp = {**default_topics(), **(topics or {})}
+    world = tp["world_frame"]
+    if colour_encoding not in ("rgb8", "bgr8"):
+        raise ValueError(f"colour_encoding must be rgb8 or bgr8, not {colour_encoding}")
+
+    # Each stream is a (log_time ns, sequence, topic, message factory) iterator in time order; heapq.merge interleaves
+    # them so the file is in log-time order, and image messages are built only when written (not all held at once).
+    streams = []
+    schemas = {}
+
+    def schema(writer, name):
+        if name not in schemas:
+            schemas[name] = writer.register_msgdef(name, ros2_msgdefs.msgdef(name))
+        return schemas[name]
+
+    p = trial.poses
+    if tp.get("pose") and len(p):
+        ns = stamp_ns(p["t"].to_numpy())
+        xyz = p[["x", "y", "z"]].to_numpy(dtype=float)
+        q = rotation_from_file_euler(p["roll"].to_numpy(), p["pitch"].to_numpy(), p["yaw"].to_numpy()).as_quat()
+        as_tf = tp["pose"] in ("/tf", "tf")
+
+        def pose_msg(i):
+            pos = {"x": xyz[i, 0], "y": xyz[i, 1], "z": xyz[i, 2]}
+            rot = {"x": q[i, 0], "y": q[i, 1], "z": q[i, 2], "w": q[i, 3]}
+            if as_tf:
+                return "tf2_msgs/msg/TFMessage", {"transforms": [{
+                    "header": _header(ns[i], world), "child_frame_id": tp["fork_tip_frame"],
+                    "transform": {"translation": pos, "rotation": rot}}]}
+            return "geometry_msgs/msg/PoseStamped", {"header": _header(ns[i], world),
+                                                     "pose": {"position": pos, "orientation": rot}}
+        streams.append([(int(ns[i]), 0, tp["pose"], i, pose_msg) for i in range(len(p))])
+
+    w = trial.wrenches
+    if tp.get("wrench") and len(w):
+        ns_w = stamp_ns(w["t"].to_numpy())
+        fw = w[["fx", "fy", "fz", "tx", "ty", "tz"]].to_numpy(dtype=float)
+
+        def wrench_msg(i):
+            return "geometry_msgs/msg/WrenchStamped", {
+                "header": _header(ns_w[i], tp["wrench_frame"]),
+                "wrench": {"force": {"x": fw[i, 0], "y": fw[i, 1], "z": fw[i, 2]},
+                           "torque": {"x": fw[i, 3], "y": fw[i, 4], "z": fw[i, 5]}}}
+        streams.append([(int(ns_w[i]), 1, tp["wrench"], i, wrench_msg) for i in range(len(w))])
+
+    ns_img = image_ns(trial) if trial.images else np.zeros(0, dtype=np.int64)
+    firsts = [a[0] for a in ([stamp_ns(p["t"].to_numpy()[:1])] if len(p) else []) +
+              ([stamp_ns(w["t"].to_numpy()[:1])] if len(w) else []) + ([ns_img[:1]] if len(ns_img) else [])]
+    t0 = int(min(firsts)) if firsts else 0
+
+    s = trial.static
+    if tp.get("tf_static") and len(s):
+        qs = rotation_from_file_euler(s["roll"].to_numpy(), s["pitch"].to_numpy(), s["yaw"].to_numpy()).as_quat()
+        xyz_s = s[["x", "y", "z"]].to_numpy(dtype=float)
+        parents, children = s["parent"].astype(str).tolist(), s["child"].astype(str).tolist()
+
+        def static_msg(_):
+            return "tf2_msgs/msg/TFMessage", {"transforms": [{
+                "header": _header(t0, parents[k]), "child_frame_id": children[k],
+                "transform": {"translation": {"x": xyz_s[k, 0], "y": xyz_s[k, 1], "z": xyz_s[k, 2]},
+                              "rotation": {"x": qs[k, 0], "y": qs[k, 1], "z": qs[k, 2], "w": qs[k, 3]}}}
+                for k in range(len(s))]}
+        # Sequence -1: at equal log time the static transforms come first, as a latched topic would.
+        streams.append([(t0, -1, tp["tf_static"], 0, static_msg)])
+
+    images = trial.images
+
+    def colour_msg(i):
+        bgr = jpeg_pixels(images[i][1], jpeg_quality)
+        pix = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if colour_encoding == "rgb8" else bgr
+        h, wd = pix.shape[:2]
+        return "sensor_msgs/msg/Image", {
+            "header": _header(ns_img[i], camera.frame_id), "height": h, "width": wd, "encoding": colour_encoding,
+            "is_bigendian": 0, "step": 3 * wd, "data": np.ascontiguousarray(pix).tobytes()}
+
+    def depth_msg(i):
+        d = np.ascontiguousarray(images[i][2], dtype="<u2")
+        h, wd = d.shape
+        return "sensor_msgs/msg/Image", {
+            "header": _header(ns_img[i], camera.frame_id), "height": h, "width": wd, "encoding": "16UC1",
+            "is_bigendian": 0, "step": 2 * wd, "data": d.tobytes()}
+
+    def info_msg(i):
+        k = [camera.fx, 0.0, camera.cx, 0.0, camera.fy, camera.cy, 0.0, 0.0, 1.0]
+        return "sensor_msgs/msg/CameraInfo", {
+            "header": _header(ns_img[i], camera.frame_id), "height": camera.height, "width": camera.width,
+            "distortion_model": camera.distortion, "d": [0.0] * 5, "k": k,
+            "r": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "p": [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+            "binning_x": 0, "binning_y": 0,
+            "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}
+
+    order = np.argsort(ns_img, kind="stable")
+    for seq, key, fn in ((2, "camera_info", info_msg), (3, "colour", colour_msg), (4, "depth", depth_msg)):
+        if tp.get(key) and len(images):
+            streams.append([(int(ns_img[i]), seq, tp[key], int(i), fn) for i in order])
+
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.add_metadata(METADATA_NAME, {"participant": str(trial.participant), "food": trial.food,
+                                            "trial": str(trial.trial), "trial_id": trial.trial_id})
+        for log_time, _, topic, i, fn in heapq.merge(*[sorted(st, key=lambda e: e[:2]) for st in streams],
+                                                     key=lambda e: e[:2]):
+            type_name, msg = fn(i)
+            writer.write_message(topic, schema(writer, type_name), msg, log_time=log_time, publish_time=log_time)
+        writer.finish()
+    return path
