@@ -1,0 +1,200 @@
+"""The library stage: actions table contract, ada_feeding YAML, paper-format CSV, export profiles."""
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from stages import cluster, library
+from stages.common.schema import (
+    CLUSTER_FEATURES, EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR, INITIAL_ROTATION,
+    INITIAL_TRANSLATION, SCHEMA_COLUMNS, TARGET_OFFSET, approach_angle, from_paper_csv,
+)
+
+REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "corl23"
+
+# ../shared/docs/action-library.md
+DOC_BASELINES = {
+    "VS": ([0, 0, 1], [0, 0.7071068, -0.7071068, 0], 20.0),
+    "TV": ([0, 0, 1], [-0.174941, 0.6851245, 0.6851245, -0.174941], 20.0),
+    "TA": ([-0.4949747, 0, 0.6363961], [0.1379497, 0.6935199, 0.6935199, 0.1379497], 15.0),
+}
+MEDOID0_EULER = [2.8034, -0.6185, 0.2703]
+MEDOID0_QUAT = [0.1992894, 0.9235141, -0.1772749, -0.275643]
+FIELDS = {  # ada_feeding AcquisitionSchema: field -> vector length (None = scalar)
+    "pre_pos": 3, "pre_quat": 4, "pre_offset": 3, "pre_force": None, "pre_torque": None, "grasp_linear": 3,
+    "grasp_angular": 3, "grasp_duration": None, "grasp_force": None, "grasp_torque": None, "ext_linear": 3,
+    "ext_angular": 3, "ext_duration": None, "ext_force": None, "ext_torque": None,
+}
+
+
+@pytest.fixture(scope="module")
+def medoids():
+    points = from_paper_csv(pd.read_csv(REF / "action_schema_data.csv"))
+    return cluster.run({"schema_points": points, "elbow": pd.DataFrame(columns=["k", "chosen"])}, {"k": 11})["medoids"]
+
+
+@pytest.fixture(scope="module")
+def paper(medoids):
+    return library.run({"medoids": medoids}, {})
+
+
+@pytest.fixture(scope="module")
+def robot(medoids):
+    return library.run({"medoids": medoids}, {"profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
+
+
+def load_yaml(out):
+    return yaml.safe_load(out["files"][library.YAML_PATH].decode())["actions"]
+
+
+def same_rotation(q_wxyz_a, q_wxyz_b, atol=1e-6):
+    a, b = np.asarray(q_wxyz_a, float), np.asarray(q_wxyz_b, float)
+    return np.allclose(a, b, atol=atol) or np.allclose(a, -b, atol=atol)
+
+
+def test_actions_table_contract(paper, medoids):
+    a = paper["actions"]
+    assert list(a.columns) == library.ACTION_COLUMNS
+    assert list(a["action"]) == ["VS", "TV", "TA"] + [f"A{i}" for i in range(11)]
+    assert list(a["kind"]) == ["baseline"] * 3 + ["medoid"] * 11
+    assert (a["utensil"] == "fork").all()
+    assert list(a["source_trial_id"]) == ["", "", ""] + list(medoids["source_trial_id"])
+    np.testing.assert_array_equal(a[SCHEMA_COLUMNS].iloc[3:].to_numpy(float), medoids[SCHEMA_COLUMNS].to_numpy(float))
+    # Paper profile: the schema has no approach torque / extraction thresholds.
+    assert a[library.EXTRA_THRESHOLDS].isna().all().all()
+    base = a.iloc[:3]
+    for (_, r), (name, (pos, quat, force)) in zip(base.iterrows(), DOC_BASELINES.items()):
+        assert r["action"] == name
+        np.testing.assert_allclose(r[INITIAL_TRANSLATION].to_numpy(float), pos, atol=1e-7)
+        q = Rotation.from_euler("XYZ", r[INITIAL_ROTATION].to_numpy(float)).as_quat()[[3, 0, 1, 2]]
+        assert same_rotation(q, quat)
+        assert (r[TARGET_OFFSET] == 0).all() and (r[GRASP_LINEAR + GRASP_ANGULAR] == 0).all()
+        assert r["Grasp_Duration"] == 0 and r["Extraction_Duration"] == 1.0
+        assert list(r[EXTRACTION_LINEAR]) == [0, 0, 0.08] and (r[EXTRACTION_ANGULAR] == 0).all()
+        assert r["Pre_Grasp_Force_Threshold"] == force
+        assert r["Approach_Frame_Rotation_Z"] == approach_angle(pos)
+
+
+def test_yaml_fields_types_and_baselines(paper):
+    acts = load_yaml(paper)
+    assert len(acts) == 14
+    for act in acts:
+        assert list(act) == list(FIELDS)
+        for f, n in FIELDS.items():
+            if n is None:
+                assert isinstance(act[f], float)
+            else:
+                assert isinstance(act[f], list) and len(act[f]) == n and all(isinstance(v, float) for v in act[f])
+        assert np.linalg.norm(act["pre_quat"]) == pytest.approx(1.0, abs=1e-6)
+    for act, (pos, quat, force) in zip(acts[:3], DOC_BASELINES.values()):
+        np.testing.assert_allclose(act["pre_pos"], pos, atol=1e-7)
+        assert act["pre_quat"] == quat  # the robot file's quaternion verbatim
+        assert act["pre_force"] == force and act["grasp_duration"] == 0.0 and act["grasp_linear"] == [0.0] * 3
+        assert act["ext_linear"] == [0.0, 0.0, 0.08] and act["ext_duration"] == 1.0
+
+
+def test_yaml_quaternions_match_medoids(paper, medoids):
+    acts = load_yaml(paper)[3:]
+    for act, (_, m) in zip(acts, medoids.iterrows()):
+        q = Rotation.from_euler("XYZ", m[INITIAL_ROTATION].to_numpy(float)).as_quat()[[3, 0, 1, 2]]
+        assert same_rotation(act["pre_quat"], q, atol=1e-12)
+    # The doc's medoid 0 (paper cluster 0) -> its published quaternion.
+    q_doc = library.quat_wxyz(MEDOID0_EULER)[0]
+    assert same_rotation(q_doc, MEDOID0_QUAT, atol=5e-5)  # doc Euler is rounded to 4 digits
+    eul = medoids[INITIAL_ROTATION].to_numpy(float)
+    i = int(np.argmin(np.abs(eul - MEDOID0_EULER).sum(axis=1)))
+    assert np.allclose(eul[i], MEDOID0_EULER, atol=1e-4)
+    assert same_rotation(acts[i]["pre_quat"], MEDOID0_QUAT, atol=1e-7)
+
+
+def test_yaml_round_trip_gives_medoid_values(paper, medoids):
+    acts = load_yaml(paper)[3:]
+    back = pd.DataFrame([{
+        **dict(zip(INITIAL_TRANSLATION, a["pre_pos"])),
+        **dict(zip(INITIAL_ROTATION, library.euler_from_wxyz(a["pre_quat"])[0])),
+        **dict(zip(TARGET_OFFSET, a["pre_offset"])),
+        "Pre_Grasp_Force_Threshold": a["pre_force"],
+        **dict(zip(GRASP_LINEAR, a["grasp_linear"])), **dict(zip(GRASP_ANGULAR, a["grasp_angular"])),
+        "Grasp_Force_Threshold": a["grasp_force"], "Grasp_Torque_Threshold": a["grasp_torque"],
+        "Grasp_Duration": a["grasp_duration"],
+        **dict(zip(EXTRACTION_LINEAR, a["ext_linear"])), **dict(zip(EXTRACTION_ANGULAR, a["ext_angular"])),
+        "Extraction_Duration": a["ext_duration"],
+    } for a in acts])
+    cols = list(back.columns)
+    exact = [c for c in cols if c not in INITIAL_ROTATION]
+    np.testing.assert_array_equal(back[exact].to_numpy(float), medoids[exact].to_numpy(float))
+    np.testing.assert_allclose(back[INITIAL_ROTATION].to_numpy(float), medoids[INITIAL_ROTATION].to_numpy(float),
+                               atol=1e-12)
+    assert all(np.isnan([a["pre_torque"], a["ext_force"], a["ext_torque"]]).all() for a in acts)
+
+
+def test_yaml_comments(paper, robot):
+    p_txt = paper["files"][library.YAML_PATH].decode()
+    r_txt = robot["files"][library.YAML_PATH].decode()
+    assert "# profile: paper" in p_txt and "# profile: robot" in r_txt
+    assert "# source: 11 k-medoids medoids (method alternate, k=11)" in p_txt
+    assert "VS/TV pre_force: 20 N" in p_txt
+    assert "in-food rotations <= 3 deg zeroed" in r_txt and "pre_offset fixed to [0.0, 0.0, -0.03]" in r_txt
+    assert "W, X, Y, Z" in p_txt
+
+
+def test_robot_profile_adjusts_medoids_only(paper, robot, medoids):
+    p, r = paper["actions"], robot["actions"]
+    pd.testing.assert_frame_equal(p.iloc[:3][SCHEMA_COLUMNS], r.iloc[:3][SCHEMA_COLUMNS])  # baselines untouched
+    med = r.iloc[3:]
+    assert (med["Grasp_Torque_Threshold"] == 1.0).all()
+    assert (r["Pre_Grasp_Torque_Threshold"] == 4.0).all() and (r["Extraction_Torque_Threshold"] == 4.0).all()
+    assert (r["Extraction_Force_Threshold"] == 50.0).all()
+    assert (r.iloc[:3]["Grasp_Torque_Threshold"] == 4.0).all()
+    np.testing.assert_array_equal(med[TARGET_OFFSET].to_numpy(), np.tile([0.0, 0.0, -0.03], (11, 1)))
+    w = medoids[GRASP_ANGULAR].to_numpy(float)
+    deg = np.degrees(np.abs(w) * medoids["Grasp_Duration"].to_numpy(float)[:, None])
+    small = deg <= 3.0
+    assert small.any() and (~small).any()  # the paper data exercises both sides
+    np.testing.assert_array_equal(med[GRASP_ANGULAR].to_numpy(float), np.where(small, 0.0, w))
+    # Everything else about the motion is the medoid's.
+    keep = [c for c in SCHEMA_COLUMNS if c not in GRASP_ANGULAR + TARGET_OFFSET + ["Grasp_Torque_Threshold"]]
+    np.testing.assert_array_equal(med[keep].to_numpy(float), medoids[keep].to_numpy(float))
+    acts = load_yaml(robot)
+    assert all(a["grasp_torque"] == 1.0 and a["ext_force"] == 50.0 and a["pre_torque"] == 4.0 for a in acts[3:])
+    # Without a fixed offset the medoids keep their own target offsets.
+    kept = library.run({"medoids": medoids}, {"profile": "robot"})["actions"]
+    np.testing.assert_array_equal(kept.iloc[3:][TARGET_OFFSET].to_numpy(float), medoids[TARGET_OFFSET].to_numpy(float))
+
+
+def test_csv_matches_paper_format(paper):
+    text = paper["files"][library.CSV_PATH].decode()
+    ref_text = (REF / "kmedoids_centers_k_11.csv").read_text()
+    assert text.splitlines()[0] == ref_text.splitlines()[0]
+    ours = pd.read_csv(io.StringIO(text), index_col=0)
+    ref = pd.read_csv(REF / "kmedoids_centers_k_11.csv", index_col=0)
+    assert list(ours.columns) == list(ref.columns) == ["Cluster ID"] + CLUSTER_FEATURES
+    assert list(ours.index) == list(range(11)) and list(ours["Cluster ID"]) == [float(i) for i in range(11)]
+    a, b = ours[CLUSTER_FEATURES].to_numpy(), ref[CLUSTER_FEATURES].to_numpy()
+    close = np.all(np.isclose(b[:, None, :], a[None, :, :], rtol=1e-9, atol=1e-12), axis=2)
+    assert (close.sum(axis=0) == 1).all() and (close.sum(axis=1) == 1).all()
+
+
+def test_deterministic_files(medoids, paper):
+    again = library.run({"medoids": medoids.copy()}, {})
+    assert again["files"] == paper["files"]
+    pd.testing.assert_frame_equal(again["actions"], paper["actions"])
+
+
+def test_vertical_pre_force_param(medoids):
+    out = library.run({"medoids": medoids}, {"baseline_vertical_pre_force": 15.0})
+    acts = load_yaml(out)
+    assert [a["pre_force"] for a in acts[:3]] == [15.0, 15.0, 15.0]
+    assert "VS/TV pre_force: 15 N" in out["files"][library.YAML_PATH].decode()
+
+
+def test_empty_medoids_gives_baselines_only(medoids):
+    out = library.run({"medoids": medoids.iloc[:0]}, {})
+    assert list(out["actions"]["action"]) == ["VS", "TV", "TA"]
+    assert len(load_yaml(out)) == 3
