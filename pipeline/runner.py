@@ -348,6 +348,8 @@ class Runner:
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
         cfg.data.mkdir(parents=True, exist_ok=True)
+        for leftover in [*cfg.data.rglob(".*.tmp"), *(cfg.reports.rglob(".*.tmp") if cfg.reports.is_dir() else [])]:
+            leftover.unlink()  # half-written files of an interrupted run; the renamed ones are complete
         started = datetime.now(timezone.utc)
         manifest = {"started": started.isoformat(), "data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
                     "targets": targets or [], "overrides": cfg.overrides, "forced": sorted(cfg.force), "stages": []}

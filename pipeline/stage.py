@@ -31,9 +31,11 @@ from __future__ import annotations
 import hashlib
 import importlib
 import inspect
+import pkgutil
 import sys
 import types
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 EXCLUSION_COLUMNS = ["trial_id", "stage", "rule", "file", "value", "threshold", "reason"]
@@ -71,11 +73,26 @@ class Stage:
         )
 
     def code_hash(self) -> str:
-        """Hash of the stage module's source and of every project module it uses, transitively."""
+        """Hash of the stage's code: its module, every project module it uses (transitively), the data files next to
+        those modules (*.toml, *.json, *.csv), and for a stage reading "raw" the readers in pipeline.raw."""
+        names = _project_modules(sys.modules[self.module])
+        if "raw" in self.inputs:
+            import pipeline.raw as raw_pkg
+            for info in pkgutil.iter_modules(raw_pkg.__path__, "pipeline.raw."):
+                importlib.import_module(info.name)
+                names.add(info.name)
+            names.add("pipeline.raw")
         h = hashlib.sha256()
-        for name in sorted(_project_modules(sys.modules[self.module])):
+        data_files = set()
+        for name in sorted(names):
+            mod = sys.modules[name]
             h.update(name.encode())
-            h.update(inspect.getsource(sys.modules[name]).encode())
+            h.update(inspect.getsource(mod).encode())
+            folder = Path(mod.__file__).parent
+            data_files.update(p for ext in ("*.toml", "*.json", "*.csv") for p in folder.glob(ext))
+        for path in sorted(data_files):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
         return h.hexdigest()
 
 

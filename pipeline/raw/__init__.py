@@ -30,14 +30,8 @@ from pathlib import Path  # noqa: E402
 
 def discover(raw_dir) -> list[dict]:
     """Every trial on disk, CSV layout and MCAP files, sorted by trial_id then source."""
-    from pipeline.raw import csv_layout
-    found = csv_layout.discover(Path(raw_dir))
-    try:
-        from pipeline.raw import mcap_layout
-    except ImportError:  # the MCAP reader is optional until it exists
-        mcap_layout = None
-    if mcap_layout is not None:
-        found += mcap_layout.discover(Path(raw_dir))
+    from pipeline.raw import csv_layout, mcap_layout
+    found = csv_layout.discover(Path(raw_dir)) + mcap_layout.discover(Path(raw_dir))
     found = sorted(found, key=lambda s: (s["trial_id"], s["source"], s["path"]))
     # The same trial recorded twice (e.g. as CSV and as MCAP) is ingested once; the other copy is excluded by ingest.
     first = {}

@@ -1,0 +1,100 @@
+"""Ingest: synthetic recordings come back intact; every malformed trial is excluded with file, rule and value."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import copy_trials
+from pipeline import catalog
+from pipeline.runner import RunConfig, Runner
+from stages.common import frames
+
+
+def ingest(raw, tmp_path, **kw):
+    cfg = RunConfig(data=tmp_path / "data", raw=raw, reports=tmp_path / "reports", manifests=tmp_path / "man",
+                    workers=1, **kw)
+    return Runner(cfg, log=lambda *a: None).run(["ingest"]), cfg.data
+
+
+def test_synth_then_ingest_recovers_poses_and_wrenches(synth_raw, tmp_path):
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=3)
+    _, data = ingest(tmp_path / "raw", tmp_path)
+    trials, poses, wrenches = (catalog.load(n, data) for n in ("trials", "poses", "wrenches"))
+    assert sorted(trials["trial_id"]) == sorted(ids)
+    for tid in ids:
+        sub, trial = tid.split("/")
+        raw = pd.read_csv(tmp_path / "raw" / sub / f"{trial}_wrenches_poses.csv")
+        is_pose = raw.iloc[:, 7].notna()
+        rp, rw = raw[is_pose].to_numpy(float), raw[~is_pose].to_numpy(float)
+        p = poses[poses.trial_id == tid]
+        w = wrenches[wrenches.trial_id == tid]
+        np.testing.assert_allclose(p[["t", "x", "y", "z"]].to_numpy(), rp[:, [0, 7, 8, 9]], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(w[["t", "fx", "fy", "fz", "tx", "ty", "tz"]].to_numpy(), rw[:, :7], atol=1e-12)
+        # robot convention: R_robot = R_file * Rz(+90 deg)
+        r_file = frames.rotation_from_file_euler(rp[:, 10], rp[:, 11], rp[:, 12])
+        r_robot = frames.robot_fork_rotation(r_file)
+        got = frames.Rotation.from_quat(p[["qx", "qy", "qz", "qw"]].to_numpy())
+        assert np.allclose((got.inv() * r_robot).magnitude(), 0, atol=1e-9)
+        np.testing.assert_allclose(p[["rx", "ry", "rz"]].to_numpy(), frames.xyz_euler(r_robot), atol=1e-9)
+        row = trials[trials.trial_id == tid].iloc[0]
+        assert row.n_poses == is_pose.sum() and row.n_wrenches == (~is_pose).sum()
+        assert row.t_start <= min(p.t.min(), w.t.min())
+
+
+def _corrupt_csv(path, edit):
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(edit(lines)) + "\n")
+
+
+def _first_pose_line(lines):
+    return next(i for i, line in enumerate(lines[1:], 1) if line.split(",")[7] != "")
+
+
+def _set_cell(lines, i, col, value):
+    cells = lines[i].split(",")
+    cells[col] = value
+    lines[i] = ",".join(cells)
+    return lines
+
+
+CASES = {
+    "missing_file": lambda d: d["wp"].unlink(),
+    "empty_file": lambda d: d["wp"].write_bytes(b""),
+    "row_neither_wrench_nor_pose": lambda d: _corrupt_csv(
+        d["wp"], lambda ls: _set_cell(ls, _first_pose_line(ls), 1, "0.5")),
+    "non_numeric": lambda d: _corrupt_csv(d["wp"], lambda ls: _set_cell(ls, _first_pose_line(ls), 8, "abc")),
+    "nan_value": lambda d: _corrupt_csv(d["wp"], lambda ls: _set_cell(ls, _first_pose_line(ls), 9, "nan")),
+    "non_monotonic_time": lambda d: _corrupt_csv(d["wp"], lambda ls: ls[:1] + [ls[5]] + ls[1:5] + ls[6:]),
+    "missing_static_frame": lambda d: _corrupt_csv(d["st"], lambda ls: [x for x in ls if "MouthBody" not in x]),
+    "unreadable_image": lambda d: sorted(d["img"].glob("*_rgb.jpg"))[0].write_bytes(b"not a jpeg"),
+}
+
+
+@pytest.mark.parametrize("rule", sorted(CASES))
+def test_malformed_trial_is_excluded_and_the_run_goes_on(synth_raw, tmp_path, rule):
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=2)
+    bad = ids[0]
+    sub, trial = bad.split("/")
+    d = tmp_path / "raw" / sub
+    CASES[rule]({"wp": d / f"{trial}_wrenches_poses.csv", "st": d / f"{trial}_static_transforms.csv",
+                 "img": d / trial})
+    _, data = ingest(tmp_path / "raw", tmp_path)
+    trials, exc = catalog.load("trials", data), catalog.load("exclusions", data)
+    assert list(trials["trial_id"]) == [ids[1]]
+    assert list(exc["trial_id"]) == [bad]
+    row = exc.iloc[0]
+    assert row.rule == rule and row.stage == "ingest"
+    assert sub in row.file  # names the file (or the trial folder)
+    if rule in ("non_numeric", "row_neither_wrench_nor_pose"):
+        assert "line" in row.value
+
+
+def test_every_trial_on_disk_is_accounted_for(synth_raw, tmp_path):
+    ids = copy_trials(synth_raw, tmp_path / "raw")
+    sub, trial = ids[-1].split("/")
+    (tmp_path / "raw" / sub / f"{trial}_static_transforms.csv").unlink()
+    _, data = ingest(tmp_path / "raw", tmp_path)
+    seen = set(catalog.load("trials", data)["trial_id"]) | set(catalog.load("exclusions", data)["trial_id"])
+    assert seen == set(ids)
+    assert len(catalog.load("trials", data)) == len(ids) - 1

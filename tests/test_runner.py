@@ -1,0 +1,126 @@
+"""The make-style runner: staleness by content hash, no-op reruns, targeted rebuilds, schedulers, interruption."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import artifact_hashes, copy_trials, tree_state
+from pipeline.runner import RunConfig, Runner, UsageError
+
+TARGET = "smoothed_poses"  # ingest -> smooth: enough graph to see staleness propagate
+
+
+@pytest.fixture(scope="module")
+def raw4(synth_raw, tmp_path_factory):
+    raw = tmp_path_factory.mktemp("raw4") / "raw"
+    copy_trials(synth_raw, raw, n=4)
+    return raw
+
+
+def make(tmp_path, raw, **kw):
+    cfg = RunConfig(data=tmp_path / "data", raw=raw, reports=tmp_path / "reports", manifests=tmp_path / "man",
+                    workers=kw.pop("workers", 1), **kw)
+    return Runner(cfg, log=lambda *a: None)
+
+
+def descendants(runner, stage):
+    out, frontier = {stage}, {stage}
+    while frontier:
+        produced = {o for s in runner.stages if s.name in frontier for o in s.outputs}
+        frontier = {s.name for s in runner.stages if set(s.inputs) & produced} - out
+        out |= frontier
+    return out
+
+
+def test_second_run_executes_nothing_and_touches_no_file(raw4, tmp_path):
+    first = make(tmp_path, raw4).run([TARGET])
+    assert first["executed"] == ["ingest", "smooth"]
+    before = tree_state(tmp_path / "data")
+    second = make(tmp_path, raw4).run([TARGET])
+    assert second["executed"] == []
+    assert tree_state(tmp_path / "data") == before
+    assert all(not r for _, r in make(tmp_path, raw4).status([TARGET]))
+    manifest = json.loads(open(first["path"]).read())
+    rec = {s["stage"]: s for s in manifest["stages"]}["ingest"]
+    assert rec["outputs"]["trials"]["rows"] == 4 and rec["wall_time_s"] > 0 and "code" in rec
+
+
+def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_path):
+    runner = make(tmp_path, raw4)
+    runner.run()
+    before = tree_state(tmp_path / "data")
+    changed = make(tmp_path, raw4, overrides={"smooth": {"window_hz": 4.0}})
+    reasons = dict(changed.status())
+    assert reasons["ingest"] == [] and any("params changed: window_hz" in r for r in reasons["smooth"])
+    manifest = changed.run()
+    assert set(manifest["executed"]) <= descendants(runner, "smooth") and "smooth" in manifest["executed"]
+    after = tree_state(tmp_path / "data")
+    for name in ("trials.parquet", "poses.parquet", "wrenches.parquet"):
+        assert after[name] == before[name]  # ingest's artifacts untouched
+    assert after["smoothed_poses.parquet"][1] != before["smoothed_poses.parquet"][1]
+
+
+def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path):
+    make(tmp_path, raw4).run()
+    before = tree_state(tmp_path / "data")
+    (tmp_path / "data" / "wrenches.parquet").unlink()
+    status = dict(make(tmp_path, raw4).status())
+    assert "output wrenches missing" in status["ingest"]
+    manifest = make(tmp_path, raw4).run()
+    assert manifest["executed"] == ["ingest"]  # rebuilt bytes are identical, so nothing downstream reruns
+    after = tree_state(tmp_path / "data")
+    assert after["wrenches.parquet"][1] == before["wrenches.parquet"][1]
+    unchanged = {k: v for k, v in before.items() if k not in ("wrenches.parquet", "acqlib.lock.json")}
+    assert {k: after[k] for k in unchanged} == unchanged
+
+
+def test_code_change_is_detected(raw4, tmp_path, monkeypatch):
+    from pipeline.stage import Stage
+    make(tmp_path, raw4).run([TARGET])
+    real = Stage.code_hash
+    monkeypatch.setattr(Stage, "code_hash", lambda self: "edited" if self.name == "smooth" else real(self))
+    status = dict(make(tmp_path, raw4).status([TARGET]))
+    assert status == {"ingest": [], "smooth": ["code changed"]}
+
+
+def test_usage_errors_are_clear(raw4, tmp_path):
+    with pytest.raises(UsageError, match="no parameter 'nope'"):
+        make(tmp_path, raw4, overrides={"smooth": {"nope": 1}})
+    with pytest.raises(UsageError, match="unknown target"):
+        make(tmp_path, raw4).plan(["no_such_artifact"])
+
+
+def test_two_worker_dask_cluster_gives_identical_artifacts(raw4, tmp_path):
+    from distributed import LocalCluster
+    make(tmp_path / "local", raw4).run()
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        make(tmp_path / "cluster", raw4, workers=None, scheduler=cluster.scheduler_address).run()
+    make(tmp_path / "procs", raw4, workers=2).run()
+    local = artifact_hashes(tmp_path / "local" / "data")
+    assert local == artifact_hashes(tmp_path / "cluster" / "data")
+    assert local == artifact_hashes(tmp_path / "procs" / "data")
+
+
+def test_interrupted_run_recovers(synth_raw, tmp_path):
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", "--raw", str(synth_raw), "--workers", "1",
+           "--manifests", str(tmp_path / "man"), "--reports", str(tmp_path / "rep")]
+    subprocess.run(cmd + ["--data", str(tmp_path / "clean")], check=True, capture_output=True)
+    proc = subprocess.Popen(cmd + ["--data", str(tmp_path / "cut")], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    lock = tmp_path / "cut" / "acqlib.lock.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (lock.exists() and '"ingest"' in lock.read_text()):
+        time.sleep(0.05)
+    interrupted = proc.poll() is None
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert interrupted, "the run finished before it could be interrupted"
+    subprocess.run(cmd + ["--data", str(tmp_path / "cut")], check=True, capture_output=True)
+    assert artifact_hashes(tmp_path / "cut") == artifact_hashes(tmp_path / "clean")
+    assert not [p for p in (tmp_path / "cut").rglob("*.tmp")]
