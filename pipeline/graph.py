@@ -5,6 +5,7 @@ from pipeline.stage import Stage
 
 STAGE_MODULES = [
     "stages.ingest",
+    "stages.smooth",
 ]
 
 # Inputs no stage produces: the runner supplies them (see runner.Sources).

@@ -140,6 +140,7 @@ class Runner:
         self.stages = graph.load_stages()
         self.by_name = {s.name: s for s in self.stages}
         self.lock = store.load_lock(cfg.data)
+        self._lock_text = json.dumps(self.lock, sort_keys=True)
         self.cache = store.HashCache(self.lock)
         self.sources = Sources(cfg, self.cache)
         if cfg.schema_csv:  # the paper CSV stands in for the extraction stages' schema_points
@@ -333,8 +334,10 @@ class Runner:
             "outputs": {n: o["hash"] for n, o in record["outputs"].items()}, "exclusions": exc_hash,
             "files": record["files"],
         }
-        for rel in record["files"]:
-            self.cache(self.file_path(rel))
+        # Remember the new files' hashes now, so the next run finds everything cached and need not rewrite the lock.
+        for path in [*(self.file_path(rel) for rel in record["files"]), store.exclusions_path(self.cfg.data, stage.name),
+                     *(store.table_path(self.cfg.data, n) for n in stage.outputs)]:
+            self.cache(path)
         store.save_lock(self.cfg.data, self.lock)  # after every stage, so an interrupted run keeps finished stages
         return record
 
@@ -374,7 +377,8 @@ class Runner:
                 manifest["stages"].append(record)
         finally:
             executor.close()
-            store.save_lock(cfg.data, self.lock)
+            if json.dumps(self.lock, sort_keys=True) != self._lock_text:  # a no-op run leaves the lock file alone
+                store.save_lock(cfg.data, self.lock)
             manifest["finished"] = datetime.now(timezone.utc).isoformat()
             manifest["executed"] = [s["stage"] for s in manifest["stages"] if s.get("ran")]
             cfg.manifests.mkdir(parents=True, exist_ok=True)

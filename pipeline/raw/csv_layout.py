@@ -154,7 +154,7 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes() if ok else b""
 
 
-def _images(img_dir: Path, t_ref: float | None, problems: _Problems) -> pd.DataFrame:
+def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -> pd.DataFrame:
     cols = ["kind", "stamp", "t", "ref", "png", "width", "height", "error"]
     if not img_dir.is_dir():
         problems.add(img_dir, "missing_image_dir")
@@ -163,7 +163,7 @@ def _images(img_dir: Path, t_ref: float | None, problems: _Problems) -> pd.DataF
     for f in img_dir.iterdir():
         if (m := IMAGE_FILE.match(f.name)):
             rows.append({"kind": "rgb" if m.group(2).startswith("rgb") else "depth", "stamp": int(m.group(1)),
-                         "ref": f"{img_dir.name}/{f.name}", "path": f})
+                         "ref": f"{rel}/{f.name}", "path": f})
     if not rows:
         return pd.DataFrame(columns=cols)
     df = pd.DataFrame(rows).sort_values(["kind", "stamp"], kind="stable").reset_index(drop=True)
@@ -201,6 +201,6 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
         "raw_wrenches": wrenches,
         "raw_static": _static(root / sub / f"{trial}_static_transforms.csv", problems),
         "raw_camera": _camera(root / "camera_intrinsics.csv", problems),
-        "raw_images": _images(root / sub / str(trial), t_ref, problems),
+        "raw_images": _images(root / sub / str(trial), f"{sub}/{trial}", t_ref, problems),
         "raw_problems": pd.DataFrame(problems, columns=["file", "rule", "value", "fatal"]),
     }

@@ -9,11 +9,13 @@ The recording carries exactly what the CSV/PNG/JPG layout carries, so both layou
 - /tf_static: one tf2_msgs/msg/TFMessage with every static row of the trial (world -> camera_color_optical_frame,
   world -> MouthBody, ...), logged at the trial's first sample time;
 - colour: sensor_msgs/msg/Image rgb8 (or bgr8) carrying the pixels the CSV layout's JPEG decodes to (the synthetic
-  camera's output is JPEG-compressed in both layouts; see JPEG_QUALITY);
+  camera's output is JPEG-compressed in both layouts; see JPEG_QUALITY); or, colour_encoding="jpeg", a
+  sensor_msgs/msg/CompressedImage with the JPEG bytes themselves (as the paper's rig recorded them);
 - depth: sensor_msgs/msg/Image 16UC1 in mm; camera info: sensor_msgs/msg/CameraInfo with every colour frame.
-Header stamps are the sample times (UNIX s -> sec/nanosec); log_time = publish_time = stamp in ns. Messages are written in
-log-time order, so chunks do not overlap in time and an indexed reader streams one chunk at a time.
-Participant, food and trial go in an MCAP metadata record named METADATA_NAME, written first (a truncated file keeps it).
+Header stamps are the sample times (UNIX s -> sec/nanosec); log_time = publish_time = stamp in ns. Messages are
+written in log-time order, so chunks do not overlap in time and an indexed reader streams one chunk at a time.
+Participant, food and trial go in an MCAP metadata record named METADATA_NAME ("acqlib_trial": participant, food,
+trial, trial_id, all strings), written before any message so that a truncated file keeps it.
 """
 from __future__ import annotations
 
@@ -23,17 +25,19 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer
 
 from pipeline.raw import ros2_msgdefs
+from pipeline.synth import csv_writer
 from pipeline.synth.model import Camera, SynthTrial
 from stages.common.frames import rotation_from_file_euler
 
 METADATA_NAME = "acqlib_trial"   # keys: participant, food, trial, trial_id (all strings)
 TOPICS_FILE = Path(__file__).resolve().parents[1] / "raw" / "topics.toml"
-# Quality of the JPEG the synthetic camera's colour frames go through (the CSV layout's {stamp}_rgb.jpg). Must equal the
-# CSV writer's, or the two layouts' colour pixels differ.
-JPEG_QUALITY = 95
+# The synthetic camera's colour frames go through the CSV layout's JPEG ({stamp}_rgb.jpg, same quality), so both
+# layouts carry the same colour pixels.
+JPEG_QUALITY = csv_writer.JPEG_QUALITY
 
 
 def default_topics() -> dict:
@@ -81,21 +85,23 @@ def image_ns(trial: SynthTrial) -> np.ndarray:
 
 
 def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = None,
-                colour_encoding: str = "rgb8", jpeg_quality: int | None = JPEG_QUALITY) -> Path:
+                colour_encoding: str = "rgb8", jpeg_quality: int | None = JPEG_QUALITY,
+                chunk_size: int = 1024 * 1024, compression: str = "zstd") -> Path:
     """Write `trial` as one .mcap. `path` is the file (ending .mcap) or the raw dir (then subject{N}_{food}/{trial}.mcap
     under it). `topics` overrides pipeline/raw/topics.toml; a topic set to None or "" is not recorded (a rig without
-    that sensor). Returns the file written."""
+    that sensor). chunk_size: bytes of messages per chunk (the mcap default);
+    compression: "zstd" (default), "lz4" or "none". Returns the file written."""
     path = Path(path)
     if path.suffix != ".mcap":
         path = path / file_name(trial)
     path.parent.mkdir(parents=True, exist_ok=True)
     tp = {**default_topics(), **(topics or {})}
     world = tp["world_frame"]
-    if colour_encoding not in ("rgb8", "bgr8"):
-        raise ValueError(f"colour_encoding must be rgb8 or bgr8, not {colour_encoding}")
+    if colour_encoding not in ("rgb8", "bgr8", "jpeg"):
+        raise ValueError(f"colour_encoding must be rgb8, bgr8 or jpeg, not {colour_encoding}")
 
-    # Each stream is a (log_time ns, sequence, topic, message factory) iterator in time order; heapq.merge interleaves
-    # them so the file is in log-time order, and image messages are built only when written (not all held at once).
+    # Each stream lists (log_time ns, tie-break rank, topic, index, message factory) entries; heapq.merge interleaves
+    # them so the file is in log-time order, and each message (images too) is built only when it is written.
     streams = []
     schemas = {}
 
@@ -135,9 +141,9 @@ def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = N
         streams.append([(int(ns_w[i]), 1, tp["wrench"], i, wrench_msg) for i in range(len(w))])
 
     ns_img = image_ns(trial) if trial.images else np.zeros(0, dtype=np.int64)
-    firsts = [a[0] for a in ([stamp_ns(p["t"].to_numpy()[:1])] if len(p) else []) +
-              ([stamp_ns(w["t"].to_numpy()[:1])] if len(w) else []) + ([ns_img[:1]] if len(ns_img) else [])]
-    t0 = int(min(firsts)) if firsts else 0
+    # The recording starts with its first sample of any kind; /tf_static is logged then.
+    clocks = [stamp_ns(p["t"].to_numpy()), stamp_ns(w["t"].to_numpy()), ns_img]
+    t0 = int(min(c.min() for c in clocks if len(c))) if any(len(c) for c in clocks) else 0
 
     s = trial.static
     if tp.get("tf_static") and len(s):
@@ -151,12 +157,18 @@ def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = N
                 "transform": {"translation": {"x": xyz_s[k, 0], "y": xyz_s[k, 1], "z": xyz_s[k, 2]},
                               "rotation": {"x": qs[k, 0], "y": qs[k, 1], "z": qs[k, 2], "w": qs[k, 3]}}}
                 for k in range(len(s))]}
-        # Sequence -1: at equal log time the static transforms come first, as a latched topic would.
+        # Rank -1: at equal log time the static transforms come first, as a latched topic's would.
         streams.append([(t0, -1, tp["tf_static"], 0, static_msg)])
 
     images = trial.images
 
     def colour_msg(i):
+        if colour_encoding == "jpeg":   # what the paper's rig recorded: the JPEG itself, as a CompressedImage
+            quality = int(jpeg_quality or JPEG_QUALITY)
+            ok, buf = cv2.imencode(".jpg", images[i][1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+            return "sensor_msgs/msg/CompressedImage", {
+                "header": _header(ns_img[i], camera.frame_id), "format": "bgr8; jpeg compressed bgr8",
+                "data": buf.tobytes()}
         bgr = jpeg_pixels(images[i][1], jpeg_quality)
         pix = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if colour_encoding == "rgb8" else bgr
         h, wd = pix.shape[:2]
@@ -187,7 +199,7 @@ def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = N
             streams.append([(int(ns_img[i]), seq, tp[key], int(i), fn) for i in order])
 
     with open(path, "wb") as f:
-        writer = Writer(f)
+        writer = Writer(f, chunk_size=chunk_size, compression=CompressionType[compression.upper()])
         writer.add_metadata(METADATA_NAME, {"participant": str(trial.participant), "food": trial.food,
                                             "trial": str(trial.trial), "trial_id": trial.trial_id})
         for log_time, _, topic, i, fn in heapq.merge(*[sorted(st, key=lambda e: e[:2]) for st in streams],
