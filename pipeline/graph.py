@@ -4,12 +4,33 @@ from __future__ import annotations
 from pipeline.stage import Stage
 
 STAGE_MODULES = [
+    # recordings -> tables
     "stages.ingest",
+    # extraction (paper Sec. 4.2.1, Appendix B)
     "stages.smooth",
+    "stages.surface",
+    "stages.segment_time",
+    "stages.exclude",
+    "stages.segment_food",
+    "stages.fit_schema",
+    "stages.report_extraction",
+    "stages.report_food",
+    # action library (Sec. 4.2.2-4.2.3)
+    "stages.cluster_sweep",
+    "stages.cluster",
+    "stages.library",
+    "stages.report_library",
+    # simulated validation (Experiment 1)
+    "stages.food_models",
+    "stages.rollouts",
+    "stages.coverage",
+    "stages.report_validation",
 ]
 
 # Inputs no stage produces: the runner supplies them (see runner.Sources).
 SOURCES = {"raw", "manual_exclusions", "instance_masks"}
+# "exclusions" as an input means the exclusion rows of every stage upstream of the reader.
+DERIVED = {"exclusions"}
 
 
 def load_stages() -> list[Stage]:
@@ -21,7 +42,7 @@ def load_stages() -> list[Stage]:
                 raise ValueError(f"artifact {out!r} is produced by both {producers[out]} and {st.name}")
             producers[out] = st.name
         for inp in st.inputs:
-            if inp not in producers and inp not in SOURCES:
+            if inp not in producers and inp not in SOURCES | DERIVED:
                 raise ValueError(f"stage {st.name} reads {inp!r}, which no earlier stage produces")
     return stages
 

@@ -186,6 +186,8 @@ class Runner:
                 continue
             needed.add(name)
             for inp in self.by_name[name].inputs:
+                if inp == "exclusions":  # every stage before it that produces exclusions: all its ancestors do
+                    continue
                 if inp in self.producer and inp not in self.sources.names():
                     todo.append(self.producer[inp].name)
         return [s for s in self.stages if s.name in needed]
@@ -197,9 +199,15 @@ class Runner:
 
     # --- staleness
 
-    def input_hash(self, name: str) -> str | None:
+    def upstream(self, stage: Stage) -> list[Stage]:
+        return [s for s in self.plan([stage.name]) if s.name != stage.name]
+
+    def input_hash(self, name: str, stage: Stage | None = None) -> str | None:
         if name in self.sources.names():
             return self.sources.hash(name)
+        if name == "exclusions":  # the exclusion rows of every stage upstream of the reader
+            parts = [self.cache(store.exclusions_path(self.cfg.data, s.name)) or "missing" for s in self.upstream(stage)]
+            return store.sha256("".join(parts).encode())
         return self.cache(store.table_path(self.cfg.data, name))
 
     def stale_reasons(self, stage: Stage) -> list[str]:
@@ -216,7 +224,7 @@ class Runner:
         if changed:
             reasons.append("params changed: " + ", ".join(changed))
         for name in stage.inputs:
-            if entry.get("inputs", {}).get(name) != self.input_hash(name):
+            if entry.get("inputs", {}).get(name) != self.input_hash(name, stage):
                 reasons.append(f"input {name} changed")
         for name in stage.outputs:
             h = self.cache(store.table_path(self.cfg.data, name))
@@ -261,6 +269,10 @@ class Runner:
                 continue
             if name in self.sources.names():
                 tables[name] = self.sources.table(name)
+            elif name == "exclusions":
+                parts = [store.read_table(p) for s in self.upstream(stage)
+                         if (p := store.exclusions_path(self.cfg.data, s.name)).exists()]
+                tables[name] = self._concat(parts).reindex(columns=EXCLUSION_COLUMNS)
             else:
                 tables[name] = store.read_table(store.table_path(self.cfg.data, name))
         return tables
@@ -307,7 +319,7 @@ class Runner:
         results, n_tasks = self._execute(stage, executor)
         record = {"stage": stage.name, "ran": True, "reasons": reasons, "tasks": n_tasks,
                   "scheduler": executor.description, "params": self.params(stage), "code": stage.code_hash(),
-                  "inputs": {n: self.input_hash(n) for n in stage.inputs}, "outputs": {}, "files": {}}
+                  "inputs": {n: self.input_hash(n, stage) for n in stage.inputs}, "outputs": {}, "files": {}}
         if not stage.per_trial:  # a per-trial stage returns no tables for a trial it excluded
             missing = [o for o in stage.outputs if o not in results[0]]
             if missing:

@@ -13,7 +13,7 @@ import pytest
 from conftest import artifact_hashes, copy_trials, tree_state
 from pipeline.runner import RunConfig, Runner, UsageError
 
-TARGET = "smoothed_poses"  # ingest -> smooth: enough graph to see staleness propagate
+TARGET = "schema_points"  # the extraction chain: enough graph to see staleness propagate, quick on 4 trials
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,9 @@ def descendants(runner, stage):
 
 
 def test_second_run_executes_nothing_and_touches_no_file(raw4, tmp_path):
-    first = make(tmp_path, raw4).run([TARGET])
-    assert first["executed"] == ["ingest", "smooth"]
+    runner = make(tmp_path, raw4)
+    first = runner.run([TARGET])
+    assert first["executed"] == [s.name for s in runner.plan([TARGET])] and "smooth" in first["executed"]
     before = tree_state(tmp_path / "data")
     second = make(tmp_path, raw4).run([TARGET])
     assert second["executed"] == []
@@ -53,13 +54,14 @@ def test_second_run_executes_nothing_and_touches_no_file(raw4, tmp_path):
 
 def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_path):
     runner = make(tmp_path, raw4)
-    runner.run()
+    runner.run([TARGET])
     before = tree_state(tmp_path / "data")
     changed = make(tmp_path, raw4, overrides={"smooth": {"window_hz": 4.0}})
-    reasons = dict(changed.status())
+    reasons = dict(changed.status([TARGET]))
     assert reasons["ingest"] == [] and any("params changed: window_hz" in r for r in reasons["smooth"])
-    manifest = changed.run()
+    manifest = changed.run([TARGET])
     assert set(manifest["executed"]) <= descendants(runner, "smooth") and "smooth" in manifest["executed"]
+    assert "segment_time" in manifest["executed"]  # a real descendant reran too
     after = tree_state(tmp_path / "data")
     for name in ("trials.parquet", "poses.parquet", "wrenches.parquet"):
         assert after[name] == before[name]  # ingest's artifacts untouched
@@ -67,12 +69,12 @@ def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_p
 
 
 def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path):
-    make(tmp_path, raw4).run()
+    make(tmp_path, raw4).run([TARGET])
     before = tree_state(tmp_path / "data")
     (tmp_path / "data" / "wrenches.parquet").unlink()
-    status = dict(make(tmp_path, raw4).status())
+    status = dict(make(tmp_path, raw4).status([TARGET]))
     assert "output wrenches missing" in status["ingest"]
-    manifest = make(tmp_path, raw4).run()
+    manifest = make(tmp_path, raw4).run([TARGET])
     assert manifest["executed"] == ["ingest"]  # rebuilt bytes are identical, so nothing downstream reruns
     after = tree_state(tmp_path / "data")
     assert after["wrenches.parquet"][1] == before["wrenches.parquet"][1]
@@ -86,7 +88,8 @@ def test_code_change_is_detected(raw4, tmp_path, monkeypatch):
     real = Stage.code_hash
     monkeypatch.setattr(Stage, "code_hash", lambda self: "edited" if self.name == "smooth" else real(self))
     status = dict(make(tmp_path, raw4).status([TARGET]))
-    assert status == {"ingest": [], "smooth": ["code changed"]}
+    assert status["ingest"] == [] and status["smooth"] == ["code changed"]
+    assert status["segment_time"] == ["upstream smoothed_poses stale"]
 
 
 def test_usage_errors_are_clear(raw4, tmp_path):
@@ -98,17 +101,17 @@ def test_usage_errors_are_clear(raw4, tmp_path):
 
 def test_two_worker_dask_cluster_gives_identical_artifacts(raw4, tmp_path):
     from distributed import LocalCluster
-    make(tmp_path / "local", raw4).run()
+    make(tmp_path / "local", raw4).run([TARGET])
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        make(tmp_path / "cluster", raw4, workers=None, scheduler=cluster.scheduler_address).run()
-    make(tmp_path / "procs", raw4, workers=2).run()
+        make(tmp_path / "cluster", raw4, workers=None, scheduler=cluster.scheduler_address).run([TARGET])
+    make(tmp_path / "procs", raw4, workers=2).run([TARGET])
     local = artifact_hashes(tmp_path / "local" / "data")
     assert local == artifact_hashes(tmp_path / "cluster" / "data")
     assert local == artifact_hashes(tmp_path / "procs" / "data")
 
 
 def test_interrupted_run_recovers(synth_raw, tmp_path):
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", "--raw", str(synth_raw), "--workers", "1",
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", TARGET, "--raw", str(synth_raw), "--workers", "1",
            "--manifests", str(tmp_path / "man"), "--reports", str(tmp_path / "rep")]
     subprocess.run(cmd + ["--data", str(tmp_path / "clean")], check=True, capture_output=True)
     proc = subprocess.Popen(cmd + ["--data", str(tmp_path / "cut")], stdout=subprocess.DEVNULL,

@@ -80,18 +80,59 @@ def rotation_of(T: np.ndarray) -> Rotation:
 
 
 def unwrap_jumps(angles: np.ndarray, threshold: float = 0.75) -> np.ndarray:
-    """Undo 2*pi wraps between consecutive samples, as the reference does for roll and yaw.
+    """Make an angle series continuous exactly as the reference's fix_euler_continuity does (roll and yaw).
 
-    A step larger than threshold * 2 pi is taken as a wrap and undone; unlike np.unwrap the
-    decision uses the *raw* neighbour (the reference compares each raw sample with the previous
-    corrected one only in sign and magnitude of the raw step), and the correction accumulates.
+    The reference walks the samples keeping the previous *corrected* value c[i-1]; the raw r[i] gets +2 pi when
+    c[i-1] > 0, r[i] < 0 and c[i-1] - r[i] > threshold * 2 pi, -2 pi in the mirrored case, else nothing. So every
+    sample is off its raw value by -2 pi, 0 or +2 pi (never more: unlike np.unwrap nothing accumulates), and the
+    offset of a sample depends on the offset of the one before. That recursion is a chain of maps on the three
+    offsets; composing them with a doubling prefix scan gives every sample's offset in log2(N) vector steps.
     """
-    a = np.asarray(angles, dtype=float)
-    if a.size < 2:
-        return a.copy()
-    step = np.diff(a)
-    wrap = np.where(step < -2 * np.pi * threshold, 2 * np.pi, np.where(step > 2 * np.pi * threshold, -2 * np.pi, 0.0))
-    return a + np.concatenate([[0.0], np.cumsum(wrap)])
+    r = np.asarray(angles, dtype=float)
+    if r.size < 2:
+        return r.copy()
+    k = np.array([-1.0, 0.0, 1.0])                    # offset state s in {0, 1, 2} means k[s] * 2 pi
+    prev = r[:-1, None] + 2 * np.pi * k[None, :]     # c[i-1] for each possible state of sample i-1
+    cur = r[1:, None]
+    lim = 2 * np.pi * threshold
+    plus = (prev > 0) & (cur < 0) & (prev - cur > lim)
+    minus = ~plus & (prev < 0) & (cur > 0) & (cur - prev > lim)
+    step = np.where(plus, 2, np.where(minus, 0, 1))  # (N-1, 3): state of sample i given the state of i-1
+    d = 1
+    while d < len(step):                              # step[i] <- step[i] o step[i-d] (Hillis-Steele scan)
+        step[d:] = np.take_along_axis(step[d:], step[:-d], axis=1)
+        d *= 2
+    state = np.concatenate([[1], step[:, 1]])         # the first sample is never changed
+    return r + 2 * np.pi * k[state]
+
+
+def project_to_pixels(T_world_camera: np.ndarray, fx: float, fy: float, cx: float, cy: float,
+                      points_world: np.ndarray) -> np.ndarray:
+    """(N, 3) pixel u, v and camera depth z of world points, pinhole model without distortion (the reference's)."""
+    p = apply(invert(np.asarray(T_world_camera, dtype=float)), np.asarray(points_world, dtype=float))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = fx * p[:, 0] / p[:, 2] + cx
+        v = fy * p[:, 1] / p[:, 2] + cy
+    return np.column_stack([u, v, p[:, 2]])
+
+
+def relative_twist(T_world_from: np.ndarray, T_world_to: np.ndarray, R_frame_from: np.ndarray,
+                   duration) -> tuple[np.ndarray, np.ndarray]:
+    """The schema's twist between two utensil poses (world <- utensil), as the reference computes it.
+
+    T_rel = T_from^-1 T_to is the move in the utensil frame at `from`; its translation is re-expressed in another
+    frame by R_frame_from (rotation frame <- utensil at `from`, e.g. approach <- utensil), its rotation as XYZ Euler
+    angles; both are divided by the duration (a zero duration gives inf/NaN, left for the caller to reject).
+    Accepts single (4, 4) / (3, 3) arguments or batches (N, 4, 4) / (N, 3, 3); returns (N, 3) linear and angular.
+    """
+    T_rel = invert(np.asarray(T_world_from, dtype=float)) @ np.asarray(T_world_to, dtype=float)
+    T_rel = T_rel.reshape(-1, 4, 4)
+    R = np.asarray(R_frame_from, dtype=float).reshape(-1, 3, 3)
+    lin = np.einsum("nij,nj->ni", R, T_rel[:, :3, 3])
+    ang = xyz_euler(rotation_of(T_rel))
+    dur = np.asarray(duration, dtype=float).reshape(-1, 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return lin / dur, ang / dur
 
 
 def z_rotation(angle: float) -> Rotation:

@@ -1,0 +1,434 @@
+"""Execute one schema action on one food in PyBullet and judge it by the paper's criteria.
+
+Semantics are stages.common.schema's: the utensil starts at the initial transform in the food frame, moves in a
+straight line at constant orientation toward the target (food origin + target offset), then the grasp twist and
+the extraction twist are applied from the pose where the previous phase ended (schema.apply_twist: linear in the
+approach frame, angular XYZ-Euler rates in the utensil frame), then the utensil holds still and the food is judged.
+
+The utensil is driven like a robot drives a tool: a fixed constraint to the world whose target is moved every
+step; the force and torque the constraint applies (tared at the start, torque about the tip) is the F/T reading
+the thresholds compare against, and a phase ends the step a threshold is exceeded.
+
+Mechanisms (never per-action outcomes):
+- piercing: when the mean axial force per tine touching a piece exceeds pierce_force / 4, the tines break in:
+  tine/piece collisions are switched off and a grip constraint joins piece and utensil;
+- holding: the grip's strength is hold_per_cm (along the tines) and lateral_per_cm (across) times the tine length
+  inside the piece; it gives way when either component of the load (along / across the tines) exceeds its limit; a saturated grip slips (its anchor is
+  moved to where the piece is), and when no tine is inside any more the piece is released;
+- fragility: the halves of a two-part piece are joined with strength part_strength; saturating it breaks the piece;
+- thin sheets: the tines catch a sheet only when they drag across it with lateral force >= wedge_force.
+"""
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, asdict
+
+import numpy as np
+import pybullet as p
+
+from stages.common import frames, schema
+from stages.common.sim import foods as foods_mod
+from stages.common.sim import utensils, world
+
+THRESHOLDS = {  # phase -> (force column, torque column)
+    "approach": ("Pre_Grasp_Force_Threshold", "Pre_Grasp_Torque_Threshold"),
+    "grasp": ("Grasp_Force_Threshold", "Grasp_Torque_Threshold"),
+    "extraction": ("Extraction_Force_Threshold", "Extraction_Torque_Threshold"),
+}
+# The adjustments the paper's authors made before running the actions on the robot (docs/action-library.md).
+ROBOT_PROFILE = {"Grasp_Torque_Threshold": 1.0, "Pre_Grasp_Torque_Threshold": 4.0,
+                 "Extraction_Torque_Threshold": 4.0, "Extraction_Force_Threshold": 50.0}
+ROBOT_MIN_ROTATION = math.radians(3.0)
+
+
+@dataclass(frozen=True)
+class SimParams:
+    time_step: float = 1.0 / 240.0
+    approach_speed: float = 0.1       # m/s along the approach line (the schema has no approach speed)
+    ramp_time: float = 0.1            # s of velocity ramp at the start and end of each phase (robot acceleration)
+    settle_time: float = 0.1          # s the food rests before the utensil moves (and the F/T sensor is tared)
+    hold_time: float = 3.0            # s held still before judging (paper: at least 3 s)
+    plate_stiffness: float = 10000.0  # N/m, compliance of plate on its mat, arm and fork (world.build_static)
+    ft_filter: float = 0.02           # s, time constant of the F/T low-pass (sensor driver); also the quasi-static
+                                      # force that pierces (a one-step contact impulse neither cuts nor pierces)
+    drive_force: float = 300.0        # N the driving constraint may apply (the arm's strength)
+    collision_force: float = 60.0     # N of utensil/plate contact counted as a collision (SCONE's CO)
+    clearance: float = 0.015          # m above the plate floor for food to count as off the plate
+    min_mass: float = 0.0002          # kg, the paper's 200 mg for multi-piece and continuous foods
+    threshold_profile: str = "robot"  # "robot": the paper's robot adjustments; "as_is": the action's own values
+    pos_range: float = 0.01           # m, piece position on the plate (uniform +-)
+    yaw_range: float = math.radians(10)    # piece yaw about the fiducial-aligned orientation (uniform +-)
+    size_range: float = 0.05          # relative piece size (uniform +-), mass scales with volume
+    friction_range: float = 0.2       # relative friction (uniform +-)
+    frame_pos_noise: float = 0.003    # m, error of the manually annotated food centre (uniform +-)
+    frame_yaw_noise: float = math.radians(10)  # error of the annotated major axis (uniform +-)
+    particle_settle_time: float = 0.6
+    release_margin: float = 0.002     # m: a grip lets go when no tine point is within this of the piece
+
+
+def stable_seed(*parts) -> np.random.SeedSequence:
+    return np.random.SeedSequence([zlib.crc32(str(x).encode()) for x in parts])
+
+
+def effective_action(action: dict, profile: str) -> dict:
+    a = dict(action)
+    if profile == "robot":
+        a.update(ROBOT_PROFILE)
+        for twist, dur in ((schema.GRASP_ANGULAR, "Grasp_Duration"), (schema.EXTRACTION_ANGULAR, "Extraction_Duration")):
+            for c in twist:   # in-food rotations of 3 degrees or less set to 0
+                if abs(float(a[c]) * float(a[dur])) <= ROBOT_MIN_ROTATION:
+                    a[c] = 0.0
+    elif profile != "as_is":
+        raise ValueError(f"unknown threshold_profile {profile!r}")
+    return a
+
+
+def _limit(a: dict, col: str) -> float:
+    v = a.get(col, np.nan)
+    v = np.nan if v is None else float(v)
+    return v if np.isfinite(v) and v > 0 else np.inf   # NaN or non-positive = no threshold
+
+
+def _ramp_fractions(duration: float, dt: float, ramp: float) -> np.ndarray:
+    """Progress (0..1] at each step of a phase with linear velocity ramps: lasts duration + ramp."""
+    n = max(1, int(math.ceil((duration + ramp) / dt)))
+    t = (np.arange(n) + 1) * dt
+    v = np.clip(np.minimum(t / ramp, (duration + ramp - t) / ramp), 0.0, 1.0) if ramp > 0 else np.ones(n)
+    s = np.cumsum(v)
+    return s / s[-1]
+
+
+def sample_perturbation(rng: np.random.Generator, prm: SimParams, particles: bool) -> dict:
+    u = lambda r: float(rng.uniform(-r, r))  # noqa: E731
+    return {"piece_dx": u(prm.pos_range), "piece_dy": u(prm.pos_range),
+            "piece_yaw": float(rng.uniform(-np.pi, np.pi)) if particles else u(prm.yaw_range),
+            "size_scale": 1.0 if particles else 1.0 + u(prm.size_range),
+            "friction_scale": 1.0 + u(prm.friction_range),
+            "frame_dx": u(prm.frame_pos_noise), "frame_dy": u(prm.frame_pos_noise),
+            "frame_dyaw": u(prm.frame_yaw_noise)}
+
+
+class _Trial:
+    def __init__(self, cid, food, ut, prm, static):
+        self.cid, self.food, self.ut, self.prm = cid, food, ut, prm
+        self.fork = ut["body"]
+        self.static = set(static.values())
+        self.by_id = {b.id: b for b in food.bodies}
+        self.grips: dict[int, dict] = {}     # body id -> grip state
+        self.pending: set[int] = set()       # released bodies whose tine collisions are still off
+        self.caught: set[int] = set()
+        self.pierced: set[int] = set()
+        self.broken = False
+        self.peak_force = 0.0
+        self.peak_torque = 0.0
+        self.peak_plate = 0.0
+        self.tare = np.zeros(6)
+        self.w = np.zeros(6)                 # filtered F/T reading
+        self.alpha = prm.time_step / (prm.ft_filter + prm.time_step) if prm.ft_filter > 0 else 1.0
+        self.axial: dict[int, float] = {}    # filtered mean axial force per tine, per body
+        self.lateral: dict[int, float] = {}
+        self.drive = None
+        self.t = 0.0
+        self.max_lifted = 0.0
+        self.criterion_met_once = False
+
+    # --- driving and sensing -------------------------------------------------------------------------
+    def command(self, T, q=None):
+        q = np.atleast_2d(frames.rotation_of(T).as_quat())[0] if q is None else q
+        p.changeConstraint(self.drive, jointChildPivot=T[:3, 3].tolist(), jointChildFrameOrientation=list(q),
+                           maxForce=self.prm.drive_force, physicsClientId=self.cid)
+
+    def step(self):
+        cid = self.cid
+        p.stepSimulation(physicsClientId=cid)
+        self.t += self.prm.time_step
+        w = np.array(p.getConstraintState(self.drive, physicsClientId=cid)) - self.tare
+        self.w += self.alpha * (w - self.w)
+        f, tq = float(np.linalg.norm(self.w[:3])), float(np.linalg.norm(self.w[3:]))
+        self.peak_force, self.peak_torque = max(self.peak_force, f), max(self.peak_torque, tq)
+        self._mechanisms()
+        return f, tq
+
+    def _fork_pose(self):
+        pos, orn = p.getBasePositionAndOrientation(self.fork, physicsClientId=self.cid)
+        return np.array(pos), np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3), orn, pos
+
+    def _mechanisms(self):
+        cid, fork = self.cid, self.fork
+        pf, Rf, qf, pf_t = self._fork_pose()
+        axis = Rf[:, 2]
+        per_body: dict[int, list] = {}
+        plate_force = 0.0
+        for c in p.getContactPoints(bodyA=fork, physicsClientId=cid):
+            b, link, n, fn = c[2], c[3], np.array(c[7]), c[9]
+            if b in self.static:
+                plate_force += fn
+            elif b in self.by_id and link >= 0 and b not in self.grips:
+                lat = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
+                # force against the tine's axial motion: normal and friction (a sharp tip catches)
+                per_body.setdefault(b, []).append((link, abs(float((fn * n + lat) @ axis)),
+                                                   float(np.linalg.norm(lat - (lat @ n) * n))))
+        self.peak_plate = max(self.peak_plate, plate_force)
+        for b in set(per_body) | set(self.axial):
+            cs = per_body.get(b, [])
+            n_tines = len({c[0] for c in cs}) or 1
+            ax = self.axial.get(b, 0.0)
+            la = self.lateral.get(b, 0.0)
+            self.axial[b] = ax + self.alpha * (sum(c[1] for c in cs) / n_tines - ax)
+            self.lateral[b] = la + self.alpha * (sum(c[2] for c in cs) - la)
+            if b in self.grips:
+                continue
+            body = self.by_id[b]
+            if body.sheet:
+                if self.lateral[b] >= body.wedge_force:
+                    self.caught.add(b)
+                    self._attach(b, pf_t, qf)
+            elif self.axial[b] >= body.pierce_force / 4.0:
+                self._attach(b, pf_t, qf)
+        for b in list(self.grips):
+            self._update_grip(b, pf, Rf, pf_t, qf, axis)
+        for b in list(self.pending):
+            if not p.getClosestPoints(fork, b, 0.0, physicsClientId=cid):
+                for link in self.ut["tines"]:
+                    p.setCollisionFilterPair(fork, b, link, -1, 1, physicsClientId=cid)
+                self.pending.discard(b)
+        for k, (c, _, strength) in enumerate(self.food.cohesion):
+            if c is None:
+                continue
+            if np.max(np.abs(p.getConstraintState(c, physicsClientId=cid)[:3])) >= 0.97 * strength:
+                p.removeConstraint(c, physicsClientId=cid)
+                self.food.cohesion[k] = (None, 0, strength)
+                self.broken |= self.food.form == "piece"   # grains parting is not damage to an item
+
+    def _relative(self, b, pf_t, qf):
+        pb, qb = p.getBasePositionAndOrientation(b, physicsClientId=self.cid)
+        inv = p.invertTransform(pf_t, qf)
+        return p.multiplyTransforms(inv[0], inv[1], pb, qb)
+
+    def _attach(self, b, pf_t, qf):
+        cid = self.cid
+        for link in self.ut["tines"]:
+            p.setCollisionFilterPair(self.fork, b, link, -1, 0, physicsClientId=cid)
+        self.pending.discard(b)
+        rel_p, rel_q = self._relative(b, pf_t, qf)
+        c = p.createConstraint(b, -1, self.fork, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], rel_p,
+                               childFrameOrientation=rel_q, physicsClientId=cid)
+        p.changeConstraint(c, maxForce=0.0, physicsClientId=cid)
+        self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False}
+        self.pierced.add(b)
+
+    def _update_grip(self, b, pf, Rf, pf_t, qf, axis):
+        cid, g, body = self.cid, self.grips[b], self.by_id[b]
+        pb, qb = p.getBasePositionAndOrientation(b, physicsClientId=cid)
+        Rb = np.array(p.getMatrixFromQuaternion(qb)).reshape(3, 3)
+        pts = (pf + self.ut["tine_samples"] @ Rf.T - np.array(pb)) @ Rb
+        caught = b in self.caught
+        n = self.ut["n_samples"]   # rows after n are the tine tips, used for release only
+        cm = 100.0 * self.ut["sample_length"] * int(foods_mod.inside(pts[:n], body, caught=caught).sum())
+        if cm <= 0.0 and not foods_mod.inside(pts, body, caught, self.prm.release_margin).any():
+            g["zero"] += 1
+            # released once no tine is in or at the piece (grace period right after breaking in)
+            if g["had"] or g["zero"] > int(0.1 / self.prm.time_step):
+                p.removeConstraint(g["c"], physicsClientId=cid)
+                del self.grips[b]
+                self.caught.discard(b)
+                self.pending.add(b)
+                return
+        elif cm > 0.0:
+            g["zero"], g["had"] = 0, True
+        f = np.array(p.getConstraintState(g["c"], physicsClientId=cid)[:3])
+        if g["cap"] > 0 and np.max(np.abs(f)) >= 0.97 * g["cap"]:
+            rel_p, rel_q = self._relative(b, pf_t, qf)   # slip: re-anchor where the piece now is
+            p.changeConstraint(g["c"], jointChildPivot=rel_p, jointChildFrameOrientation=rel_q,
+                               physicsClientId=cid)
+        axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
+        fn = float(np.linalg.norm(f))
+        cap = axial
+        if fn > 1e-9 and axial > 0:
+            # the grip gives way when the load's component along the tines beats the friction (axial) or the
+            # component across them tears the material (lateral): the larger load the weaker limit allows
+            c = abs(float(f @ axis)) / fn
+            s = math.sqrt(max(0.0, 1.0 - c * c))
+            cap = min(axial / max(c, 1e-9), lateral / max(s, 1e-9))
+        g["cap"] = cap
+        p.changeConstraint(g["c"], maxForce=cap, physicsClientId=cid)
+
+    # --- judging --------------------------------------------------------------------------------------
+    def on_utensil(self) -> tuple[float, list[bool], bool]:
+        """Mass off the plate (held above it, touching neither plate nor table), per body flags, any fell off."""
+        cid = self.cid
+        flags, fell = [], False
+        for b in self.food.bodies:
+            pos = p.getBasePositionAndOrientation(b.id, physicsClientId=cid)[0]
+            touching = any(p.getContactPoints(b.id, s, physicsClientId=cid) for s in self.static)
+            flags.append(pos[2] > world.PLATE_TOP + b.half[2] + self.prm.clearance and not touching)
+            fell |= (pos[2] < world.PLATE_TOP - 0.002) or math.hypot(pos[0], pos[1]) > world.PLATE_RADIUS
+        mass = float(sum(b.mass for b, f in zip(self.food.bodies, flags) if f))
+        return mass, flags, fell
+
+    def criterion(self, mass, flags) -> bool:
+        if self.food.form == "particles":
+            return mass >= self.prm.min_mass - 1e-12
+        if self.food.form == "layers":
+            return all(flags)
+        need = 0.5 if self.food.parts > 1 else 1.0   # a broken homogeneous item: at least half on the fork
+        return mass >= need * self.food.item_mass - 1e-9
+
+    def check_lifted(self):
+        mass, flags, _ = self.on_utensil()
+        self.max_lifted = max(self.max_lifted, mass)
+        self.criterion_met_once |= self.criterion(mass, flags)
+
+
+def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, prm: SimParams,
+              settled: np.ndarray | None = None, render_frames: bool = False, frame_size=(160, 120)) -> dict:
+    """One rollout of `action` (a mapping with the schema columns and thresholds) on one food instance."""
+    dt = prm.time_step
+    world.reset(cid, dt)
+    static = world.build_static(cid, visual=render_frames, plate_stiffness=prm.plate_stiffness)
+    particles = model["form"] == "particles"
+    rng = np.random.default_rng(stable_seed(seed))
+    pert = sample_perturbation(rng, prm, particles)
+    food = foods_mod.build_food(cid, food_name, model, (pert["piece_dx"], pert["piece_dy"], pert["piece_yaw"]),
+                                pert["size_scale"], pert["friction_scale"], settled=settled, visual=render_frames)
+    # the annotated food frame: centre of the footprint on the plate floor, +Z up, X along the major axis
+    yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
+    T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"], pert["piece_dy"] + pert["frame_dy"],
+                                           world.PLATE_TOP], frames.z_rotation(yaw_f))[0]
+    a = effective_action(action, prm.threshold_profile)
+    vec = lambda cols: np.array([float(a[c]) for c in cols])  # noqa: E731
+    init = vec(schema.INITIAL_TRANSLATION)
+    T_start = T_world_food @ frames.make_transforms(init, frames.from_xyz_euler(vec(schema.INITIAL_ROTATION)))[0]
+    offset = np.nan_to_num(vec(schema.TARGET_OFFSET))
+    target = frames.apply(T_world_food, offset[None])[0]
+    T_world_approach = T_world_food @ frames.make_transforms(np.zeros(3), frames.z_rotation(
+        schema.approach_angle(init)))[0]
+
+    ut = utensils.build(cid, str(action.get("utensil", "fork") or "fork"), T_start[:3, 3].tolist(),
+                        frames.rotation_of(T_start).as_quat().tolist(), visual=render_frames)
+    tr = _Trial(cid, food, ut, prm, static)
+    tr.drive = p.createConstraint(tr.fork, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                  T_start[:3, 3].tolist(), physicsClientId=cid)
+    tr.command(T_start)
+    if render_frames:
+        world.add_plate_visual(cid)
+    frames_out = []
+
+    def snap(label):
+        if render_frames:
+            frames_out.append((label, world.render(cid, target=(float(T_world_food[0, 3]), float(T_world_food[1, 3]),
+                                                                0.03), size=tuple(frame_size))))
+
+    n_settle = max(1, int(round(prm.settle_time / dt)))
+    tare = []
+    for k in range(n_settle):
+        p.stepSimulation(physicsClientId=cid)
+        tr.t += dt
+        if k >= n_settle - 5:
+            tare.append(p.getConstraintState(tr.drive, physicsClientId=cid))
+    tr.tare = np.mean(tare, axis=0)   # the F/T sensor is zeroed before the motion, as on the robot
+    snap("start")
+
+    cut = {}
+    T_cur = T_start
+
+    def run_phase(name, poses):
+        nonlocal T_cur
+        fmax, tmax = _limit(a, THRESHOLDS[name][0]), _limit(a, THRESHOLDS[name][1])
+        cut[name] = False
+        quats = frames.rotation_of(poses).as_quat().reshape(-1, 4)   # batched: one conversion per phase
+        for T, q in zip(poses, quats):
+            tr.command(T, q)
+            T_cur = T
+            f, tq = tr.step()
+            if f > fmax or tq > tmax:
+                cut[name] = True
+                break
+
+    dist = float(np.linalg.norm(target - T_start[:3, 3]))
+    fr = _ramp_fractions(dist / prm.approach_speed, dt, prm.ramp_time)
+    approach = np.repeat(T_start[None], len(fr), axis=0)
+    approach[:, :3, 3] = T_start[:3, 3] + fr[:, None] * (target - T_start[:3, 3])
+    run_phase("approach", approach)
+    snap("contact")
+    for name, lin, ang, dur in (("grasp", schema.GRASP_LINEAR, schema.GRASP_ANGULAR, "Grasp_Duration"),
+                                ("extraction", schema.EXTRACTION_LINEAR, schema.EXTRACTION_ANGULAR,
+                                 "Extraction_Duration")):
+        duration = float(a[dur]) if np.isfinite(float(a[dur])) else 0.0
+        if duration <= 0:
+            cut[name] = False
+            continue
+        poses = schema.apply_twist(T_cur, T_world_approach, vec(lin), vec(ang), duration,
+                                   _ramp_fractions(duration, dt, prm.ramp_time))
+        run_phase(name, poses)
+        snap(name)
+    tr.check_lifted()
+    n_hold = int(round(prm.hold_time / dt))
+    tr.command(T_cur)
+    for k in range(n_hold):
+        tr.step()
+        if (k + 1) % int(round(0.5 / dt)) == 0:
+            tr.check_lifted()
+    snap("hold")
+    mass, flags, fell = tr.on_utensil()
+    success = tr.criterion(mass, flags)
+    if success:
+        failure = ""
+    elif tr.peak_plate > prm.collision_force:
+        failure = "collision"
+    elif tr.criterion_met_once or (tr.max_lifted > mass + 1e-9 and tr.max_lifted > 0):
+        failure = "spill"
+    elif mass > 0:
+        failure = "insufficient food"
+    elif fell or tr.broken:
+        failure = "other"
+    else:
+        failure = "failed attempt"
+    phases = [k for k in ("approach", "grasp", "extraction") if cut.get(k)]
+    out = {"success": bool(success), "failure": failure, "mass_acquired_g": 1000.0 * mass,
+           "item_mass_g": 1000.0 * food.item_mass, "peak_force": tr.peak_force, "peak_torque": tr.peak_torque,
+           "peak_plate_force": tr.peak_plate, "threshold_phase": "+".join(phases) if phases else "none",
+           "cut_approach": bool(cut.get("approach")), "cut_grasp": bool(cut.get("grasp")),
+           "cut_extraction": bool(cut.get("extraction")), "sim_duration": tr.t, "pierced": len(tr.pierced),
+           "broken": bool(tr.broken), **pert}
+    if render_frames:
+        out["frames"] = frames_out
+    return out
+
+
+def run_food(food_name: str, model: dict, actions: list[dict], trials: int, seed: int, prm: SimParams,
+             render_trial: tuple[str, int] | None = None, seed_override: int | None = None,
+             frame_size=(160, 120)) -> list[dict]:
+    """Every action x trial on one food in its own PyBullet client. Trial k uses the same food instance
+    (perturbation) for every action, so actions are compared on the same pieces."""
+    cid = world.connect()
+    try:
+        settled = None
+        if model["form"] == "particles":   # settle the pile once; every trial starts from these rest poses
+            world.reset(cid, prm.time_step)
+            world.build_static(cid, plate_stiffness=prm.plate_stiffness)
+            settled = foods_mod.settle_particles(cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]),
+                                                 prm.time_step, prm.particle_settle_time)
+        rows = []
+        for act in actions:
+            for k in range(trials):
+                if render_trial is not None and (act["action"], k) != render_trial:
+                    continue
+                tseed = int(stable_seed(seed, food_name, k).generate_state(1)[0])
+                if seed_override is not None:
+                    tseed = int(seed_override)
+                r = run_trial(cid, act, food_name, model, tseed, prm, settled=settled,
+                              render_frames=render_trial is not None, frame_size=frame_size)
+                rows.append({"action": act["action"], "food": food_name, "trial": k, "seed": tseed, **r})
+        return rows
+    finally:
+        p.disconnect(cid)
+
+
+def params_from(d: dict) -> SimParams:
+    names = set(SimParams.__dataclass_fields__)
+    return SimParams(**{k: v for k, v in d.items() if k in names})
+
+
+__all__ = ["SimParams", "run_trial", "run_food", "params_from", "asdict"]

@@ -1,0 +1,210 @@
+"""Food models: the parameters in foods.toml built as PyBullet bodies, and the geometry the mechanisms need."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+from stages.common.sim import world
+
+FOODS_TOML = Path(__file__).with_name("foods.toml")
+COLORS = {"piece": [0.9, 0.6, 0.2, 1], "layers": [0.95, 0.85, 0.6, 1], "particles": [0.97, 0.97, 0.9, 1]}
+
+
+def load_foods(path: Path | str = FOODS_TOML) -> dict:
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+@dataclass
+class Body:
+    """One rigid body of a food: a piece, a half of a fragile piece, a layer or a particle cluster."""
+    id: int
+    item: int                 # which item it belongs to (layers: the layer index; particles: the cluster)
+    shape: str
+    half: np.ndarray          # half extents (box), or (r, r, r) sphere, (r, r, h/2) cylinder, (L/2, r, r) capsule
+    mass: float
+    pierce_force: float
+    hold_per_cm: float
+    lateral_per_cm: float
+    sheet: bool = False
+    wedge_force: float = 0.0
+    sheet_fold: float = 0.0
+
+
+@dataclass
+class Food:
+    name: str
+    form: str
+    bodies: list[Body]
+    item_mass: float                          # the mass that counts as "the whole item" (piece / all layers)
+    cohesion: list[tuple[int, int, float]] = field(default_factory=list)   # (constraint id, _, strength)
+    parts: int = 1
+
+
+def inside(points: np.ndarray, b: Body, caught: bool = False, margin: float = 0.0) -> np.ndarray:
+    """Which points (body frame, (N, 3)) lie inside the body's shape grown by margin."""
+    h = b.half.copy()
+    if b.sheet and caught:
+        h[2] = max(h[2], b.sheet_fold / 2)   # a caught leaf folds over the tines
+    h = h + margin
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    if b.shape == "box":
+        return (np.abs(x) <= h[0]) & (np.abs(y) <= h[1]) & (np.abs(z) <= h[2])
+    if b.shape == "sphere":
+        return np.einsum("ij,ij->i", points, points) <= h[0] ** 2
+    if b.shape == "cylinder":
+        return (x * x + y * y <= h[0] ** 2) & (np.abs(z) <= h[2])
+    if b.shape == "capsule":   # along x
+        cx = np.clip(x, -(h[0] - h[1]), h[0] - h[1])
+        return (x - cx) ** 2 + y * y + z * z <= h[1] ** 2
+    raise ValueError(b.shape)
+
+
+def _shape(cid, shape, half, visual, color):
+    if shape == "box":
+        kw = {"halfExtents": list(half)}
+        g = p.GEOM_BOX
+        orn = [0, 0, 0, 1]
+    elif shape == "sphere":
+        kw, g, orn = {"radius": half[0]}, p.GEOM_SPHERE, [0, 0, 0, 1]
+    elif shape == "cylinder":
+        kw, g, orn = {"radius": half[0], "height": 2 * half[2]}, p.GEOM_CYLINDER, [0, 0, 0, 1]
+    elif shape == "capsule":   # pybullet capsules lie along z: turn onto x
+        kw, g = {"radius": half[1], "height": 2 * (half[0] - half[1])}, p.GEOM_CAPSULE
+        orn = p.getQuaternionFromEuler([0, np.pi / 2, 0])
+    else:
+        raise ValueError(shape)
+    col = p.createCollisionShape(g, collisionFrameOrientation=orn, physicsClientId=cid, **kw)
+    vis = -1
+    if visual:
+        vkw = dict(kw)
+        if shape == "cylinder" or shape == "capsule":
+            vkw = {"radius": kw["radius"], "length": kw["height"]}
+        vis = p.createVisualShape(g, visualFrameOrientation=orn, rgbaColor=color, physicsClientId=cid, **vkw)
+    return col, vis
+
+
+def _make(cid, shape, half, mass, pos, orn, friction, stiffness, visual, color, rolling=0.003):
+    col, vis = _shape(cid, shape, half, visual, color)
+    bid = p.createMultiBody(mass, col, vis, basePosition=list(pos), baseOrientation=list(orn), physicsClientId=cid)
+    # critically damped contact for the piece's own mass
+    p.changeDynamics(bid, -1, lateralFriction=friction, rollingFriction=rolling, spinningFriction=rolling,
+                     restitution=0.0, contactStiffness=stiffness, contactDamping=2.0 * np.sqrt(stiffness * mass),
+                     physicsClientId=cid)
+    return bid
+
+
+def _half(shape, size) -> np.ndarray:
+    s = np.asarray(size, dtype=float) / 2
+    if shape == "sphere":
+        return np.array([s[0]] * 3)
+    if shape == "cylinder":
+        return np.array([s[0], s[0], s[2]])
+    if shape == "capsule":
+        return np.array([s[0], s[1], s[1]])
+    return s
+
+
+def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction_scale: float,
+               settled: np.ndarray | None = None, visual: bool = False) -> Food:
+    """Build a food at pose (x, y, yaw) on the plate. Sizes scale by `scale` (density kept), friction by friction_scale.
+
+    Particle foods are placed at their settled cluster poses (`settled`, (n, 7) xyz + quaternion relative to the
+    pile centre), turned and moved with the pile pose.
+    """
+    x0, y0, yaw = pose
+    q_yaw = p.getQuaternionFromEuler([0, 0, yaw])
+    R = np.array(p.getMatrixFromQuaternion(q_yaw)).reshape(3, 3)
+    mu = m["friction"] * friction_scale
+    roll = float(m.get("rolling_friction", 0.003))
+    color = COLORS[m["form"]]
+    mat = lambda src: dict(pierce_force=src["pierce_force"], hold_per_cm=src["hold_per_cm"],  # noqa: E731
+                           lateral_per_cm=src["lateral_per_cm"])
+    bodies: list[Body] = []
+    cohesion = []
+    if m["form"] == "particles":
+        half = (np.array([m["length"] / 2, m["radius"], m["radius"]]) if m["shape"] == "capsule"
+                else np.array([m["radius"]] * 3))
+        for k, row in enumerate(settled):
+            pos = R @ row[:3] + [x0, y0, 0]
+            orn = p.multiplyTransforms([0, 0, 0], q_yaw, [0, 0, 0], row[3:])[1]
+            bid = _make(cid, m["shape"], half, m["mass"], pos, orn, mu, m["stiffness"], visual, color, roll)
+            bodies.append(Body(bid, k, m["shape"], half, m["mass"], **mat(m)))
+        cohesion = []
+        strength = float(m.get("cohesion", 0.0))
+        if strength > 0:   # sticky grains: neighbours in the settled pile are bonded, a bond breaks when saturated
+            pts = settled[:, :3]
+            reach = 2.0 * float(np.max(half)) * 1.15
+            d = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+            for i, j in zip(*np.nonzero(np.triu(d < reach, 1))):
+                (pa, qa), (pb, qb) = (p.getBasePositionAndOrientation(bodies[k].id, physicsClientId=cid)
+                                      for k in (i, j))
+                ia = p.invertTransform(pa, qa)
+                rp, rq = p.multiplyTransforms(ia[0], ia[1], pb, qb)
+                c = p.createConstraint(bodies[i].id, -1, bodies[j].id, -1, p.JOINT_FIXED, [0, 0, 0], rp, [0, 0, 0],
+                                       parentFrameOrientation=rq, physicsClientId=cid)
+                p.changeConstraint(c, maxForce=strength, physicsClientId=cid)
+                cohesion.append((c, 0, strength))
+        return Food(name, "particles", bodies, float(m["mass"]) * len(bodies), cohesion)
+    if m["form"] == "layers":
+        z = world.PLATE_TOP
+        total = 0.0
+        for k, layer in enumerate(m["layers"]):
+            t = layer["thickness"] * scale
+            half = np.array([m["size"][0] * scale / 2, m["size"][1] * scale / 2, t / 2])
+            mass = layer["mass"] * scale ** 3
+            bid = _make(cid, "box", half, mass, [x0, y0, z + t / 2], q_yaw, mu, m["stiffness"], visual,
+                        [0.95, 0.85 - 0.15 * k, 0.6, 1], roll)
+            bodies.append(Body(bid, k, "box", half, mass, **mat(layer)))
+            z += t
+            total += mass
+        return Food(name, "layers", bodies, total)
+    half = _half(m["shape"], m["size"]) * scale
+    mass = m["mass"] * scale ** 3
+    sheet = dict(sheet=bool(m.get("sheet", False)), wedge_force=float(m.get("wedge_force", 0.0)),
+                 sheet_fold=float(m.get("sheet_fold", 0.0)))
+    zc = world.PLATE_TOP + half[2]
+    parts = int(m.get("parts", 1))
+    if parts == 2:   # two halves along the major axis, held together by the material's cohesion
+        hh = half * [0.5, 1, 1]
+        ids = []
+        for sgn in (-1, 1):
+            pos = R @ [sgn * hh[0], 0, 0] + [x0, y0, zc]
+            bid = _make(cid, "box", hh, mass / 2, pos, q_yaw, mu, m["stiffness"], visual, color, roll)
+            bodies.append(Body(bid, 0, "box", hh, mass / 2, **mat(m), **sheet))
+            ids.append(bid)
+        c = p.createConstraint(ids[0], -1, ids[1], -1, p.JOINT_FIXED, [0, 0, 0], [hh[0], 0, 0], [-hh[0], 0, 0],
+                               physicsClientId=cid)
+        p.changeConstraint(c, maxForce=float(m["part_strength"]), physicsClientId=cid)
+        cohesion.append((c, 0, float(m["part_strength"])))
+    else:
+        bid = _make(cid, m["shape"], half, mass, [x0, y0, zc], q_yaw, mu, m["stiffness"], visual, color, roll)
+        bodies.append(Body(bid, 0, m["shape"], half, mass, **mat(m), **sheet))
+    return Food(name, "piece", bodies, mass, cohesion, parts)
+
+
+def settle_particles(cid: int, m: dict, seed: int, time_step: float, settle_time: float = 0.6) -> np.ndarray:
+    """Drop the clusters into a pile at the plate centre once; returns their rest poses (n, 7)."""
+    rng = np.random.default_rng(seed)
+    n = int(m["count"])
+    r = float(m["radius"])
+    ang = np.arange(n) * 2.39996  # golden-angle spiral, a compact mound
+    rad = m["pile_radius"] * np.sqrt((np.arange(n) + 0.5) / n)
+    start = np.column_stack([rad * np.cos(ang), rad * np.sin(ang),
+                             world.PLATE_TOP + r + 2.2 * r * (np.arange(n) % 3) + 0.002])
+    yaws = rng.uniform(-np.pi, np.pi, n)
+    rows = np.column_stack([start, np.array([p.getQuaternionFromEuler([0, 0, a]) for a in yaws])])
+    food = build_food(cid, "pile", m, (0.0, 0.0, 0.0), 1.0, 1.0, settled=rows)
+    for _ in range(int(round(settle_time / time_step))):
+        p.stepSimulation(physicsClientId=cid)
+    out = []
+    for b in food.bodies:
+        pos, orn = p.getBasePositionAndOrientation(b.id, physicsClientId=cid)
+        out.append([*pos, *orn])
+    out = np.array(out)
+    out[:, 2] -= 0.0  # heights stay absolute (relative to the table)
+    return out

@@ -1,0 +1,132 @@
+"""Stage coverage: success rates with Wilson 95% intervals per action x food, and the paper's two hypotheses.
+
+- coverage: per (action, food) n, successes, rate, Wilson interval, mean mass, failure counts;
+- coverage_foods: per food the best action, whether it reaches the benchmark, the best baseline next to the best
+  library action; a last row "(all)" pools the best-per-food trials (the paper's 94.6%, n = 140);
+- coverage_actions: per action its best food and whether it reaches the benchmark / acceptable rate on any food;
+- coverage_by_k: best-per-food coverage as the library shrinks from all medoids to k_min. Medoids are kept by
+  cluster size (largest first) when the actions table has a "cluster_size" column, else in table order (A0 first);
+  the rule used is in the "k_rule" column.
+Ties for "best" go to the higher rate, then the higher Wilson lower bound, then the earlier action.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+STAGE = {
+    "name": "coverage",
+    "inputs": ["rollouts", "actions"],
+    "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k"],
+    "params": {"z": 1.959963984540054, "benchmark": 0.8, "acceptable": 0.7, "k_min": 4},
+}
+FAILURES = ["spill", "insufficient food", "failed attempt", "collision", "other"]
+
+
+def wilson(successes, n, z: float = 1.959963984540054):
+    """Wilson score interval (low, high) for successes out of n (arrays); NaN where n = 0."""
+    k = np.asarray(successes, dtype=float)
+    n = np.asarray(n, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phat = k / n
+        denom = 1 + z * z / n
+        centre = (phat + z * z / (2 * n)) / denom
+        half = z * np.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
+    return np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
+
+
+def _best(group: pd.DataFrame) -> pd.Series:
+    g = group.sort_values(["rate", "wilson_low", "_order"], ascending=[False, False, True])
+    return g.iloc[0]
+
+
+def run(tables, params):
+    z = float(params["z"])
+    r, acts = tables["rollouts"], tables["actions"]
+    order = {a: i for i, a in enumerate(acts["action"])}
+    kind = dict(zip(acts["action"], acts["kind"]))
+    cov = (r.groupby(["action", "food"], sort=False)
+           .agg(n=("success", "size"), successes=("success", "sum"), mean_mass_g=("mass_acquired_g", "mean"))
+           .reset_index())
+    for f in FAILURES:
+        counts = r[r["failure"] == f].groupby(["action", "food"]).size()
+        cov["n_" + f.replace(" ", "_")] = [int(counts.get((a, fd), 0)) for a, fd in zip(cov["action"], cov["food"])]
+    cov["successes"] = cov["successes"].astype(int)
+    cov["rate"] = cov["successes"] / cov["n"]
+    cov["wilson_low"], cov["wilson_high"] = wilson(cov["successes"], cov["n"], z)
+    cov.insert(1, "kind", cov["action"].map(kind))
+    cov["_order"] = cov["action"].map(order)
+    cov = cov.sort_values(["food", "_order"]).reset_index(drop=True)
+
+    foods = []
+    for food, g in cov.groupby("food", sort=True):
+        b = _best(g)
+        lib, base = g[g["kind"] != "baseline"], g[g["kind"] == "baseline"]
+        row = {"food": food, "best_action": b["action"], "best_kind": b["kind"], "best_rate": b["rate"],
+               "best_low": b["wilson_low"], "best_high": b["wilson_high"],
+               "reaches_benchmark": bool(b["rate"] >= params["benchmark"])}
+        for tag, sub in (("library", lib), ("baseline", base)):
+            if len(sub):
+                s = _best(sub)
+                row.update({f"{tag}_action": s["action"], f"{tag}_rate": s["rate"], f"{tag}_low": s["wilson_low"],
+                            f"{tag}_high": s["wilson_high"], f"{tag}_n": int(s["n"]),
+                            f"{tag}_successes": int(s["successes"])})
+            else:
+                row.update({f"{tag}_action": "", f"{tag}_rate": np.nan, f"{tag}_low": np.nan,
+                            f"{tag}_high": np.nan, f"{tag}_n": 0, f"{tag}_successes": 0})
+        row["library_reaches_benchmark"] = bool(row["library_rate"] >= params["benchmark"])
+        row["library_at_least_baseline"] = bool(row["library_rate"] >= np.nan_to_num(row["baseline_rate"]))
+        foods.append(row)
+    cf = pd.DataFrame(foods)
+    if len(cf):
+        total = {"food": "(all)", "best_action": "", "best_kind": ""}
+        for tag in ("library", "baseline"):
+            k, n = cf[f"{tag}_successes"].sum(), cf[f"{tag}_n"].sum()
+            lo, hi = wilson([k], [n], z)
+            total.update({f"{tag}_action": "", f"{tag}_rate": k / n if n else np.nan, f"{tag}_low": lo[0],
+                          f"{tag}_high": hi[0], f"{tag}_n": int(n), f"{tag}_successes": int(k)})
+        total["reaches_benchmark"] = bool(cf["reaches_benchmark"].all())
+        total["library_reaches_benchmark"] = bool(cf["library_reaches_benchmark"].all())
+        total["library_at_least_baseline"] = bool(cf["library_at_least_baseline"].all())
+        cf = pd.concat([cf, pd.DataFrame([total])], ignore_index=True)
+
+    acts_rows = []
+    for a, g in cov.groupby("action", sort=False):
+        b = _best(g)
+        best_for = (cf[(cf["food"] != "(all)") & (cf["library_action"] == a) & (cf["library_rate"] > 0)]["food"]
+                    .tolist() if len(cf) else [])
+        acts_rows.append({"action": a, "kind": kind.get(a, ""), "best_food": b["food"], "best_rate": b["rate"],
+                          "best_low": b["wilson_low"], "best_high": b["wilson_high"],
+                          "n_foods_benchmark": int((g["rate"] >= params["benchmark"]).sum()),
+                          "reaches_benchmark": bool((g["rate"] >= params["benchmark"]).any()),
+                          "reaches_acceptable": bool((g["rate"] >= params["acceptable"]).any()),
+                          "best_library_action_for": ",".join(best_for)})
+    ca = pd.DataFrame(acts_rows)
+    if len(ca):
+        ca = ca.assign(_o=ca["action"].map(order)).sort_values("_o").drop(columns="_o").reset_index(drop=True)
+
+    # coverage as the library shrinks
+    med = acts[acts["kind"] != "baseline"].reset_index(drop=True)
+    if "cluster_size" in med.columns and med["cluster_size"].notna().all():
+        med = med.assign(_o=range(len(med))).sort_values(["cluster_size", "_o"], ascending=[False, True])
+        rule = "largest clusters kept"
+    else:
+        rule = "table order kept"
+    ranked = med["action"].tolist()
+    lib_cov = cov[cov["kind"] != "baseline"]
+    by_k = []
+    for k in range(len(ranked), min(int(params["k_min"]), len(ranked)) - 1, -1):
+        keep = ranked[:k]
+        sub = lib_cov[lib_cov["action"].isin(keep)]
+        if not len(sub):
+            continue
+        best = sub.groupby("food", sort=True).apply(_best, include_groups=False)
+        kk, nn = best["successes"].sum(), best["n"].sum()
+        lo, hi = wilson([kk], [nn], z)
+        low_foods = best.index[best["rate"] < params["benchmark"]].tolist()
+        by_k.append({"k": k, "k_rule": rule, "actions": ",".join(keep), "foods": int(len(best)),
+                     "foods_covered": int((best["rate"] >= params["benchmark"]).sum()),
+                     "coverage": bool(not low_foods), "foods_below_benchmark": ",".join(low_foods),
+                     "best_rate_pooled": kk / nn, "pooled_low": lo[0], "pooled_high": hi[0]})
+    return {"coverage": cov.drop(columns="_order"), "coverage_foods": cf, "coverage_actions": ca,
+            "coverage_by_k": pd.DataFrame(by_k)}

@@ -1,0 +1,105 @@
+"""Exclude: decide which segmented trials go on to schema fitting (Appendix B "Exclusion Criteria").
+
+Rules, in the reference's order (the first that fires is the trial's one exclusion row):
+1. manual           the trial is on the manual list (table input `manual_exclusions`: participant, food, trial,
+                    reason; foods compared after normalisation), with its written reason;
+2. missing_static_frame   world -> camera_color_optical_frame or world -> MouthBody is missing or not finite
+                    ("stationary object poses not read");
+3. (not segmented)  a trial without a `segments` row was already excluded upstream with its own row: skipped here;
+4. tracking_rate    mean fork-tip pose rate over [action start, action end] <= 0.5 * 50 Hz;
+   tracking_gap     largest interval between consecutive poses ending inside that window >= 25 / 50 s.
+The tracking rule uses the recorded (raw) pose times exactly as the reference: count of poses with
+start <= t <= end divided by (end - start), and the differences t[k] - t[k-1] for every in-window pose k >= 1
+(so the gap into the first in-window pose counts). A zero-length action gives an infinite rate, as in the reference.
+
+Output `accepted`: trial_id, participant, food, trial, path, action_pose_rate (Hz), max_pose_gap (s).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from stages.common.schema import normalise_food
+
+STAGE = {
+    "name": "exclude",
+    "inputs": ["trials", "poses", "static_transforms", "segments", "manual_exclusions"],
+    "outputs": ["accepted"],
+    "params": {
+        "expected_hz": 50.0,
+        "min_rate_fraction": 0.5,    # exclude when the mean rate <= 0.5 * expected_hz
+        "max_gap_samples": 25,       # exclude when a gap >= 25 / expected_hz s (0.5 s)
+        "required_static_frames": ["camera_color_optical_frame", "MouthBody"],
+        "static_parent": "world",
+    },
+    "per_trial": True,
+    "trials_from": "trials",
+}
+
+COLUMNS = ["trial_id", "participant", "food", "trial", "path", "action_pose_rate", "max_pose_gap"]
+
+
+def tracking_stats(t: np.ndarray, start: float, end: float) -> tuple[float, float]:
+    """(mean pose rate over [start, end], largest interval ending in it) from raw pose times (UNIX s)."""
+    inside = (t >= start) & (t <= end)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = float(np.float64(inside.sum()) / np.float64(end - start))
+    gaps = np.diff(t)[inside[1:]]
+    return rate, float(gaps.max()) if len(gaps) else float("nan")
+
+
+def _row(trial, rule, value, threshold, reason):
+    return pd.DataFrame([{"trial_id": trial["trial_id"], "rule": rule, "file": str(trial.get("path", "")),
+                          "value": str(value), "threshold": str(threshold), "reason": reason}])
+
+
+def _manual_match(trial, manual: pd.DataFrame):
+    if manual is None or manual.empty:
+        return None
+    # compared as text so that a malformed list row matches nothing instead of raising
+    hit = manual[(manual["participant"].astype(str).str.strip() == str(int(trial["participant"])))
+                 & (manual["food"].map(normalise_food) == normalise_food(trial.get("food_raw", trial["food"])))
+                 & (manual["trial"].astype(str).str.strip() == str(int(trial["trial"])))]
+    return None if hit.empty else str(hit["reason"].iloc[0])
+
+
+def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
+    trial = tables["trials"].iloc[0]
+    none = pd.DataFrame(columns=COLUMNS)
+
+    reason = _manual_match(trial, tables.get("manual_exclusions"))
+    if reason is not None:
+        return {"accepted": none, "exclusions": _row(trial, "manual", "listed", "", reason)}
+
+    static = tables["static_transforms"]
+    rows = static[static["parent"] == params["static_parent"]]
+    finite = np.isfinite(rows[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)).all(axis=1)
+    have = set(rows.loc[finite, "child"])
+    missing = [f for f in params["required_static_frames"] if f not in have]
+    if missing:
+        return {"accepted": none, "exclusions": _row(trial, "missing_static_frame", ",".join(missing), "present",
+                                                     "stationary object poses (camera, mouth) not recorded")}
+
+    seg = tables["segments"]
+    if seg.empty:
+        return {"accepted": none}  # excluded upstream, which wrote its row
+    s = seg.iloc[0]
+    t = np.sort(tables["poses"]["t"].to_numpy(dtype=float))
+    rate, gap = tracking_stats(t, float(s["t_action_start"]), float(s["t_action_end"]))
+    min_rate = params["min_rate_fraction"] * params["expected_hz"]
+    max_gap = params["max_gap_samples"] / params["expected_hz"]
+    if not np.isfinite(gap):
+        return {"accepted": none, "exclusions": _row(trial, "tracking_gap", "no poses in the action", max_gap,
+                                                     "no fork-tip poses during the action")}
+    if rate <= min_rate:
+        return {"accepted": none, "exclusions": _row(
+            trial, "tracking_rate", f"{rate:.6g}", min_rate,
+            f"fork-tip tracking lost: mean pose rate {rate:.3g} Hz <= {min_rate:g} Hz over the action")}
+    if gap >= max_gap:
+        return {"accepted": none, "exclusions": _row(
+            trial, "tracking_gap", f"{gap:.6g}", max_gap,
+            f"fork-tip tracking lost for {gap:.3g} s >= {max_gap:g} s during the action")}
+    out = pd.DataFrame([{"trial_id": trial["trial_id"], "participant": int(trial["participant"]),
+                         "food": trial["food"], "trial": int(trial["trial"]), "path": str(trial.get("path", "")),
+                         "action_pose_rate": rate, "max_pose_gap": gap}])
+    return {"accepted": out[COLUMNS]}

@@ -1,0 +1,142 @@
+"""Fit schema: one trial's segments, smoothed poses, wrenches and food frame -> one schema point (Appendix B).
+
+Numbers and rules are the released reference's (../shared/docs/extraction.md "Schema point"):
+- poses "at" a time are the first smoothed sample strictly after it (segments.pose_*; the end: the last sample if none);
+- target offset: fork tip at contact in the food frame;
+- initial utensil transform: d = unit(p(contact - 0.5 s) - p(contact)), position p(contact) + 0.1 m * d, orientation
+  of the tip at contact, in the food frame (translation, XYZ Euler);
+- pre-grasp force threshold: 0.5 * max |F| over wrenches with start <= t <= contact;
+- approach frame: food frame rotated about +Z by atan2(-y, -x) of the initial translation;
+- grasp twist: T(contact)^-1 T(extraction), translation in the approach frame, rotation as XYZ Euler, both / duration;
+  force / torque thresholds 0.5 * max |F|, |tau| over contact <= t <= extraction;
+- extraction twist: the same from extraction to end.
+The food frame is the `food_frames` row flagged is_target (else the item whose origin is nearest the tip at contact).
+
+Output `schema_points`: trial_id, then exactly stages.common.schema.PAPER_COLUMNS (the paper CSV's 45 columns).
+"Save Timestamp" is the trial start (UNIX s), not the wall clock, so that reruns give identical rows. "Food" is the
+normalised food name, "Trial" the trial number as a string (the paper CSV's trials are strings like "1_2021").
+A row with NaN or inf in any time, food-frame or schema column becomes a `non_finite_schema` exclusion (the paper's
+"Cleaning" step: zero phase durations and empty force windows end up here).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+from stages.common import frames, schema
+
+STAGE = {
+    "name": "fit_schema",
+    "inputs": ["accepted", "segments", "smoothed_poses", "wrenches", "food_frames", "trials"],
+    "outputs": ["schema_points"],
+    "params": {
+        "initial_transform_distance": 0.1,   # m back from the contact position
+        "pre_grasp_ft_proportion": 0.5,      # of the max |F| over [start, contact]
+        "grasp_ft_proportion": 0.5,          # of the max |F|, |tau| over [contact, extraction]
+    },
+    "per_trial": True,
+    "trials_from": "accepted",
+}
+
+COLUMNS = ["trial_id"] + schema.PAPER_COLUMNS
+CHECKED = schema.TIME_COLUMNS + schema.FOOD_FRAME_COLUMNS + schema.SCHEMA_COLUMNS
+
+
+def _max_norm(values: np.ndarray, t: np.ndarray, lo: float, hi: float) -> float:
+    """Largest row norm with lo <= t <= hi (NaN when the window holds no sample)."""
+    inside = (t >= lo) & (t <= hi)
+    return float(np.linalg.norm(values[inside], axis=1).max()) if inside.any() else float("nan")
+
+
+def _target_food(food: pd.DataFrame, p_contact: np.ndarray) -> pd.Series:
+    flagged = food[food["is_target"].astype(bool)] if "is_target" in food else food.iloc[:0]
+    if len(flagged):
+        return flagged.iloc[0]
+    d = np.linalg.norm(food[["x", "y", "z"]].to_numpy(dtype=float) - p_contact, axis=1)
+    return food.iloc[int(np.argmin(d))]
+
+
+def fit_point(T: np.ndarray, seg: pd.Series, T_world_food: np.ndarray, wrench_t: np.ndarray, forces: np.ndarray,
+              torques: np.ndarray, params: dict) -> dict:
+    """Schema columns (and the approach frame) from world <- utensil poses T (N, 4, 4) of the smoothed samples."""
+    Tc, Tw = T[int(seg["pose_contact"])], T[int(seg["pose_contact_window"])]
+    Te, Tend = T[int(seg["pose_extraction"])], T[int(seg["pose_end"])]
+    T_food_world = frames.invert(T_world_food)
+    offset = frames.apply(T_food_world, Tc[:3, 3][None])[0]
+
+    d = Tw[:3, 3] - Tc[:3, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = d / np.linalg.norm(d)
+    T_init = Tc.copy()
+    T_init[:3, 3] = Tc[:3, 3] + params["initial_transform_distance"] * d
+    T_food_init = T_food_world @ T_init
+    init_t = T_food_init[:3, 3]
+    init_r = frames.xyz_euler(frames.rotation_of(T_food_init))[0]
+
+    angle = schema.approach_angle(init_t) if np.isfinite(init_t).all() else float("nan")
+    R_food_approach = frames.z_rotation(angle)
+    approach_r = frames.xyz_euler(R_food_approach)[0] + 0.0  # no -0.0 in the output
+    R_world_approach = T_world_food[:3, :3] @ R_food_approach.as_matrix()
+
+    t_s, t_c, t_e, t_end = (float(seg[k]) for k in ("t_action_start", "t_contact", "t_extraction", "t_action_end"))
+    grasp_dur = float(seg["extraction"]) - float(seg["contact"])
+    extraction_dur = float(seg["end"]) - float(seg["extraction"])
+    g_lin, g_ang = frames.relative_twist(Tc, Te, R_world_approach.T @ Tc[:3, :3], grasp_dur)
+    e_lin, e_ang = frames.relative_twist(Te, Tend, R_world_approach.T @ Te[:3, :3], extraction_dur)
+
+    values = [*offset, *init_t, *init_r,
+              params["pre_grasp_ft_proportion"] * _max_norm(forces, wrench_t, t_s, t_c), *approach_r,
+              *g_lin[0], *g_ang[0],
+              params["grasp_ft_proportion"] * _max_norm(forces, wrench_t, t_c, t_e),
+              params["grasp_ft_proportion"] * _max_norm(torques, wrench_t, t_c, t_e), grasp_dur,
+              *e_lin[0], *e_ang[0], extraction_dur]
+    return dict(zip(schema.SCHEMA_COLUMNS, (float(v) for v in values)))
+
+
+def _exclusion(trial, rule, value, threshold, reason):
+    return pd.DataFrame([{"trial_id": trial["trial_id"], "rule": rule, "file": str(trial.get("path", "")),
+                          "value": str(value), "threshold": str(threshold), "reason": reason}])
+
+
+def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
+    trial = tables["trials"].iloc[0]
+    none = pd.DataFrame(columns=COLUMNS)
+    seg_t, sp, food = tables["segments"], tables["smoothed_poses"].sort_values("i"), tables["food_frames"]
+    if seg_t.empty or sp.empty:
+        return {"schema_points": none, "exclusions": _exclusion(trial, "not_segmented", "", "",
+                                                                "accepted but without segments or poses")}
+    seg = seg_t.iloc[0]
+    for col, what in (("pose_contact", "contact"), ("pose_extraction", "extraction")):
+        if int(seg[col]) < 0:
+            return {"schema_points": none, "exclusions": _exclusion(
+                trial, "no_pose_after", what, "", f"no fork-tip sample after the {what} time")}
+    if food.empty:
+        return {"schema_points": none, "exclusions": _exclusion(trial, "no_food_frame", "0 items", "",
+                                                                "no food frame (not even the plate fallback)")}
+
+    rot = frames.from_xyz_euler(sp[["rx", "ry", "rz"]].to_numpy(dtype=float))
+    T = frames.make_transforms(sp[["x", "y", "z"]].to_numpy(dtype=float), rot)
+    target = _target_food(food, T[int(seg["pose_contact"]), :3, 3])
+    food_rot = Rotation.from_quat([[float(target[c]) for c in ("qx", "qy", "qz", "qw")]])
+    food_xyz = np.array([float(target[c]) for c in ("x", "y", "z")])
+    T_world_food = frames.make_transforms(food_xyz[None], food_rot)[0]
+
+    w = tables["wrenches"].sort_values("t", kind="stable")
+    point = fit_point(T, seg, T_world_food, w["t"].to_numpy(dtype=float), w[["fx", "fy", "fz"]].to_numpy(dtype=float),
+                      w[["tx", "ty", "tz"]].to_numpy(dtype=float), params)
+    t0 = float(trial["t_start"])
+    row = {
+        "trial_id": trial["trial_id"], "Save Timestamp": t0, "Participant": int(trial["participant"]),
+        "Food": schema.normalise_food(trial.get("food_raw", trial["food"])), "Trial": str(int(trial["trial"])),
+        "Trial_Start_Time": t0, "Action_Start_Time": float(seg["start"]), "Action_Contact_Time": float(seg["contact"]),
+        "Action_Extraction_Time": float(seg["extraction"]), "Action_End_Time": float(seg["end"]),
+        "Trial_Duration": float(trial["duration"]),
+        **dict(zip(schema.FOOD_FRAME_COLUMNS, [*food_xyz, *frames.xyz_euler(food_rot)[0]])),
+        **point,
+    }
+    bad = [c for c in CHECKED if not np.isfinite(row[c])]
+    if bad:
+        return {"schema_points": none, "exclusions": _exclusion(
+            trial, "non_finite_schema", ",".join(bad), "finite", f"NaN or inf in {len(bad)} schema column(s)")}
+    return {"schema_points": pd.DataFrame([row])[COLUMNS]}

@@ -1,0 +1,76 @@
+"""Stage food_models: the simulator's food models (stages/common/sim/foods.toml) as a table, one row per food.
+
+The whole data file is the stage's params, so editing it changes the params hash and reruns the grid.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from stages.common.sim import foods as sim_foods
+
+STAGE = {
+    "name": "food_models",
+    "inputs": [],
+    "outputs": ["food_models"],
+    "params": {"foods": sim_foods.load_foods()},
+}
+
+REQUIRED = {
+    "piece": ["shape", "size", "mass", "friction", "stiffness", "pierce_force", "hold_per_cm", "lateral_per_cm"],
+    "layers": ["size", "friction", "stiffness", "layers"],
+    "particles": ["shape", "count", "radius", "mass", "pile_radius", "friction", "stiffness", "pierce_force",
+                  "hold_per_cm", "lateral_per_cm"],
+}
+LAYER_REQUIRED = ["thickness", "mass", "pierce_force", "hold_per_cm", "lateral_per_cm"]
+COLUMNS = ["food", "form", "shape", "n_bodies", "item_mass_g", "size_x", "size_y", "size_z", "friction", "stiffness",
+           "pierce_force", "hold_per_cm", "lateral_per_cm", "parts", "part_strength", "sheet", "params_json"]
+
+
+def _problem(name: str, m) -> str | None:
+    if not isinstance(m, dict):
+        return "not a table"
+    form = m.get("form")
+    if form not in REQUIRED:
+        return f"unknown form {form!r}"
+    missing = [k for k in REQUIRED[form] if k not in m]
+    if form == "layers" and not missing:
+        missing = [f"layers[{i}].{k}" for i, layer in enumerate(m["layers"]) for k in LAYER_REQUIRED if k not in layer]
+    if missing:
+        return "missing " + ", ".join(missing)
+    if int(m.get("parts", 1)) == 2 and "part_strength" not in m:
+        return "parts = 2 without part_strength"
+    return None
+
+
+def run(tables, params):
+    rows, excl = [], []
+    for name in sorted(params["foods"]):
+        m = params["foods"][name]
+        why = _problem(name, m)
+        if why:
+            excl.append({"trial_id": name, "rule": "food_model", "file": "foods.toml", "value": np.nan,
+                         "threshold": np.nan, "reason": why})
+            continue
+        form = m["form"]
+        if form == "layers":
+            mass, n, size = sum(layer["mass"] for layer in m["layers"]), len(m["layers"]), list(m["size"])
+            size[2] = sum(layer["thickness"] for layer in m["layers"])
+            first = m["layers"][0]
+        elif form == "particles":
+            mass, n = m["mass"] * m["count"], int(m["count"])
+            size, first = [2 * m["pile_radius"], 2 * m["pile_radius"], 2 * m["radius"]], m
+        else:
+            mass, n, size, first = m["mass"], int(m.get("parts", 1)), list(m["size"]), m
+        rows.append({"food": name, "form": form, "shape": m.get("shape", "box"), "n_bodies": n,
+                     "item_mass_g": 1000.0 * mass, "size_x": size[0], "size_y": size[1], "size_z": size[2],
+                     "friction": m["friction"], "stiffness": m["stiffness"], "pierce_force": first["pierce_force"],
+                     "hold_per_cm": first["hold_per_cm"], "lateral_per_cm": first["lateral_per_cm"],
+                     "parts": int(m.get("parts", 1)), "part_strength": float(m.get("part_strength", np.nan)),
+                     "sheet": bool(m.get("sheet", False)), "params_json": json.dumps(m, sort_keys=True)})
+    out = {"food_models": pd.DataFrame(rows, columns=COLUMNS)}
+    if excl:
+        out["exclusions"] = pd.DataFrame(excl)
+    return out

@@ -1,0 +1,127 @@
+"""Report of the extraction: how many trials each rule excluded, and for a sample of trials the recorded fork-tip
+path (x, y, z, rx, ry, rz against time) with the four times marked and the path the fitted schema point predicts
+when it is re-run forward (stages.common.schema.forward_path) - the check the paper's authors made per trial.
+
+Files: reports/extraction/index.html (self-contained) and reports/extraction/{subject}_{food}_{trial}.png per
+sampled trial. The sample is `sample` trials of schema_points drawn with `seed` (an int), or an explicit list of
+trial ids. The exclusion summary uses an "exclusions" table when the runner supplies one (the join of every stage's
+exclusion rows); without it the report still counts how many trials reached each step.
+"""
+from __future__ import annotations
+
+import html
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from stages.common import frames, schema
+from stages.common.report import figure_png, img_tag, page, table_html
+
+INDEX = "reports/extraction/index.html"
+
+STAGE = {
+    "name": "report_extraction",
+    "inputs": ["trials", "smoothed_poses", "segments", "accepted", "schema_points", "exclusions"],
+    "outputs": [],
+    "files": [INDEX],
+    "params": {"sample": 6, "seed": 0, "path_steps": 20, "continuity_threshold": 0.75},
+    "per_trial": False,
+}
+
+AXES = [("x", "x (m)"), ("y", "y, height (m)"), ("z", "z (m)"), ("rx", "rx (rad)"), ("ry", "ry (rad)"),
+        ("rz", "rz (rad)")]
+TIMES = [("Action_Start_Time", "start", "tab:red"), ("Action_Contact_Time", "contact", "tab:green"),
+         ("Action_Extraction_Time", "extraction", "tab:blue"), ("Action_End_Time", "end", "k")]
+
+
+def predicted_path(row, steps: int, threshold: float) -> pd.DataFrame:
+    """The schema point run forward: time (s since trial start) and x, y, z, rx, ry, rz of every predicted pose."""
+    T_food = schema.food_transform([row[c] for c in schema.FOOD_FRAME_COLUMNS[:3]],
+                                   [row[c] for c in schema.FOOD_FRAME_COLUMNS[3:]])
+    fp = schema.forward_path(row, T_food, steps=steps)
+    s, c = float(row["Action_Start_Time"]), float(row["Action_Contact_Time"])
+    frac = np.arange(1, steps + 1) / steps
+    t = np.concatenate([s + (c - s) * np.linspace(0, 1, steps + 1), c + float(row["Grasp_Duration"]) * frac,
+                        c + float(row["Grasp_Duration"]) + float(row["Extraction_Duration"]) * frac])
+    e = frames.xyz_euler(frames.rotation_of(fp["poses"]))
+    e[:, 0] = frames.unwrap_jumps(e[:, 0], threshold)
+    e[:, 2] = frames.unwrap_jumps(e[:, 2], threshold)
+    p = fp["poses"][:, :3, 3]
+    return pd.DataFrame({"t": t, "x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "rx": e[:, 0], "ry": e[:, 1], "rz": e[:, 2]})
+
+
+def trial_figure(tid: str, poses: pd.DataFrame, t0: float, row, params: dict) -> bytes:
+    pred = predicted_path(row, params["path_steps"], params["continuity_threshold"])
+    t = poses["t"].to_numpy(dtype=float) - t0
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharex=True)
+    for ax, (col, label) in zip(axes.ravel(), AXES):
+        raw = poses[f"raw_{col}"].to_numpy(dtype=float)
+        pr = pred[col].to_numpy(dtype=float)
+        if col in ("rx", "rz"):  # draw angles on the smoothed curve's branch (they differ by whole turns only)
+            raw = frames.unwrap_jumps(raw, params["continuity_threshold"])
+            near = np.interp(pred["t"].iloc[0], t, poses[col].to_numpy(dtype=float))
+            pr = pr + 2 * np.pi * np.round((near - pr[0]) / (2 * np.pi))
+        ax.plot(t, raw, c="tab:blue", alpha=0.4, lw=1, label="recorded")
+        ax.plot(t, poses[col], c="k", lw=1.2, label="smoothed")
+        ax.plot(pred["t"], pr, c="tab:red", ls="--", lw=1.5, label="schema point, re-run")
+        for key, name, colour in TIMES:
+            ax.axvline(float(row[key]), c=colour, ls=":", lw=1)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("s since trial start")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"{tid}: start / contact / extraction / end = "
+                 + " / ".join(f"{float(row[k]):.2f}" for k, _, _ in TIMES) + " s")
+    return figure_png(fig)
+
+
+def pick(ids: list[str], sample, seed: int) -> list[str]:
+    if isinstance(sample, (list, tuple)):
+        return [i for i in sample if i in set(ids)]
+    n = min(int(sample), len(ids))
+    return sorted(np.random.default_rng(seed).choice(sorted(ids), size=n, replace=False).tolist()) if n else []
+
+
+def summary(tables: dict) -> tuple[pd.DataFrame, pd.DataFrame | None]:
+    steps = pd.DataFrame([
+        {"step": "ingested trials", "trials": tables["trials"]["trial_id"].nunique()},
+        {"step": "segmented (segment_time)", "trials": tables["segments"]["trial_id"].nunique()},
+        {"step": "accepted (exclude)", "trials": tables["accepted"]["trial_id"].nunique()},
+        {"step": "schema points (fit_schema)", "trials": tables["schema_points"]["trial_id"].nunique()},
+    ])
+    exc = tables.get("exclusions")
+    if exc is None or exc.empty:
+        return steps, None
+    keys = [k for k in ("stage", "rule") if k in exc.columns]
+    by_rule = exc.groupby(keys, sort=False)["trial_id"].nunique().rename("trials").reset_index()
+    return steps, by_rule
+
+
+def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
+    points = tables["schema_points"].set_index("trial_id", drop=False)
+    trials = tables["trials"].set_index("trial_id", drop=False)
+    steps, by_rule = summary(tables)
+    sections = [("Trials through the extraction", table_html(steps))]
+    if by_rule is not None:
+        sections.append(("Exclusions by rule (trials)", table_html(by_rule)))
+    seg = tables["segments"].set_index("trial_id", drop=False)
+    files = {}
+    chosen = pick(points.index.tolist(), params["sample"], params["seed"])
+    poses = tables["smoothed_poses"]
+    figs = []
+    for tid in chosen:  # a handful of figures, not a loop over samples
+        png = trial_figure(tid, poses[poses["trial_id"] == tid].sort_values("i"), float(trials.loc[tid, "t_start"]),
+                           points.loc[tid], params)
+        name = tid.replace("/", "_")
+        files[f"reports/extraction/{name}.png"] = png
+        note = seg.loc[tid, "warnings"] if tid in seg.index else ""
+        figs.append(f"<h3>{html.escape(tid)}</h3><p>{html.escape(str(note))}</p>{img_tag(png, tid)}")
+    if len(chosen):
+        cols = ["trial_id", "start", "contact", "extraction", "end", "start_rule", "contact_rule", "warnings"]
+        sections.append(("Segments of the sampled trials", table_html(seg.loc[[t for t in chosen if t in seg.index],
+                                                                              cols])))
+    sections.append(("Recorded and re-run fork-tip paths", "\n".join(figs) or "<p>no schema points</p>"))
+    files[INDEX] = page("acqlib extraction", sections)
+    return {"files": files}

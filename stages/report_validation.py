@@ -1,0 +1,135 @@
+"""Stage report_validation: reports/validation.html, the simulated Experiment 1.
+
+Heat map of success per action x food, best-action bars with Wilson 95% intervals (library vs baselines, like the
+paper's Fig. 3 left), coverage as k shrinks, the tables, and rendered frames (PyBullet TINY renderer) of one
+rollout per food: its best library action, trial 0, re-simulated with the rollouts' seed.
+"""
+from __future__ import annotations
+
+import html
+import json
+
+import cv2
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from stages.common import report
+from stages.common.sim import executor
+
+STAGE = {
+    "name": "report_validation",
+    "inputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "rollouts", "actions", "food_models"],
+    "outputs": [],
+    "files": ["reports/validation.html"],
+    "params": {"frames": True, "frame_width": 160, "frame_height": 120, "benchmark": 0.8,
+               "sim": {"time_step": executor.SimParams().time_step, "hold_time": executor.SimParams().hold_time}},
+}
+
+
+def _heatmap(cov: pd.DataFrame, actions: list[str]) -> bytes:
+    m = cov.pivot(index="food", columns="action", values="rate").reindex(columns=actions)
+    fig, ax = plt.subplots(figsize=(1 + 0.55 * len(actions), 1 + 0.4 * len(m)))
+    im = ax.imshow(m.values, vmin=0, vmax=1, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(len(actions)), actions)
+    ax.set_yticks(range(len(m)), m.index)
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            v = m.values[i, j]
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.1f}", ha="center", va="center", fontsize=7, color="w" if v < 0.6 else "k")
+    fig.colorbar(im, ax=ax, label="success rate")
+    ax.set_title("Success per action x food")
+    return report.figure_png(fig)
+
+
+def _bars(cf: pd.DataFrame, benchmark: float) -> bytes:
+    fig, ax = plt.subplots(figsize=(max(6, 0.7 * len(cf)), 3.5))
+    x = np.arange(len(cf))
+    for off, tag, color in ((-0.2, "library", "tab:blue"), (0.2, "baseline", "tab:gray")):
+        rate = cf[f"{tag}_rate"].to_numpy(float)
+        err = np.vstack([rate - cf[f"{tag}_low"].to_numpy(float), cf[f"{tag}_high"].to_numpy(float) - rate])
+        ax.bar(x + off, rate, 0.4, yerr=np.nan_to_num(err), capsize=2, color=color, label=f"best {tag} action")
+    ax.axhline(benchmark, color="r", ls="--", lw=1, label=f"user benchmark {benchmark:.0%}")
+    ax.set_xticks(x, cf["food"], rotation=45, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success (Wilson 95%)")
+    ax.legend(fontsize=8, loc="lower left")
+    return report.figure_png(fig)
+
+
+def _by_k(bk: pd.DataFrame, benchmark: float) -> bytes:
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot(bk["k"], bk["foods_covered"] / bk["foods"], "o-", label="foods with a >= benchmark action")
+    ax.errorbar(bk["k"], bk["best_rate_pooled"], yerr=[bk["best_rate_pooled"] - bk["pooled_low"],
+                                                      bk["pooled_high"] - bk["best_rate_pooled"]],
+                fmt="s-", capsize=2, label="best-per-food success (pooled)")
+    ax.axhline(benchmark, color="r", ls="--", lw=1)
+    ax.set_xlabel("k (library size)")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    return report.figure_png(fig)
+
+
+def _frames(tables, params) -> str:
+    cf = tables["coverage_foods"]
+    acts = tables["actions"].set_index("action", drop=False)
+    models = tables["food_models"].set_index("food")
+    r = tables["rollouts"]
+    prm = executor.params_from({**params.get("sim", {})})
+    out = []
+    for row in cf[cf["food"] != "(all)"].itertuples():
+        a = row.library_action or row.best_action
+        if not a or a not in acts.index or row.food not in models.index:
+            continue
+        trial = r[(r["food"] == row.food) & (r["action"] == a)].sort_values("trial")
+        if not len(trial):
+            continue
+        t0 = trial.iloc[0]
+        res = executor.run_food(row.food, json.loads(models.loc[row.food, "params_json"]), [acts.loc[a].to_dict()],
+                                int(t0["trial"]) + 1, 0, prm, render_trial=(a, int(t0["trial"])),
+                                seed_override=int(t0["seed"]), frame_size=(params["frame_width"], params["frame_height"]))
+        if not res:
+            continue
+        imgs = [img for _, img in res[0]["frames"]]
+        labels = " | ".join(lbl for lbl, _ in res[0]["frames"])
+        ok, png = cv2.imencode(".png", cv2.cvtColor(np.hstack(imgs), cv2.COLOR_RGB2BGR))
+        out.append(f"<p><b>{html.escape(row.food)}</b>, action {html.escape(a)}, trial {int(t0['trial'])}: "
+                   f"{'success' if res[0]['success'] else html.escape(res[0]['failure'])} ({html.escape(labels)})<br>"
+                   f"{report.img_tag(png.tobytes(), row.food)}</p>")
+    return "\n".join(out)
+
+
+def run(tables, params):
+    cov, cf, ca, bk = (tables[k] for k in ("coverage", "coverage_foods", "coverage_actions", "coverage_by_k"))
+    actions = tables["actions"]["action"].tolist()
+    bench = float(params["benchmark"])
+    foods_only = cf[cf["food"] != "(all)"]
+    allrow = cf[cf["food"] == "(all)"]
+    summary = ""
+    if len(allrow):
+        a = allrow.iloc[0]
+        summary = (f"<p>Best library action per food, pooled: {a['library_rate']:.1%} "
+                   f"[{a['library_low']:.1%}, {a['library_high']:.1%}] (n = {int(a['library_n'])}); best baseline per "
+                   f"food: {a['baseline_rate']:.1%} [{a['baseline_low']:.1%}, {a['baseline_high']:.1%}]. "
+                   f"Foods reaching {bench:.0%} with a library action: {int(foods_only['library_reaches_benchmark'].sum())}"
+                   f" of {len(foods_only)}. Actions reaching {bench:.0%} on some food: "
+                   f"{int(ca[ca['kind'] != 'baseline']['reaches_benchmark'].sum())} of "
+                   f"{int((ca['kind'] != 'baseline').sum())}.</p>")
+    r = tables["rollouts"]
+    fail = r[~r["success"].astype(bool)].groupby(["food", "failure"]).size().unstack(fill_value=0).reset_index()
+    sections = [
+        ("Summary", summary + "<p>Simulated (PyBullet) Experiment 1: every action on every food, "
+                              f"{int(r.groupby(['action', 'food']).size().max()) if len(r) else 0} trials each.</p>"),
+        ("Success per action x food", report.img_tag(_heatmap(cov, actions), "heat map")),
+        ("Best action per food: library vs baselines", report.img_tag(_bars(cf, bench), "best bars")
+         + report.table_html(cf)),
+        ("Actions", report.table_html(ca)),
+        ("Coverage as the library shrinks", (report.img_tag(_by_k(bk, bench), "by k") if len(bk) else "")
+         + report.table_html(bk)),
+        ("Failures (SCONE classes)", report.table_html(fail)),
+    ]
+    if params.get("frames", True):
+        sections.append(("Rendered rollouts (start | contact | grasp | extraction | after hold)", _frames(tables, params)))
+    sections.append(("Coverage table", report.table_html(cov)))
+    return {"files": {"reports/validation.html": report.page("Validation in simulation", sections)}}

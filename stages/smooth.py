@@ -1,0 +1,81 @@
+"""Smooth: median-filter the fork-tip poses of one trial (Appendix B "Pre-processing", ../shared/docs/extraction.md).
+
+Output `smoothed_poses`, one row per recorded pose of the trial, in time order:
+    trial_id
+    i                  sample index within the trial (0..n-1); segments' i_* / pose_* columns point at it
+    t                  UNIX s (unchanged)
+    x, y, z            median-filtered fork-tip position, world frame (+Y up), m
+    rx, ry, rz         median-filtered intrinsic XYZ Euler angles (robot fork-tip convention); rx and rz were made
+                       continuous first, so they may leave (-pi, pi]: they are the reference's working angles
+    qx, qy, qz, qw     the rotation of (rx, ry, rz), for consumers that prefer quaternions
+    raw_x, raw_y, raw_z, raw_rx, raw_ry, raw_rz   the pose as recorded (angles not made continuous), for the
+                       distance to the mouth (the reference uses raw positions there) and for plots
+
+The reference filters each of x, y, z, roll, pitch, yaw separately with scipy.ndimage.median_filter over
+int(expected_hz / window_hz) samples (16 at 50 Hz, mode "reflect"), counting samples, not seconds, after
+undoing 2 pi wraps of roll and yaw with its own rule (frames.unwrap_jumps).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy.ndimage import median_filter
+
+from stages.common import frames
+
+STAGE = {
+    "name": "smooth",
+    "inputs": ["poses", "trials"],
+    "outputs": ["smoothed_poses"],
+    "params": {
+        "expected_hz": 50.0,          # nominal motion-capture rate
+        "window_hz": 3.0,             # window = int(expected_hz / window_hz) samples = 0.33 s
+        "continuity_threshold": 0.75,  # a step > 0.75 * 2 pi between samples is a wrap
+    },
+    "per_trial": True,
+    "trials_from": "trials",
+}
+
+COLUMNS = ["trial_id", "i", "t", "x", "y", "z", "rx", "ry", "rz", "qx", "qy", "qz", "qw",
+           "raw_x", "raw_y", "raw_z", "raw_rx", "raw_ry", "raw_rz"]
+
+
+def window_samples(params: dict) -> int:
+    return int(params["expected_hz"] / params["window_hz"])
+
+
+def smooth_pose_arrays(xyz: np.ndarray, euler: np.ndarray, window: int, threshold: float) -> tuple:
+    """(N, 3) positions and (N, 3) XYZ Euler angles -> filtered positions and filtered continuous angles."""
+    ang = np.array(euler, dtype=float, copy=True)
+    ang[:, 0] = frames.unwrap_jumps(ang[:, 0], threshold)
+    ang[:, 2] = frames.unwrap_jumps(ang[:, 2], threshold)
+    # size (window, 1): each column on its own, exactly one 1-D median_filter per coordinate
+    return (median_filter(np.asarray(xyz, dtype=float), size=(window, 1)),
+            median_filter(ang, size=(window, 1)))
+
+
+def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
+    trial_id = tables["trials"]["trial_id"].iloc[0]
+    poses = tables["poses"].sort_values("t", kind="stable")
+    if poses.empty:
+        return {"smoothed_poses": pd.DataFrame(columns=COLUMNS),
+                "exclusions": pd.DataFrame([{"trial_id": trial_id, "rule": "no_poses",
+                                             "file": _path(tables), "value": "0", "threshold": "",
+                                             "reason": "no fork-tip poses to smooth"}])}
+    xyz = poses[["x", "y", "z"]].to_numpy(dtype=float)
+    euler = poses[["rx", "ry", "rz"]].to_numpy(dtype=float)
+    sx, se = smooth_pose_arrays(xyz, euler, window_samples(params), params["continuity_threshold"])
+    q = frames.from_xyz_euler(se).as_quat()
+    out = pd.DataFrame({
+        "trial_id": trial_id, "i": np.arange(len(poses)), "t": poses["t"].to_numpy(dtype=float),
+        "x": sx[:, 0], "y": sx[:, 1], "z": sx[:, 2], "rx": se[:, 0], "ry": se[:, 1], "rz": se[:, 2],
+        "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3],
+        "raw_x": xyz[:, 0], "raw_y": xyz[:, 1], "raw_z": xyz[:, 2],
+        "raw_rx": euler[:, 0], "raw_ry": euler[:, 1], "raw_rz": euler[:, 2],
+    })
+    return {"smoothed_poses": out[COLUMNS]}
+
+
+def _path(tables) -> str:
+    trials = tables["trials"]
+    return str(trials["path"].iloc[0]) if "path" in trials else ""

@@ -1,0 +1,101 @@
+"""Mechanisms of the PyBullet food-acquisition simulator: piercing, holding, thresholds, determinism."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pybullet as p
+import pytest
+
+from stages.common import schema
+from stages.common.sim import actions, executor, foods
+
+PRM = executor.SimParams(hold_time=1.0, pos_range=0.0, yaw_range=0.0, size_range=0.0, friction_range=0.0,
+                         frame_pos_noise=0.0, frame_yaw_noise=0.0)
+
+
+def firm_piece(**kw) -> dict:
+    m = {"form": "piece", "shape": "box", "size": [0.03, 0.03, 0.02], "mass": 0.008, "friction": 0.6,
+         "rolling_friction": 0.005, "stiffness": 3000.0, "pierce_force": 6.0, "hold_per_cm": 0.5,
+         "lateral_per_cm": 1.0, "parts": 1}
+    m.update(kw)
+    return m
+
+
+def vertical_skewer(force: float) -> dict:
+    a = actions.baseline_rows()[0]   # VS
+    a["Pre_Grasp_Force_Threshold"] = force
+    return a
+
+
+@pytest.fixture(scope="module")
+def cid():
+    c = p.connect(p.DIRECT)
+    yield c
+    p.disconnect(c)
+
+
+def test_pierces_above_pierce_force_not_below(cid):
+    strong = executor.run_trial(cid, vertical_skewer(20.0), "firm", firm_piece(), 1, PRM)
+    weak = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(), 1, PRM)
+    assert strong["pierced"] == 1 and strong["success"]
+    assert abs(strong["mass_acquired_g"] - 8.0) < 1e-6
+    assert weak["pierced"] == 0 and not weak["success"]
+    assert weak["failure"] == "failed attempt"
+
+
+def test_approach_threshold_stops_the_approach_early(cid):
+    weak = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(), 1, PRM)
+    free = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(size=[0.03, 0.03, 0.0]) | {
+        "size": [0.001, 0.001, 0.001], "mass": 1e-5}, 1, PRM)
+    assert weak["cut_approach"] and weak["threshold_phase"] == "approach"
+    # the cut comes the step the threshold is exceeded: the force cannot run far past it
+    assert 3.0 < weak["peak_force"] < 3.0 + 3.0
+    # cut on the top of the 2 cm piece, well before the plate: shorter than an approach that reaches the plate
+    assert weak["sim_duration"] < free["sim_duration"] - 0.1
+
+
+def test_heavy_piece_with_weak_hold_slips_off(cid):
+    heavy = firm_piece(mass=0.05, hold_per_cm=0.02, lateral_per_cm=0.05)
+    held = firm_piece(mass=0.05, hold_per_cm=1.0, lateral_per_cm=2.0)
+    r_weak = executor.run_trial(cid, vertical_skewer(20.0), "heavy", heavy, 1, PRM)
+    r_strong = executor.run_trial(cid, vertical_skewer(20.0), "heavy", held, 1, PRM)
+    assert r_weak["pierced"] == 1 and not r_weak["success"]
+    assert r_strong["success"]
+
+
+def test_fragile_piece_breaks_and_half_counts(cid):
+    fragile = firm_piece(parts=2, part_strength=0.01, pierce_force=1.0)
+    r = executor.run_trial(cid, vertical_skewer(20.0), "fragile", fragile, 1, PRM)
+    assert r["broken"]
+    # success needs at least half of a broken item on the fork
+    assert r["success"] == (r["mass_acquired_g"] >= 0.5 * r["item_mass_g"] - 1e-6)
+
+
+def test_rollouts_deterministic_for_a_seed():
+    F = foods.load_foods()
+    acts = [actions.baseline_rows()[2]]
+    prm = executor.SimParams(hold_time=0.5)
+    a = pd.DataFrame(executor.run_food("kiwi", F["kiwi"], acts, 2, 7, prm))
+    b = pd.DataFrame(executor.run_food("kiwi", F["kiwi"], acts, 2, 7, prm))
+    c = pd.DataFrame(executor.run_food("kiwi", F["kiwi"], acts, 2, 8, prm))
+    pd.testing.assert_frame_equal(a, b)
+    assert not np.allclose(a["piece_dx"], c["piece_dx"])
+
+
+def test_robot_profile_thresholds_and_small_rotations():
+    med = pd.read_csv(pytest.importorskip("pathlib").Path(__file__).resolve().parents[1].parent
+                      / "shared/reference/corl23/kmedoids_centers_k_11.csv")
+    row = actions.actions_table(med).iloc[3].to_dict()
+    a = executor.effective_action(row, "robot")
+    assert a["Grasp_Torque_Threshold"] == 1.0 and a["Extraction_Force_Threshold"] == 50.0
+    for twist, dur in ((schema.GRASP_ANGULAR, "Grasp_Duration"), (schema.EXTRACTION_ANGULAR, "Extraction_Duration")):
+        for col in twist:
+            small = abs(row[col] * row[dur]) <= np.radians(3)
+            assert (a[col] == 0.0) == (small or row[col] == 0.0)
+    assert executor.effective_action(row, "as_is") == row
+
+
+def test_spoon_runs_and_never_pierces(cid):
+    a = vertical_skewer(20.0) | {"utensil": "spoon"}
+    r = executor.run_trial(cid, a, "firm", firm_piece(pierce_force=0.5), 1, PRM)
+    assert r["pierced"] == 0

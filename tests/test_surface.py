@@ -1,0 +1,139 @@
+"""Surface stage: plate circle, table plane and surface depth, on the synthetic dataset and on degenerate images.
+
+Also holds the helpers the segment_food tests share: ingest a raw dir through the real reader + ingest stage, and
+draw one small hand-made trial (plate / food / blank variants).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.spatial.transform import Rotation
+
+from stages import surface
+from stages.common import vision
+
+TABLES = ["trials", "poses", "wrenches", "static_transforms", "camera", "images"]
+
+
+def ingest_dir(raw_dir) -> dict[str, pd.DataFrame]:
+    """Every trial of a raw dir through pipeline.raw + stages.ingest, tables concatenated."""
+    from pipeline import raw
+    from stages import ingest
+    parts: dict[str, list] = {n: [] for n in TABLES}
+    for source in raw.discover(raw_dir):
+        out = ingest.run(raw.read(source), dict(ingest.STAGE["params"]))
+        for n in TABLES:
+            if n in out:
+                parts[n].append(out[n])
+    return {n: pd.concat(v, ignore_index=True) if v else pd.DataFrame() for n, v in parts.items()}
+
+
+def handmade_trial(tid="subject1_banana/1", plate=True, food=True, blank=False, seed=0):
+    """One 640x480 trial drawn like a camera would see it (blue plate, brown ellipses, blur, noise, JPEG).
+
+    Camera 0.53 m above the table (world +Y up), looking straight down. Returns (tables, truth) where truth has the
+    plate circle and the food ellipses ((u, v), (w, h), angle_deg).
+    """
+    rng = np.random.default_rng(seed)
+    H, W, f = 480, 640, 615.0
+    img = np.full((H, W, 3), (130, 170, 200), np.uint8)
+    V, U = np.mgrid[0:H, 0:W]
+    depth = 520 + 0.02 * (U - W / 2) + 0.05 * (V - H / 2)
+    pu, pv, pr = 390, 270, 120
+    foods = []
+    if plate:
+        cv2.circle(img, (pu, pv), pr, (200, 90, 40), -1)
+        depth[(U - pu) ** 2 + (V - pv) ** 2 <= pr ** 2] -= 8
+    if food:
+        for i, ang in enumerate((20.0, 100.0, 150.0)):
+            e = ((pu - 50 + 50 * i, pv - 60 + 60 * i), (56.0, 24.0), ang)
+            cv2.ellipse(img, e, (40, 110, 170), -1)
+            m = np.zeros((H, W), np.uint8)
+            cv2.ellipse(m, e, 255, -1)
+            depth[m > 0] -= 20
+            foods.append(e)
+    if blank:
+        img[:] = 0
+        depth[:] = 0
+    img = cv2.GaussianBlur(img, (5, 5), 0)
+    img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+    img = cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_COLOR)
+    depth = depth.astype(np.uint16)
+    q = Rotation.from_matrix([[1, 0, 0], [0, 0, -1], [0, 1, 0]]).as_quat()
+    tables = {
+        "images": pd.DataFrame([
+            {"trial_id": tid, "kind": "rgb", "stamp": 1, "t": 0.0, "width": W, "height": H,
+             "png": vision.encode_png(img)},
+            {"trial_id": tid, "kind": "depth", "stamp": 1, "t": 0.0, "width": W, "height": H,
+             "png": vision.encode_png(depth)}]),
+        "camera": pd.DataFrame([{"trial_id": tid, "width": W, "height": H, "fx": f, "fy": f, "cx": W / 2,
+                                 "cy": H / 2}]),
+        "static_transforms": pd.DataFrame([{"trial_id": tid, "parent": "world", "child": "camera_color_optical_frame",
+                                            "x": 0.0, "y": 0.53, "z": 0.0, "qx": q[0], "qy": q[1], "qz": q[2],
+                                            "qw": q[3]}]),
+        "trials": pd.DataFrame([{"trial_id": tid, "food": tid.split("_")[1].split("/")[0],
+                                 "food_raw": tid.split("_")[1].split("/")[0]}]),
+    }
+    return tables, {"plate": (pu, pv, pr) if plate else None, "foods": foods}
+
+
+@pytest.fixture(scope="session")
+def synth_tables(synth_raw):
+    """The synthetic dataset through the real reader and ingest (shared with the segment_food tests)."""
+    return ingest_dir(synth_raw)
+
+
+def test_plate_found_in_every_synthetic_trial(synth_tables):
+    out = surface.run(synth_tables, {})
+    s = out["surfaces"]
+    ids = set(synth_tables["images"]["trial_id"])
+    assert set(s["trial_id"]) == ids, out.get("exclusions")
+    assert s["plate_found"].all()
+    assert s["plate_r"].between(103, 140).all()
+    # the plane is the table: the surface image is never deeper than it, and it keeps zeros as no reading
+    for r in s.itertuples():
+        surf = vision.decode_png(r.surface_png, cv2.IMREAD_ANYDEPTH)
+        depth = vision.decode_png(synth_tables["images"].query("trial_id == @r.trial_id and kind == 'depth'")
+                                  ["png"].iloc[0], cv2.IMREAD_ANYDEPTH)
+        assert surf.shape == depth.shape and surf.dtype == np.uint16
+        table = vision.plane_image((r.plane_a, r.plane_b, r.plane_c), depth.shape)
+        assert (surf.astype(float) <= table + 1).all()
+        # around the plate, off it, the depth is the table within a few mm
+        ring = np.zeros(depth.shape, np.uint8)
+        cv2.circle(ring, (r.plate_u, r.plate_v), r.plate_r + 40, 1, -1)
+        cv2.circle(ring, (r.plate_u, r.plate_v), r.plate_r + 10, 0, -1)
+        sel = (ring > 0) & (depth > 0)
+        assert np.median(np.abs(depth[sel] - table[sel])) < 5.0
+
+
+def test_handmade_plate_and_plane():
+    tables, truth = handmade_trial()
+    s = surface.run(tables, {})["surfaces"].iloc[0]
+    pu, pv, pr = truth["plate"]
+    assert abs(s.plate_u - pu) <= 3 and abs(s.plate_v - pv) <= 3 and abs(s.plate_r - pr) <= 4
+    assert s.plane_a == pytest.approx(0.02, abs=0.01) and s.plane_b == pytest.approx(0.05, abs=0.01)
+
+
+def test_fast_plane_equals_reference_morphology():
+    tables, _ = handmade_trial(seed=3)
+    fast = surface.run(tables, {})["surfaces"].iloc[0]
+    ref = surface.run(tables, {"image_path": "reference"})["surfaces"].iloc[0]
+    for c in ("plane_a", "plane_b", "plane_c"):
+        assert fast[c] == pytest.approx(ref[c], rel=1e-12)
+    assert fast.surface_png == ref.surface_png
+
+
+@pytest.mark.parametrize("kind", ["no_plate", "blank", "corrupt", "missing_depth"])
+def test_degenerate_trials_are_excluded(kind):
+    tables, _ = handmade_trial(plate=kind != "no_plate", blank=kind == "blank")
+    if kind == "corrupt":
+        tables["images"].loc[0, "png"] = b"not a png"
+    if kind == "missing_depth":
+        tables["images"] = tables["images"][tables["images"]["kind"] == "rgb"]
+    out = surface.run(tables, {})
+    assert out["surfaces"].empty
+    ex = out["exclusions"]
+    assert len(ex) == 1 and ex["trial_id"].iloc[0] == "subject1_banana/1"
+    assert ex["rule"].iloc[0] == ("no_plate" if kind in ("no_plate", "blank") else "no_image")

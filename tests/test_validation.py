@@ -1,0 +1,116 @@
+"""Validation stages: food_models -> rollouts -> coverage -> report_validation, and the coverage math."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from stages import coverage, food_models, report_validation, rollouts
+from stages.common.sim import actions
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+MEDOIDS = SHARED / "reference/corl23/kmedoids_centers_k_11.csv"
+POINTS = SHARED / "reference/corl23/action_schema_data.csv"
+
+
+@pytest.fixture(scope="module")
+def acts():
+    med = pd.read_csv(MEDOIDS)
+    return actions.actions_table(med, sizes=actions.cluster_sizes(pd.read_csv(POINTS), med))
+
+
+def test_wilson_against_known_values():
+    lo, hi = coverage.wilson([8, 0, 10], [10, 10, 10])
+    # 8/10: the standard Wilson 95% score interval is [0.4902, 0.9433]
+    assert lo[0] == pytest.approx(0.4902, abs=1e-4) and hi[0] == pytest.approx(0.9433, abs=1e-4)
+    assert lo[1] == 0.0 and hi[1] == pytest.approx(0.2775, abs=1e-4)
+    assert hi[2] == pytest.approx(1.0) and lo[2] == pytest.approx(0.7225, abs=1e-4)
+
+
+def test_actions_fixture_follows_the_contract(acts):
+    assert list(acts["action"][:4]) == ["VS", "TV", "TA", "A0"] and len(acts) == 14
+    assert acts["cluster_size"].iloc[3:].sum() == 407
+    vs = acts.iloc[0]
+    assert np.linalg.norm(vs[["Pre_Grasp_Initial_Utensil_Transform_Translation_" + a for a in "XYZ"]]
+                          .to_numpy(float)) == pytest.approx(actions.BASELINE_START_DISTANCE)
+
+
+def _fake_rollouts(rates: dict, n: int = 10) -> pd.DataFrame:
+    rows = []
+    for (a, f), r in rates.items():
+        k = int(round(r * n))
+        for t in range(n):
+            ok = t < k
+            rows.append({"action": a, "food": f, "trial": t, "success": ok, "mass_acquired_g": 1.0 * ok,
+                         "failure": "" if ok else "failed attempt"})
+    return pd.DataFrame(rows)
+
+
+def test_coverage_tables(acts):
+    rates = {("VS", "jello"): 0.0, ("A8", "jello"): 0.9, ("A0", "jello"): 0.5,
+             ("VS", "carrot"): 0.8, ("A8", "carrot"): 0.7, ("A0", "carrot"): 1.0}
+    sub = acts[acts["action"].isin(["VS", "A0", "A8"])].reset_index(drop=True)
+    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, coverage.STAGE["params"])
+    cov = out["coverage"].set_index(["action", "food"])
+    assert cov.loc[("A8", "jello"), "successes"] == 9
+    assert cov.loc[("A8", "jello"), "wilson_low"] == pytest.approx(coverage.wilson([9], [10])[0][0])
+    cf = out["coverage_foods"].set_index("food")
+    assert cf.loc["jello", "library_action"] == "A8" and cf.loc["jello", "baseline_rate"] == 0.0
+    assert cf.loc["carrot", "best_action"] == "A0" and cf.loc["carrot", "baseline_action"] == "VS"
+    assert cf.loc["(all)", "library_successes"] == 19 and cf.loc["(all)", "library_n"] == 20
+    ca = out["coverage_actions"].set_index("action")
+    assert ca.loc["A8", "reaches_benchmark"] and ca.loc["A8", "best_library_action_for"] == "jello"
+    assert not ca.loc["VS", "reaches_acceptable"] or ca.loc["VS", "best_rate"] >= 0.7
+    # A0's cluster (45 points) is larger than A8's (27): keeping one medoid keeps A0 and loses jello
+    bk = out["coverage_by_k"]
+    assert bk["k_rule"].iloc[0] == "largest clusters kept"
+    params = {**coverage.STAGE["params"], "k_min": 1}
+    bk = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, params)["coverage_by_k"].set_index("k")
+    assert bk.loc[2, "coverage"] and not bk.loc[1, "coverage"] and bk.loc[1, "foods_below_benchmark"] == "jello"
+
+
+def test_food_models_table_and_bad_entry():
+    params = food_models.STAGE["params"]
+    fm = food_models.run({}, params)["food_models"]
+    assert len(fm) == 14 and set(fm["form"]) == {"piece", "layers", "particles"}
+    bad = {"foods": {**params["foods"], "mystery": {"form": "piece", "shape": "box"}}}
+    out = food_models.run({}, bad)
+    assert "mystery" not in set(out["food_models"]["food"])
+    assert out["exclusions"]["trial_id"].tolist() == ["mystery"]
+
+
+def test_small_grid_end_to_end(acts):
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = fm[fm["food"].isin(["carrot", "banana"])].reset_index(drop=True)
+    sub = acts[acts["action"].isin(["VS", "A1"])].reset_index(drop=True)
+    params = {**rollouts.STAGE["params"], "trials": 2, "hold_time": 1.0}
+    ro = rollouts.run({"actions": sub, "food_models": fm}, params)["rollouts"]
+    assert len(ro) == 2 * 2 * 2 and list(ro.columns) == rollouts.COLUMNS
+    assert set(ro.loc[~ro["success"], "failure"]) <= set(coverage.FAILURES)
+    assert (ro.loc[ro["success"], "failure"] == "").all()
+    # one task per food gives the same rows as one task for both (worker-count independence)
+    per_food = pd.concat([rollouts.run({"actions": sub, "food_models": fm.iloc[[i]]}, params)["rollouts"]
+                          for i in range(len(fm))], ignore_index=True)
+    pd.testing.assert_frame_equal(per_food.sort_values(["food", "action", "trial"]).reset_index(drop=True),
+                                  ro.sort_values(["food", "action", "trial"]).reset_index(drop=True))
+    cov = coverage.run({"rollouts": ro, "actions": sub}, coverage.STAGE["params"])
+    assert cov["coverage"]["n"].eq(2).all()
+    rep = report_validation.run({**cov, "rollouts": ro, "actions": sub, "food_models": fm},
+                                {**report_validation.STAGE["params"], "sim": {"hold_time": 1.0}})
+    page = rep["files"]["reports/validation.html"]
+    assert page.startswith(b"<!doctype html>") and page.count(b"data:image/png") >= 4
+
+
+def test_bad_action_row_is_excluded(acts):
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = fm[fm["food"] == "kiwi"]
+    sub = acts[acts["action"].isin(["TA"])].copy()
+    bad = sub.copy()
+    bad["action"] = "BAD"
+    bad["Grasp_Duration"] = np.nan
+    out = rollouts.run({"actions": pd.concat([sub, bad]), "food_models": fm},
+                       {**rollouts.STAGE["params"], "trials": 1, "hold_time": 0.5})
+    assert set(out["rollouts"]["action"]) == {"TA"}
+    assert out["exclusions"]["trial_id"].tolist() == ["BAD"]
