@@ -106,10 +106,8 @@ class Scene:
 
 
 def project(cam: Camera, T_world_cam: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(N, 3) world points -> (N, 3) pixel u, v and camera depth z."""
-    pc = frames.apply(frames.invert(T_world_cam), pts)
-    z = pc[:, 2]
-    return np.column_stack([cam.fx * pc[:, 0] / z + cam.cx, cam.fy * pc[:, 1] / z + cam.cy, z])
+    """(N, 3) world points -> (N, 3) pixel u, v and camera depth z (the extraction's own projection)."""
+    return frames.project_to_pixels(T_world_cam, cam.fx, cam.fy, cam.cx, cam.cy, pts)
 
 
 def ray_dirs(cam: Camera, T_world_cam: np.ndarray) -> np.ndarray:
