@@ -46,7 +46,7 @@ def _ensure_raw(cfg: RunConfig, explicit_raw: bool) -> None:
         return
     from pipeline.synth import synthesize
     print(f"{cfg.raw} is empty: synthesising the default dataset there (acqlib synth {cfg.raw})")
-    summary = synthesize(cfg.raw)
+    summary = synthesize(cfg.raw, progress=_synth_progress())
     print(f"  wrote {summary.get('trials', '?')} trials")
 
 
@@ -84,9 +84,23 @@ def cmd_list(args) -> int:
     return 0
 
 
+def _synth_progress():
+    """A progress callback for synthesize(): one terminal line, like the stages' fan-out."""
+    from pipeline.execute import Progress
+    state = {}
+
+    def step(done: int, total: int, trial_id: str) -> None:
+        if "bar" not in state:
+            state["bar"] = Progress("synth", total)
+        state["bar"].step()
+        if done == total:
+            state["bar"].close()
+    return step
+
+
 def cmd_synth(args) -> int:
     from pipeline.synth import synthesize
-    summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format)
+    summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format, progress=_synth_progress())
     print(f"wrote {summary.get('trials', '?')} synthetic trials to {args.dir} ({args.format})")
     return 0
 
