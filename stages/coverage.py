@@ -5,13 +5,15 @@
   library action; a last row "(all)" pools the best-per-food trials (the paper's 94.6%, n = 140);
 - coverage_actions: per action its best food and whether it reaches the benchmark / acceptable rate on any food;
 - coverage_by_k: best-per-food coverage as the library shrinks from all medoids to k_min. Medoids are kept by
-  cluster size (largest first) when the actions table has a "cluster_size" column, else in table order (A0 first);
+  cluster size (largest first) when the actions table has a "cluster_size" (or "size") column, else in table
+  order (A0 first);
   the rule used is in the "k_rule" column.
 Ties for "best" go to the higher rate, then the higher Wilson lower bound, then the earlier action.
 """
 from __future__ import annotations
 
 import numpy as np
+from scipy.stats import binomtest, norm
 import pandas as pd
 
 STAGE = {
@@ -24,15 +26,15 @@ FAILURES = ["spill", "insufficient food", "failed attempt", "collision", "other"
 
 
 def wilson(successes, n, z: float = 1.959963984540054):
-    """Wilson score interval (low, high) for successes out of n (arrays); NaN where n = 0."""
-    k = np.asarray(successes, dtype=float)
-    n = np.asarray(n, dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        phat = k / n
-        denom = 1 + z * z / n
-        centre = (phat + z * z / (2 * n)) / denom
-        half = z * np.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n)) / denom
-    return np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
+    """Wilson score interval (low, high) for successes out of n (arrays, scipy's); NaN where n = 0."""
+    level = 2 * norm.cdf(z) - 1
+    k = np.atleast_1d(np.asarray(successes, dtype=int))
+    n = np.atleast_1d(np.asarray(n, dtype=int))
+    lo, hi = np.full(k.shape, np.nan), np.full(k.shape, np.nan)
+    for i in np.flatnonzero(n > 0):
+        ci = binomtest(int(k[i]), int(n[i])).proportion_ci(confidence_level=level, method="wilson")
+        lo[i], hi[i] = ci.low, ci.high
+    return (lo, hi) if np.ndim(successes) or np.ndim(n) else (lo[0], hi[0])
 
 
 def _best(group: pd.DataFrame) -> pd.Series:
@@ -107,8 +109,9 @@ def run(tables, params):
 
     # coverage as the library shrinks
     med = acts[acts["kind"] != "baseline"].reset_index(drop=True)
-    if "cluster_size" in med.columns and med["cluster_size"].notna().all():
-        med = med.assign(_o=range(len(med))).sort_values(["cluster_size", "_o"], ascending=[False, True])
+    size_col = next((c for c in ("cluster_size", "size") if c in med.columns and med[c].notna().all()), None)
+    if size_col:
+        med = med.assign(_o=range(len(med))).sort_values([size_col, "_o"], ascending=[False, True])
         rule = "largest clusters kept"
     else:
         rule = "table order kept"

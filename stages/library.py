@@ -52,7 +52,8 @@ STAGE = {
 }
 
 EXTRA_THRESHOLDS = ["Pre_Grasp_Torque_Threshold", "Extraction_Force_Threshold", "Extraction_Torque_Threshold"]
-ACTION_COLUMNS = ["action", "kind", "source_trial_id", "utensil"] + SCHEMA_COLUMNS + EXTRA_THRESHOLDS
+# cluster_size: how many demonstrations the medoid stands for (NaN for baselines); coverage_by_k drops small ones first.
+ACTION_COLUMNS = ["action", "kind", "source_trial_id", "utensil", "cluster_size"] + SCHEMA_COLUMNS + EXTRA_THRESHOLDS
 
 # The three baseline skewers as in ada_feeding's acquisition_library.yaml (quaternions w, x, y, z).
 # Their thresholds (grasp force 15 N, grasp torque 4, approach / extraction torque 4, extraction force 50) are the
@@ -112,6 +113,7 @@ def medoid_rows(medoids: pd.DataFrame) -> pd.DataFrame:
     out.insert(0, "action", [f"A{int(a)}" for a in m["action_id"]])
     out.insert(1, "kind", "medoid")
     out.insert(2, "source_trial_id", m["source_trial_id"].astype(str) if "source_trial_id" in m else "")
+    out["cluster_size"] = m["size"].astype(float) if "size" in m else np.nan
     return out
 
 

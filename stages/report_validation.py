@@ -49,7 +49,7 @@ def _bars(cf: pd.DataFrame, benchmark: float) -> bytes:
     for off, tag, color in ((-0.2, "library", "tab:blue"), (0.2, "baseline", "tab:gray")):
         rate = cf[f"{tag}_rate"].to_numpy(float)
         err = np.vstack([rate - cf[f"{tag}_low"].to_numpy(float), cf[f"{tag}_high"].to_numpy(float) - rate])
-        ax.bar(x + off, rate, 0.4, yerr=np.nan_to_num(err), capsize=2, color=color, label=f"best {tag} action")
+        ax.bar(x + off, rate, 0.4, yerr=np.clip(np.nan_to_num(err), 0, None), capsize=2, color=color, label=f"best {tag} action")
     ax.axhline(benchmark, color="r", ls="--", lw=1, label=f"user benchmark {benchmark:.0%}")
     ax.set_xticks(x, cf["food"], rotation=45, ha="right")
     ax.set_ylim(0, 1.05)
@@ -61,8 +61,8 @@ def _bars(cf: pd.DataFrame, benchmark: float) -> bytes:
 def _by_k(bk: pd.DataFrame, benchmark: float) -> bytes:
     fig, ax = plt.subplots(figsize=(5, 3))
     ax.plot(bk["k"], bk["foods_covered"] / bk["foods"], "o-", label="foods with a >= benchmark action")
-    ax.errorbar(bk["k"], bk["best_rate_pooled"], yerr=[bk["best_rate_pooled"] - bk["pooled_low"],
-                                                      bk["pooled_high"] - bk["best_rate_pooled"]],
+    ax.errorbar(bk["k"], bk["best_rate_pooled"], yerr=np.clip([bk["best_rate_pooled"] - bk["pooled_low"],
+                                                              bk["pooled_high"] - bk["best_rate_pooled"]], 0, None),
                 fmt="s-", capsize=2, label="best-per-food success (pooled)")
     ax.axhline(benchmark, color="r", ls="--", lw=1)
     ax.set_xlabel("k (library size)")

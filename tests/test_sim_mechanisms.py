@@ -88,11 +88,15 @@ def test_robot_profile_thresholds_and_small_rotations():
     row = actions.actions_table(med).iloc[3].to_dict()
     a = executor.effective_action(row, "robot")
     assert a["Grasp_Torque_Threshold"] == 1.0 and a["Extraction_Force_Threshold"] == 50.0
-    for twist, dur in ((schema.GRASP_ANGULAR, "Grasp_Duration"), (schema.EXTRACTION_ANGULAR, "Extraction_Duration")):
-        for col in twist:
-            small = abs(row[col] * row[dur]) <= np.radians(3)
-            assert (a[col] == 0.0) == (small or row[col] == 0.0)
+    for col in schema.GRASP_ANGULAR:
+        small = abs(row[col] * row["Grasp_Duration"]) <= np.radians(3)
+        assert (a[col] == 0.0) == (small or row[col] == 0.0)
+    assert all(a[c] == row[c] for c in schema.EXTRACTION_ANGULAR)
     assert executor.effective_action(row, "as_is") == row
+    # a baseline start given as a direction (the robot file's pre_pos [0, 0, 1]) starts 0.1 m away
+    vs = actions.baseline_rows()[0] | {c: v for c, v in zip(schema.INITIAL_TRANSLATION, [0.0, 0.0, 1.0])}
+    start = [executor.effective_action(vs, "robot")[c] for c in schema.INITIAL_TRANSLATION]
+    assert np.allclose(start, [0.0, 0.0, 0.1])
 
 
 def test_spoon_runs_and_never_pierces(cid):

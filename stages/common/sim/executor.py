@@ -46,6 +46,8 @@ ROBOT_MIN_ROTATION = math.radians(3.0)
 class SimParams:
     time_step: float = 1.0 / 240.0
     approach_speed: float = 0.1       # m/s along the approach line (the schema has no approach speed)
+    start_distance: float = 0.1       # m: a start given as a direction (norm > direction_above) starts this far away
+    direction_above: float = 0.5
     ramp_time: float = 0.1            # s of velocity ramp at the start and end of each phase (robot acceleration)
     settle_time: float = 0.1          # s the food rests before the utensil moves (and the F/T sensor is tared)
     hold_time: float = 3.0            # s held still before judging (paper: at least 3 s)
@@ -71,14 +73,18 @@ def stable_seed(*parts) -> np.random.SeedSequence:
     return np.random.SeedSequence([zlib.crc32(str(x).encode()) for x in parts])
 
 
-def effective_action(action: dict, profile: str) -> dict:
+def effective_action(action: dict, profile: str, start_distance: float = 0.1, direction_above: float = 0.5) -> dict:
+    """The action as executed: the threshold profile applied, and a start given as a direction (the baselines'
+    pre_pos [0, 0, 1] of the robot file, norm > direction_above m) scaled to start_distance from the target."""
     a = dict(action)
+    init = np.array([float(a[c]) for c in schema.INITIAL_TRANSLATION])
+    if np.linalg.norm(init) > direction_above:
+        a.update(zip(schema.INITIAL_TRANSLATION, init / np.linalg.norm(init) * start_distance))
     if profile == "robot":
         a.update(ROBOT_PROFILE)
-        for twist, dur in ((schema.GRASP_ANGULAR, "Grasp_Duration"), (schema.EXTRACTION_ANGULAR, "Extraction_Duration")):
-            for c in twist:   # in-food rotations of 3 degrees or less set to 0
-                if abs(float(a[c]) * float(a[dur])) <= ROBOT_MIN_ROTATION:
-                    a[c] = 0.0
+        for c in schema.GRASP_ANGULAR:   # in-food (grasp) rotations of 3 degrees or less set to 0
+            if abs(float(a[c]) * float(a["Grasp_Duration"])) <= ROBOT_MIN_ROTATION:
+                a[c] = 0.0
     elif profile != "as_is":
         raise ValueError(f"unknown threshold_profile {profile!r}")
     return a
@@ -296,7 +302,7 @@ def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, pr
     yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
     T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"], pert["piece_dy"] + pert["frame_dy"],
                                            world.PLATE_TOP], frames.z_rotation(yaw_f))[0]
-    a = effective_action(action, prm.threshold_profile)
+    a = effective_action(action, prm.threshold_profile, prm.start_distance, prm.direction_above)
     vec = lambda cols: np.array([float(a[c]) for c in cols])  # noqa: E731
     init = vec(schema.INITIAL_TRANSLATION)
     T_start = T_world_food @ frames.make_transforms(init, frames.from_xyz_euler(vec(schema.INITIAL_ROTATION)))[0]
