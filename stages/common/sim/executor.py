@@ -59,6 +59,10 @@ class SimParams:
     clearance: float = 0.015          # m above the plate floor for food to count as off the plate
     min_mass: float = 0.0002          # kg, the paper's 200 mg for multi-piece and continuous foods
     threshold_profile: str = "robot"  # "robot": the paper's robot adjustments; "as_is": the action's own values
+    # "food_origin": aim every action at the food origin (the plate floor under the piece's centre), as the paper's
+    # medoid file (no offsets) and its robot library (one fixed offset) do: a demonstration's offset is a property of
+    # the food it was recorded on (its height), which is why clustering leaves it out. "action": use the action's own.
+    target_offset: str = "food_origin"
     pos_range: float = 0.01           # m, piece position on the plate (uniform +-)
     yaw_range: float = math.radians(10)    # piece yaw about the fiducial-aligned orientation (uniform +-)
     size_range: float = 0.05          # relative piece size (uniform +-), mass scales with volume
@@ -306,7 +310,7 @@ def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, pr
     vec = lambda cols: np.array([float(a[c]) for c in cols])  # noqa: E731
     init = vec(schema.INITIAL_TRANSLATION)
     T_start = T_world_food @ frames.make_transforms(init, frames.from_xyz_euler(vec(schema.INITIAL_ROTATION)))[0]
-    offset = np.nan_to_num(vec(schema.TARGET_OFFSET))
+    offset = np.nan_to_num(vec(schema.TARGET_OFFSET)) if prm.target_offset == "action" else np.zeros(3)
     target = frames.apply(T_world_food, offset[None])[0]
     T_world_approach = T_world_food @ frames.make_transforms(np.zeros(3), frames.z_rotation(
         schema.approach_angle(init)))[0]
