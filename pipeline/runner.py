@@ -166,8 +166,9 @@ class Runner:
     def plan(self, targets: list[str] | None) -> list[Stage]:
         """The stages needed for the targets (stage or artifact names), in graph order."""
         if not targets:
-            if self.cfg.schema_csv:
-                wanted = {s.name for s in self.stages if self._depends_on(s, "schema_points")}
+            if self.cfg.schema_csv:  # what the paper's schema points feed, without the stages that need recordings
+                wanted = {s.name for s in self.stages
+                          if self._depends_on(s, "schema_points") and not self._depends_on(s, "raw")}
             else:
                 wanted = {s.name for s in self.stages}
         else:

@@ -1,7 +1,8 @@
 """Execute one schema action on one food in PyBullet and judge it by the paper's criteria.
 
 Semantics are stages.common.schema's: the utensil starts at the initial transform in the food frame, moves in a
-straight line at constant orientation toward the target (food origin + target offset), then the grasp twist and
+straight line at constant orientation toward the target (the food origin, or origin + the action's target offset
+with target_offset="action"), then the grasp twist and
 the extraction twist are applied from the pose where the previous phase ended (schema.apply_twist: linear in the
 approach frame, angular XYZ-Euler rates in the utensil frame), then the utensil holds still and the food is judged.
 
