@@ -127,3 +127,21 @@ def test_interrupted_run_recovers(synth_raw, tmp_path):
     subprocess.run(cmd + ["--data", str(tmp_path / "cut")], check=True, capture_output=True)
     assert artifact_hashes(tmp_path / "cut") == artifact_hashes(tmp_path / "clean")
     assert not [p for p in (tmp_path / "cut").rglob("*.tmp")]
+
+
+def test_schema_csv_entry_point_builds_the_library_without_recordings(tmp_path):
+    from conftest import REFERENCE
+    import pandas as pd
+    import yaml
+    cfg = RunConfig(data=tmp_path / "data", raw=tmp_path / "no-raw", reports=tmp_path / "reports",
+                    manifests=tmp_path / "man", workers=1, schema_csv=REFERENCE / "action_schema_data.csv")
+    runner = Runner(cfg, log=lambda *a: None)
+    planned = {s.name for s in runner.plan(None)}
+    assert {"cluster_sweep", "cluster", "library", "rollouts", "coverage"} <= planned
+    assert not planned & {"ingest", "fit_schema", "report_extraction"}
+    manifest = runner.run(["library"])
+    assert manifest["executed"] == ["schema_csv", "cluster_sweep", "cluster", "library"]
+    lib = yaml.safe_load((tmp_path / "data" / "library" / "acquisition_library.yaml").read_text())
+    assert len(lib["actions"]) == 3 + 11
+    medoids = pd.read_parquet(tmp_path / "data" / "medoids.parquet")
+    assert sorted(medoids["source_row"]) == [38, 42, 191, 204, 233, 261, 270, 288, 299, 304, 332]
