@@ -52,8 +52,9 @@ class _Problems(list):
         self.append({"file": str(file), "rule": rule, "value": str(value)[:200], "fatal": bool(fatal)})
 
 
-def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> pd.DataFrame | None:
-    """The CSV as strings (empty cells ""), header row checked; None when the file cannot be used at all."""
+def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> np.ndarray | None:
+    """The CSV's data rows as a 2-D array of strings (empty cells ""), header row checked; None when the file cannot
+    be used at all. Row r of the array is line r + 2 of the file."""
     if not path.exists():
         problems.add(path, "missing_file")
         return None
@@ -61,7 +62,7 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
         problems.add(path, "empty_file")
         return None
     try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, header=None, skip_blank_lines=True)
+        df = pd.read_csv(path, dtype=str, keep_default_na=False, header=None, skipinitialspace=True)
     except Exception as exc:  # pandas raises several types for unparsable text
         problems.add(path, "unparsable_csv", exc)
         return None
@@ -71,70 +72,69 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
     if df.shape[1] != ncols:
         problems.add(path, "wrong_column_count", df.shape[1])
         return None
-    body = df.iloc[1:].reset_index(drop=True)
-    body.index = body.index + 2  # 1-based file line numbers, for messages
-    return body
+    return df.to_numpy(dtype=object)[1:]
 
 
-def _numeric(text: pd.DataFrame, path: Path, problems: _Problems) -> pd.DataFrame:
-    """Float columns; a non-empty cell that is not a number is reported with its line."""
-    stripped = text.apply(lambda c: c.str.strip())
-    num = stripped.apply(pd.to_numeric, errors="coerce")
-    bad = num.isna() & (stripped != "") & ~stripped.apply(lambda c: c.str.lower().isin(["nan", "-nan", "+nan"]))
-    if bad.any().any():
-        line, col = np.argwhere(bad.to_numpy())[0]
-        problems.add(path, "non_numeric", f"line {bad.index[line]}: {stripped.iat[line, col]!r}")
+NAN_LITERALS = ["nan", "NaN", "NAN", "-nan", "+nan"]
+
+
+def _numeric(cells: np.ndarray, path: Path, problems: _Problems) -> np.ndarray:
+    """Float array (NaN where empty or not a number); a non-empty cell that is not a number is reported."""
+    num = np.column_stack([pd.to_numeric(cells[:, j], errors="coerce") for j in range(cells.shape[1])]) \
+        if len(cells) else np.zeros(cells.shape)
+    num = num.astype(float)
+    bad = np.isnan(num) & (cells != "") & ~np.isin(cells, NAN_LITERALS)
+    if bad.any():
+        line, col = np.argwhere(bad)[0]
+        problems.add(path, "non_numeric", f"line {line + 2}: {cells[line, col]!r}")
     return num
 
 
 def _wrenches_poses(path: Path, problems: _Problems):
-    text = _read_text_csv(path, WRENCH_POSE_HEADER, 13, problems)
-    if text is None:
+    cells = _read_text_csv(path, WRENCH_POSE_HEADER, 13, problems)
+    if cells is None:
         return None, None
-    cells = text.apply(lambda c: c.str.strip())
     filled = cells != ""
-    w_full, w_empty = filled.iloc[:, 1:7].all(axis=1), ~filled.iloc[:, 1:7].any(axis=1)
-    p_full, p_empty = filled.iloc[:, 7:13].all(axis=1), ~filled.iloc[:, 7:13].any(axis=1)
+    w_full, w_empty = filled[:, 1:7].all(axis=1), ~filled[:, 1:7].any(axis=1)
+    p_full, p_empty = filled[:, 7:13].all(axis=1), ~filled[:, 7:13].any(axis=1)
     is_wrench, is_pose = w_full & p_empty, p_full & w_empty
     neither = ~(is_wrench | is_pose)
     if neither.any():
-        line = neither.index[np.argmax(neither.to_numpy())]
-        problems.add(path, "row_neither_wrench_nor_pose", f"line {line}: {','.join(text.loc[line])}")
-    num = _numeric(text, path, problems)
-    num.columns = ["t"] + WRENCH_COLS + POSE_COLS
-    wrenches = num.loc[is_wrench, ["t"] + WRENCH_COLS].reset_index(drop=True)
-    p = num.loc[is_pose, ["t"] + POSE_COLS].reset_index(drop=True)
-    q = frames.rotation_from_file_euler(p["roll"].to_numpy(), p["pitch"].to_numpy(), p["yaw"].to_numpy()).as_quat() \
-        if len(p) else np.zeros((0, 4))
-    poses = p[["t", "x", "y", "z"]].assign(qx=q[:, 0], qy=q[:, 1], qz=q[:, 2], qw=q[:, 3])
+        i = int(np.argmax(neither))
+        problems.add(path, "row_neither_wrench_nor_pose", f"line {i + 2}: {','.join(cells[i])}")
+    num = _numeric(cells, path, problems)
+    wrenches = pd.DataFrame(num[is_wrench][:, :7], columns=["t"] + WRENCH_COLS)
+    p = num[is_pose]
+    q = frames.rotation_from_file_euler(p[:, 10], p[:, 11], p[:, 12]).as_quat() if len(p) else np.zeros((0, 4))
+    poses = pd.DataFrame(np.column_stack([p[:, [0, 7, 8, 9]], q]), columns=["t", "x", "y", "z", "qx", "qy", "qz", "qw"])
     return poses, wrenches
 
 
 def _static(path: Path, problems: _Problems) -> pd.DataFrame:
     cols = ["parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"]
-    text = _read_text_csv(path, STATIC_HEADER, 8, problems)
-    if text is None:
+    cells = _read_text_csv(path, STATIC_HEADER, 8, problems)
+    if cells is None:
         return pd.DataFrame(columns=cols)
-    num = _numeric(text.iloc[:, 2:], path, problems).to_numpy()
+    num = _numeric(cells[:, 2:], path, problems)
     q = frames.rotation_from_file_euler(num[:, 3], num[:, 4], num[:, 5]).as_quat() if len(num) else np.zeros((0, 4))
     return pd.DataFrame({
-        "parent": text.iloc[:, 0].str.strip().to_numpy(), "child": text.iloc[:, 1].str.strip().to_numpy(),
+        "parent": [str(c).strip() for c in cells[:, 0]], "child": [str(c).strip() for c in cells[:, 1]],
         "x": num[:, 0], "y": num[:, 1], "z": num[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3],
     })
 
 
 def _camera(path: Path, problems: _Problems) -> pd.DataFrame:
     cols = ["frame_id", "width", "height", "fx", "fy", "cx", "cy"]
-    text = _read_text_csv(path, INTRINSICS_HEADER, 8, problems)
-    if text is None or text.empty:
-        if text is not None:
+    cells = _read_text_csv(path, INTRINSICS_HEADER, 8, problems)
+    if cells is None or len(cells) == 0:
+        if cells is not None:
             problems.add(path, "no_intrinsics_row")
         return pd.DataFrame(columns=cols)
-    row = text.iloc[0]
-    vals = pd.to_numeric(row.iloc[[1, 2, 4, 5, 6, 7]].str.strip(), errors="coerce").to_numpy()
+    row = cells[0]
+    vals = pd.to_numeric(row[[1, 2, 4, 5, 6, 7]], errors="coerce").astype(float)
     if np.isnan(vals).any():
         problems.add(path, "non_numeric", ",".join(row))
-    return pd.DataFrame([{"frame_id": row.iloc[0].strip(), "width": vals[0], "height": vals[1], "fx": vals[2],
+    return pd.DataFrame([{"frame_id": str(row[0]).strip(), "width": vals[0], "height": vals[1], "fx": vals[2],
                           "fy": vals[3], "cx": vals[4], "cy": vals[5]}])
 
 
