@@ -74,6 +74,9 @@ def cmd_dag(args) -> int:
         print(f"{st.name}  [{kind}]")
         print(f"    in:  {', '.join(st.inputs) or '-'}")
         print(f"    out: {', '.join(st.outputs) or '-'}{' + files' if st.files else ''}")
+        shown = {k: v for k, v in runner.params(st).items() if not isinstance(v, dict) or len(str(v)) < 80}
+        if shown:
+            print(f"    params: {', '.join(f'{k}={v!r}' for k, v in shown.items())}")
     return 0
 
 

@@ -102,9 +102,15 @@ class Sources:
     def table(self, name: str) -> pd.DataFrame:
         cfg = self.cfg
         if name == "manual_exclusions":
+            cols = ["participant", "food", "trial", "reason"]
             if not cfg.manual_exclusions.exists():
-                return pd.DataFrame(columns=["participant", "food", "trial", "reason"])
-            return pd.read_csv(cfg.manual_exclusions, comment="#", dtype={"food": str, "reason": str})
+                return pd.DataFrame(columns=cols)
+            # All strings: a blank cell must not turn a column into floats ("2.0" would no longer match trial 2).
+            df = pd.read_csv(cfg.manual_exclusions, comment="#", dtype=str, keep_default_na=False)
+            missing = [c for c in cols if c not in df.columns]
+            if missing:
+                raise UsageError(f"{cfg.manual_exclusions} lacks column(s) {', '.join(missing)} (needs {', '.join(cols)})")
+            return df[cols].apply(lambda c: c.str.strip())
         if name == "instance_masks":
             rows = []
             if cfg.masks:
@@ -116,6 +122,15 @@ class Sources:
             from stages.common.schema import from_paper_csv
             return from_paper_csv(pd.read_csv(cfg.schema_csv))
         raise KeyError(name)
+
+
+def _declared_columns(stage: Stage, name: str) -> list[str]:
+    """An output's columns as its module declares them: OUTPUT_COLUMNS[name], or COLUMNS for a single output."""
+    mod = importlib.import_module(stage.module)
+    declared = getattr(mod, "OUTPUT_COLUMNS", {})
+    if name in declared:
+        return list(declared[name])
+    return list(getattr(mod, "COLUMNS", [])) if len(stage.outputs) == 1 else []
 
 
 # ---------------------------------------------------------------- tasks run in workers (module-level: picklable)
@@ -204,7 +219,7 @@ class Runner:
         return [s for s in self.plan([stage.name]) if s.name != stage.name]
 
     def input_hash(self, name: str, stage: Stage | None = None) -> str | None:
-        if name in self.sources.names():
+        if name in self.sources.names() and name != "schema_points":  # the paper CSV is materialised as a table
             return self.sources.hash(name)
         if name == "exclusions":  # the exclusion rows of every stage upstream of the reader
             parts = [self.cache(store.exclusions_path(self.cfg.data, s.name)) or "missing" for s in self.upstream(stage)]
@@ -254,6 +269,8 @@ class Runner:
         for st in self.plan(targets):
             reasons = self.stale_reasons(st)
             upstream = [i for i in st.inputs if i in stale_outputs]
+            if "exclusions" in st.inputs and any(o in stale_outputs for u in self.upstream(st) for o in u.outputs):
+                upstream.append("exclusions")
             if upstream and not reasons:
                 reasons = [f"upstream {', '.join(upstream)} stale"]
             if reasons:
@@ -268,7 +285,7 @@ class Runner:
         for name in stage.inputs:
             if name == "raw":
                 continue
-            if name in self.sources.names():
+            if name in self.sources.names() and name != "schema_points":
                 tables[name] = self.sources.table(name)
             elif name == "exclusions":
                 parts = [store.read_table(p) for s in self.upstream(stage)
@@ -327,6 +344,8 @@ class Runner:
                 raise RuntimeError(f"stage {stage.name} returned no table for {missing}")
         for name in stage.outputs:
             df = self._concat([r.get(name) for r in results])
+            if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
+                df = pd.DataFrame(columns=_declared_columns(stage, name))
             digest, _ = store.write_if_changed(store.table_path(self.cfg.data, name), store.parquet_bytes(df))
             record["outputs"][name] = {"hash": digest, "rows": len(df),
                                        "path": str(store.table_path(self.cfg.data, name))}
@@ -364,6 +383,11 @@ class Runner:
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
         cfg.data.mkdir(parents=True, exist_ok=True)
+        with store.run_lock(cfg.data):  # one run at a time per artifact root
+            return self._run(targets)
+
+    def _run(self, targets: list[str] | None) -> dict:
+        cfg = self.cfg
         for leftover in [*cfg.data.rglob(".*.tmp"), *(cfg.reports.rglob(".*.tmp") if cfg.reports.is_dir() else [])]:
             leftover.unlink()  # half-written files of an interrupted run; the renamed ones are complete
         started = datetime.now(timezone.utc)

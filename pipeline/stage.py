@@ -28,9 +28,9 @@ result does not depend on the scheduler. A trial a per-trial stage excludes simp
 """
 from __future__ import annotations
 
+import ast
 import hashlib
 import importlib
-import inspect
 import pkgutil
 import sys
 import types
@@ -87,7 +87,7 @@ class Stage:
         for name in sorted(names):
             mod = sys.modules[name]
             h.update(name.encode())
-            h.update(inspect.getsource(mod).encode())
+            h.update(_source(mod).encode())
             folder = Path(mod.__file__).parent
             data_files.update(p for ext in ("*.toml", "*.json", "*.csv") for p in folder.glob(ext))
         for path in sorted(data_files):
@@ -96,8 +96,25 @@ class Stage:
         return h.hexdigest()
 
 
+def _source(module: types.ModuleType) -> str:
+    return Path(module.__file__).read_text()
+
+
+def _imported_stage_modules(module: types.ModuleType) -> set[str]:
+    """stages.* modules named by the module's import statements (so imported constants count too)."""
+    names = set()
+    for node in ast.walk(ast.parse(_source(module))):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)  # `from stages.common import schema`
+    # A package (stages.common) is only a namespace here: its attributes are whatever submodules happen to be loaded.
+    return {n for n in names if n.startswith("stages.") and n in sys.modules and not hasattr(sys.modules[n], "__path__")}
+
+
 def _project_modules(root: types.ModuleType) -> set[str]:
-    """The module and every stages.* module reachable from its globals (imported modules, functions, classes)."""
+    """The module and every stages.* module it imports or refers to, transitively."""
     seen: set[str] = set()
     todo = [root.__name__]
     while todo:
@@ -105,8 +122,10 @@ def _project_modules(root: types.ModuleType) -> set[str]:
         if name in seen or name not in sys.modules:
             continue
         seen.add(name)
+        refs = _imported_stage_modules(sys.modules[name])
         for value in vars(sys.modules[name]).values():
             ref = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
-            if isinstance(ref, str) and ref.startswith("stages.") and ref not in seen:
-                todo.append(ref)
+            if isinstance(ref, str) and ref.startswith("stages.") and not hasattr(sys.modules.get(ref), "__path__"):
+                refs.add(ref)
+        todo.extend(refs - seen)
     return seen

@@ -8,6 +8,8 @@ Layout under the root (default data/):
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import io
 import json
@@ -115,3 +117,15 @@ class HashCache:
         digest = file_hash(path)
         self.entries[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
         return digest
+
+
+@contextlib.contextmanager
+def run_lock(root: Path):
+    """Hold an exclusive lock on the artifact root for the length of a run; a second run waits for the first."""
+    Path(root).mkdir(parents=True, exist_ok=True)
+    with open(Path(root) / ".acqlib.run.lock", "a") as f:  # "a": opening must not touch the file
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)

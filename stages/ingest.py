@@ -26,6 +26,16 @@ STAGE = {
 
 POSE_COLUMNS = ["trial_id", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry", "rz"]
 WRENCH_COLUMNS = ["trial_id", "t", "fx", "fy", "fz", "tx", "ty", "tz"]
+OUTPUT_COLUMNS = {  # what each table holds, also when every trial was excluded
+    "trials": ["trial_id", "participant", "food", "food_raw", "trial", "source", "path", "n_poses", "n_wrenches",
+               "n_rgb", "n_depth", "t_start", "t_end", "duration", "warnings"],
+    "poses": POSE_COLUMNS,
+    "wrenches": WRENCH_COLUMNS,
+    "static_transforms": ["trial_id", "parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"],
+    "camera": ["trial_id", "width", "height", "fx", "fy", "cx", "cy"],
+    "images": ["trial_id", "kind", "stamp", "t", "width", "height", "png"],
+    "image_index": ["trial_id", "kind", "stamp", "t", "ref"],
+}
 
 
 def _exclusion(trial_id, path, rule, file="", value="", reason=""):
@@ -68,6 +78,12 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         bad = _check_series(df["t"].to_numpy(dtype=float), name)
         if bad:
             return _exclusion(tid, path, bad[0], value=bad[1])
+
+    for name, df in (("poses", poses), ("static transforms", tables["raw_static"])):
+        q = df[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+        if len(q) and (np.linalg.norm(q, axis=1) < 1e-9).any():
+            i = int(np.argmax(np.linalg.norm(q, axis=1) < 1e-9))
+            return _exclusion(tid, path, "bad_quaternion", value=f"{name} row {i}: zero-norm quaternion")
 
     static = tables["raw_static"]
     have = set(static.loc[static["parent"] == params["static_parent"], "child"])

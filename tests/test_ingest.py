@@ -98,3 +98,29 @@ def test_every_trial_on_disk_is_accounted_for(synth_raw, tmp_path):
     seen = set(catalog.load("trials", data)["trial_id"]) | set(catalog.load("exclusions", data)["trial_id"])
     assert seen == set(ids)
     assert len(catalog.load("trials", data)) == len(ids) - 1
+
+
+def test_a_run_where_every_trial_is_excluded_still_finishes(synth_raw, tmp_path):
+    """Bad input loses nothing and breaks nothing downstream: empty tables keep their columns, reports still render."""
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=2)
+    for tid in ids:
+        sub, trial = tid.split("/")
+        (tmp_path / "raw" / sub / f"{trial}_static_transforms.csv").write_text("Parent Frame,Child,X,Y,Z,R,P,Yaw\n")
+    cfg = RunConfig(data=tmp_path / "data", raw=tmp_path / "raw", reports=tmp_path / "reports",
+                    manifests=tmp_path / "man", workers=1)
+    Runner(cfg, log=lambda *a: None).run(["schema_points", "report_extraction", "report_food"])
+    assert set(catalog.load("exclusions", cfg.data)["trial_id"]) == set(ids)
+    trials = catalog.load("trials", cfg.data)
+    assert trials.empty and "trial_id" in trials.columns
+    assert catalog.load("schema_points", cfg.data).columns[0] == "trial_id"
+
+
+def test_zero_norm_quaternion_is_an_exclusion_not_a_crash(synth_raw, tmp_path):
+    from pipeline import raw
+    from stages import ingest
+    copy_trials(synth_raw, tmp_path / "raw", n=1)
+    source = raw.discover(tmp_path / "raw")[0]
+    tables = raw.read(source)
+    tables["raw_poses"].loc[3, ["qx", "qy", "qz", "qw"]] = 0.0  # as an MCAP PoseStamped may carry
+    out = ingest.run(tables, ingest.STAGE["params"])
+    assert list(out) == ["exclusions"] and out["exclusions"].iloc[0]["rule"] == "bad_quaternion"
