@@ -21,10 +21,21 @@ import pandas as pd
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline import catalog  # noqa: E402
+from pipeline.runner import RunConfig, Runner  # noqa: E402
 from stages import food_models, rollouts  # noqa: E402
-from stages.common.sim import actions  # noqa: E402
 
 REF = ROOT.parent / "shared" / "reference" / "corl23"
+
+
+def paper_actions() -> pd.DataFrame:
+    """The actions the pipeline builds from the paper's schema points (its regression entry point)."""
+    import tempfile
+    root = Path(tempfile.mkdtemp(prefix="acqlib-bench-actions-"))
+    cfg = RunConfig(data=root / "data", raw=root / "raw", reports=root / "reports", manifests=root / "man", workers=1,
+                    schema_csv=REF / "action_schema_data.csv")
+    Runner(cfg, log=lambda *a: None).run(["actions"])
+    return catalog.load("actions", cfg.data)
 
 
 def _task(acts: pd.DataFrame, fm_row: pd.DataFrame, params: dict):
@@ -54,8 +65,7 @@ def main(argv=None):
     ap.add_argument("--profile", default="")
     ap.add_argument("--save", default="", help="write the first run's rollouts table here (Parquet)")
     a = ap.parse_args(argv)
-    med = pd.read_csv(REF / "kmedoids_centers_k_11.csv")
-    acts = actions.actions_table(med)
+    acts = paper_actions()
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
     if a.foods:
         fm = fm[fm["food"].isin(a.foods.split(","))]

@@ -50,3 +50,15 @@ def tree_state(root: Path) -> dict[str, tuple[int, str]]:
 
 def artifact_hashes(root: Path) -> dict[str, str]:
     return {k: v[1] for k, v in tree_state(root).items() if k.endswith(".parquet")}
+
+
+@pytest.fixture(scope="session")
+def paper_actions(tmp_path_factory):
+    """The `actions` table the pipeline builds from the paper's 407 schema points (baselines, then its 11 medoids)."""
+    from pipeline import catalog
+    from pipeline.runner import RunConfig, Runner
+    root = tmp_path_factory.mktemp("paper_library")
+    cfg = RunConfig(data=root / "data", raw=root / "no-raw", reports=root / "reports", manifests=root / "man",
+                    workers=1, schema_csv=REFERENCE / "action_schema_data.csv")
+    Runner(cfg, log=lambda *a: None).run(["actions"])
+    return catalog.load("actions", cfg.data)

@@ -7,7 +7,7 @@ import pybullet as p
 import pytest
 
 from stages.common import schema
-from stages.common.sim import actions, executor, foods
+from stages.common.sim import executor, foods
 
 PRM = executor.SimParams(hold_time=1.0, pos_range=0.0, yaw_range=0.0, size_range=0.0, friction_range=0.0,
                          frame_pos_noise=0.0, frame_yaw_noise=0.0)
@@ -21,8 +21,14 @@ def firm_piece(**kw) -> dict:
     return m
 
 
-def vertical_skewer(force: float) -> dict:
-    a = actions.baseline_rows()[0]   # VS
+@pytest.fixture(scope="module")
+def vs(paper_actions) -> dict:
+    """The library's vertical-skewer baseline, as the library stage writes it."""
+    return paper_actions.set_index("action").loc["VS"].to_dict() | {"action": "VS"}
+
+
+def vertical_skewer(vs: dict, force: float) -> dict:
+    a = dict(vs)
     a["Pre_Grasp_Force_Threshold"] = force
     return a
 
@@ -34,18 +40,18 @@ def cid():
     p.disconnect(c)
 
 
-def test_pierces_above_pierce_force_not_below(cid):
-    strong = executor.run_trial(cid, vertical_skewer(20.0), "firm", firm_piece(), 1, PRM)
-    weak = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(), 1, PRM)
+def test_pierces_above_pierce_force_not_below(cid, vs):
+    strong = executor.run_trial(cid, vertical_skewer(vs, 20.0), "firm", firm_piece(), 1, PRM)
+    weak = executor.run_trial(cid, vertical_skewer(vs, 3.0), "firm", firm_piece(), 1, PRM)
     assert strong["pierced"] == 1 and strong["success"]
     assert abs(strong["mass_acquired_g"] - 8.0) < 1e-6
     assert weak["pierced"] == 0 and not weak["success"]
     assert weak["failure"] == "failed attempt"
 
 
-def test_approach_threshold_stops_the_approach_early(cid):
-    weak = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(), 1, PRM)
-    free = executor.run_trial(cid, vertical_skewer(3.0), "firm", firm_piece(size=[0.03, 0.03, 0.0]) | {
+def test_approach_threshold_stops_the_approach_early(cid, vs):
+    weak = executor.run_trial(cid, vertical_skewer(vs, 3.0), "firm", firm_piece(), 1, PRM)
+    free = executor.run_trial(cid, vertical_skewer(vs, 3.0), "firm", firm_piece(size=[0.03, 0.03, 0.0]) | {
         "size": [0.001, 0.001, 0.001], "mass": 1e-5}, 1, PRM)
     assert weak["cut_approach"] and weak["threshold_phase"] == "approach"
     # the cut comes the step the threshold is exceeded: the force cannot run far past it
@@ -54,26 +60,26 @@ def test_approach_threshold_stops_the_approach_early(cid):
     assert weak["sim_duration"] < free["sim_duration"] - 0.1
 
 
-def test_heavy_piece_with_weak_hold_slips_off(cid):
+def test_heavy_piece_with_weak_hold_slips_off(cid, vs):
     heavy = firm_piece(mass=0.05, hold_per_cm=0.02, lateral_per_cm=0.05)
     held = firm_piece(mass=0.05, hold_per_cm=1.0, lateral_per_cm=2.0)
-    r_weak = executor.run_trial(cid, vertical_skewer(20.0), "heavy", heavy, 1, PRM)
-    r_strong = executor.run_trial(cid, vertical_skewer(20.0), "heavy", held, 1, PRM)
+    r_weak = executor.run_trial(cid, vertical_skewer(vs, 20.0), "heavy", heavy, 1, PRM)
+    r_strong = executor.run_trial(cid, vertical_skewer(vs, 20.0), "heavy", held, 1, PRM)
     assert r_weak["pierced"] == 1 and not r_weak["success"]
     assert r_strong["success"]
 
 
-def test_fragile_piece_breaks_and_half_counts(cid):
+def test_fragile_piece_breaks_and_half_counts(cid, vs):
     fragile = firm_piece(parts=2, part_strength=0.01, pierce_force=1.0)
-    r = executor.run_trial(cid, vertical_skewer(20.0), "fragile", fragile, 1, PRM)
+    r = executor.run_trial(cid, vertical_skewer(vs, 20.0), "fragile", fragile, 1, PRM)
     assert r["broken"]
     # success needs at least half of a broken item on the fork
     assert r["success"] == (r["mass_acquired_g"] >= 0.5 * r["item_mass_g"] - 1e-6)
 
 
-def test_rollouts_deterministic_for_a_seed():
+def test_rollouts_deterministic_for_a_seed(paper_actions):
     F = foods.load_foods()
-    acts = [actions.baseline_rows()[2]]
+    acts = [paper_actions.iloc[2].to_dict()]  # TA
     prm = executor.SimParams(hold_time=0.5)
     a = pd.DataFrame(executor.run_food("kiwi", F["kiwi"], acts, 2, 7, prm))
     b = pd.DataFrame(executor.run_food("kiwi", F["kiwi"], acts, 2, 7, prm))
@@ -82,10 +88,8 @@ def test_rollouts_deterministic_for_a_seed():
     assert not np.allclose(a["piece_dx"], c["piece_dx"])
 
 
-def test_robot_profile_thresholds_and_small_rotations():
-    med = pd.read_csv(pytest.importorskip("pathlib").Path(__file__).resolve().parents[1].parent
-                      / "shared/reference/corl23/kmedoids_centers_k_11.csv")
-    row = actions.actions_table(med).iloc[3].to_dict()
+def test_robot_profile_thresholds_and_small_rotations(paper_actions, vs):
+    row = paper_actions.iloc[3].to_dict()  # the first medoid
     a = executor.effective_action(row, "robot")
     assert a["Grasp_Torque_Threshold"] == 1.0 and a["Extraction_Force_Threshold"] == 50.0
     for col in schema.GRASP_ANGULAR:
@@ -94,12 +98,12 @@ def test_robot_profile_thresholds_and_small_rotations():
     assert all(a[c] == row[c] for c in schema.EXTRACTION_ANGULAR)
     assert executor.effective_action(row, "as_is") == row
     # a baseline start given as a direction (the robot file's pre_pos [0, 0, 1]) starts 0.1 m away
-    vs = actions.baseline_rows()[0] | {c: v for c, v in zip(schema.INITIAL_TRANSLATION, [0.0, 0.0, 1.0])}
-    start = [executor.effective_action(vs, "robot")[c] for c in schema.INITIAL_TRANSLATION]
+    direction = vs | {c: v for c, v in zip(schema.INITIAL_TRANSLATION, [0.0, 0.0, 1.0])}
+    start = [executor.effective_action(direction, "robot")[c] for c in schema.INITIAL_TRANSLATION]
     assert np.allclose(start, [0.0, 0.0, 0.1])
 
 
-def test_spoon_runs_and_never_pierces(cid):
-    a = vertical_skewer(20.0) | {"utensil": "spoon"}
+def test_spoon_runs_and_never_pierces(cid, vs):
+    a = vertical_skewer(vs, 20.0) | {"utensil": "spoon"}
     r = executor.run_trial(cid, a, "firm", firm_piece(pierce_force=0.5), 1, PRM)
     assert r["pierced"] == 0

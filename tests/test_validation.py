@@ -1,24 +1,19 @@
 """Validation stages: food_models -> rollouts -> coverage -> report_validation, and the coverage math."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from stages import coverage, food_models, report_validation, rollouts
-from stages.common.sim import actions
+from stages.common.sim import executor
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-MEDOIDS = SHARED / "reference/corl23/kmedoids_centers_k_11.csv"
-POINTS = SHARED / "reference/corl23/action_schema_data.csv"
 
 
 @pytest.fixture(scope="module")
-def acts():
-    med = pd.read_csv(MEDOIDS)
-    return actions.actions_table(med, sizes=actions.cluster_sizes(pd.read_csv(POINTS), med))
+def acts(paper_actions):
+    return paper_actions
 
 
 def test_wilson_against_known_values():
@@ -32,9 +27,11 @@ def test_wilson_against_known_values():
 def test_actions_fixture_follows_the_contract(acts):
     assert list(acts["action"][:4]) == ["VS", "TV", "TA", "A0"] and len(acts) == 14
     assert acts["cluster_size"].iloc[3:].sum() == 407
+    cols = ["Pre_Grasp_Initial_Utensil_Transform_Translation_" + a for a in "XYZ"]
     vs = acts.iloc[0]
-    assert np.linalg.norm(vs[["Pre_Grasp_Initial_Utensil_Transform_Translation_" + a for a in "XYZ"]]
-                          .to_numpy(float)) == pytest.approx(actions.BASELINE_START_DISTANCE)
+    assert np.linalg.norm(vs[cols].to_numpy(float)) == pytest.approx(1.0)  # the robot file's direction [0, 0, 1]
+    start = executor.effective_action(vs.to_dict(), "robot")
+    assert np.linalg.norm([start[c] for c in cols]) == pytest.approx(executor.SimParams().start_distance)
 
 
 def _fake_rollouts(rates: dict, n: int = 10) -> pd.DataFrame:
