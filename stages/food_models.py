@@ -49,28 +49,36 @@ def run(tables, params):
     rows, excl = [], []
     for name in sorted(params["foods"]):
         m = params["foods"][name]
-        why = _problem(name, m)
-        if why:
+        try:
+            why = _problem(name, m) or _row(name, m)
+        except (TypeError, ValueError, KeyError, IndexError) as exc:  # a value of the wrong kind in the data file
+            why = f"{type(exc).__name__}: {exc}"
+        if isinstance(why, str):
             excl.append({"trial_id": name, "rule": "food_model", "file": "foods.toml", "value": np.nan,
                          "threshold": np.nan, "reason": why})
             continue
-        form = m["form"]
-        if form == "layers":
-            mass, n, size = sum(layer["mass"] for layer in m["layers"]), len(m["layers"]), list(m["size"])
-            size[2] = sum(layer["thickness"] for layer in m["layers"])
-            first = m["layers"][0]
-        elif form == "particles":
-            mass, n = m["mass"] * m["count"], int(m["count"])
-            size, first = [2 * m["pile_radius"], 2 * m["pile_radius"], 2 * m["radius"]], m
-        else:
-            mass, n, size, first = m["mass"], int(m.get("parts", 1)), list(m["size"]), m
-        rows.append({"food": name, "form": form, "shape": m.get("shape", "box"), "n_bodies": n,
-                     "item_mass_g": 1000.0 * mass, "size_x": size[0], "size_y": size[1], "size_z": size[2],
-                     "friction": m["friction"], "stiffness": m["stiffness"], "pierce_force": first["pierce_force"],
-                     "hold_per_cm": first["hold_per_cm"], "lateral_per_cm": first["lateral_per_cm"],
-                     "parts": int(m.get("parts", 1)), "part_strength": float(m.get("part_strength", np.nan)),
-                     "sheet": bool(m.get("sheet", False)), "params_json": json.dumps(m, sort_keys=True)})
+        rows.append(why)
     out = {"food_models": pd.DataFrame(rows, columns=COLUMNS)}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)
     return out
+
+
+def _row(name: str, m: dict) -> dict:
+    """One food_models row from a food's parameters."""
+    form = m["form"]
+    if form == "layers":
+        mass, n, size = sum(layer["mass"] for layer in m["layers"]), len(m["layers"]), list(m["size"])
+        size[2] = sum(layer["thickness"] for layer in m["layers"])
+        first = m["layers"][0]
+    elif form == "particles":
+        mass, n = m["mass"] * m["count"], int(m["count"])
+        size, first = [2 * m["pile_radius"], 2 * m["pile_radius"], 2 * m["radius"]], m
+    else:
+        mass, n, size, first = m["mass"], int(m.get("parts", 1)), list(m["size"]), m
+    return {"food": name, "form": form, "shape": m.get("shape", "box"), "n_bodies": n,
+            "item_mass_g": 1000.0 * mass, "size_x": size[0], "size_y": size[1], "size_z": size[2],
+            "friction": m["friction"], "stiffness": m["stiffness"], "pierce_force": first["pierce_force"],
+            "hold_per_cm": first["hold_per_cm"], "lateral_per_cm": first["lateral_per_cm"],
+            "parts": int(m.get("parts", 1)), "part_strength": float(m.get("part_strength", np.nan)),
+            "sheet": bool(m.get("sheet", False)), "params_json": json.dumps(m, sort_keys=True)}

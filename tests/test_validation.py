@@ -111,3 +111,11 @@ def test_bad_action_row_is_excluded(acts):
                        {**rollouts.STAGE["params"], "trials": 1, "hold_time": 0.5})
     assert set(out["rollouts"]["action"]) == {"TA"}
     assert out["exclusions"]["trial_id"].tolist() == ["BAD"]
+
+
+def test_a_food_value_of_the_wrong_kind_is_an_exclusion():
+    params = dict(food_models.STAGE["params"])
+    params["foods"] = {**params["foods"], "kiwi": {**params["foods"]["kiwi"], "parts": "two"}}
+    out = food_models.run({}, params)
+    assert "kiwi" not in set(out["food_models"]["food"]) and len(out["food_models"]) == len(params["foods"]) - 1
+    assert list(out["exclusions"]["trial_id"]) == ["kiwi"] and "ValueError" in out["exclusions"]["reason"].iloc[0]
