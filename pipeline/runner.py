@@ -272,7 +272,7 @@ class Runner:
             if "exclusions" in st.inputs and any(o in stale_outputs for u in self.upstream(st) for o in u.outputs):
                 upstream.append("exclusions")
             if upstream and not reasons:
-                reasons = [f"upstream {', '.join(upstream)} stale"]
+                reasons = [f"upstream {', '.join(upstream)} stale (reruns if they change)"]
             if reasons:
                 stale_outputs.update(st.outputs)
             out.append((st.name, reasons))

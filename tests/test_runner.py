@@ -89,7 +89,7 @@ def test_code_change_is_detected(raw4, tmp_path, monkeypatch):
     monkeypatch.setattr(Stage, "code_hash", lambda self: "edited" if self.name == "smooth" else real(self))
     status = dict(make(tmp_path, raw4).status([TARGET]))
     assert status["ingest"] == [] and status["smooth"] == ["code changed"]
-    assert status["segment_time"] == ["upstream smoothed_poses stale"]
+    assert status["segment_time"] == ["upstream smoothed_poses stale (reruns if they change)"]
 
 
 def test_usage_errors_are_clear(raw4, tmp_path):
