@@ -21,17 +21,8 @@ import pandas as pd
 
 from pipeline import catalog
 from pipeline.runner import RunConfig, Runner
-from pipeline.synth import synthesize
+from bench_ingest import dataset  # noqa: E402 - benchmarks/ is the script's own directory
 from stages import exclude, fit_schema, segment_time, smooth
-
-
-def dataset(base: Path, size: str) -> Path:
-    raw = base / f"raw-{size}-csv"
-    if not (raw / ".complete").exists():
-        shutil.rmtree(raw, ignore_errors=True)
-        synthesize(raw, size=size, seed=0)
-        (raw / ".complete").write_text("")
-    return raw
 
 
 def run_extraction(raw: Path, base: Path, workers: int) -> tuple[float, dict, Path]:
@@ -80,7 +71,7 @@ def main() -> None:
     args = ap.parse_args()
     base = Path(args.dir)
     base.mkdir(parents=True, exist_ok=True)
-    raw = dataset(base, args.size)
+    raw = dataset(base, args.size, "csv")  # the same cached dataset as bench_ingest
     results = {"runner": []}
     first_data = None
     for workers in [int(w) for w in args.workers.split(",")]:

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from stages.common.schema import normalise_food
+from stages.common.exclusions import trial_exclusion
 
 STAGE = {
     "name": "exclude",
@@ -48,11 +49,6 @@ def tracking_stats(t: np.ndarray, start: float, end: float) -> tuple[float, floa
     return rate, float(gaps.max()) if len(gaps) else float("nan")
 
 
-def _row(trial, rule, value, threshold, reason):
-    return pd.DataFrame([{"trial_id": trial["trial_id"], "rule": rule, "file": str(trial.get("path", "")),
-                          "value": str(value), "threshold": str(threshold), "reason": reason}])
-
-
 def _manual_match(trial, manual: pd.DataFrame):
     if manual is None or manual.empty:
         return None
@@ -69,7 +65,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
 
     reason = _manual_match(trial, tables.get("manual_exclusions"))
     if reason is not None:
-        return {"accepted": none, "exclusions": _row(trial, "manual", "listed", "", reason)}
+        return {"accepted": none, "exclusions": trial_exclusion(trial, "manual", "listed", "", reason)}
 
     static = tables["static_transforms"]
     rows = static[static["parent"] == params["static_parent"]]
@@ -77,7 +73,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     have = set(rows.loc[finite, "child"])
     missing = [f for f in params["required_static_frames"] if f not in have]
     if missing:
-        return {"accepted": none, "exclusions": _row(trial, "missing_static_frame", ",".join(missing), "present",
+        return {"accepted": none, "exclusions": trial_exclusion(trial, "missing_static_frame", ",".join(missing), "present",
                                                      "stationary object poses (camera, mouth) not recorded")}
 
     seg = tables["segments"]
@@ -89,14 +85,14 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     min_rate = params["min_rate_fraction"] * params["expected_hz"]
     max_gap = params["max_gap_samples"] / params["expected_hz"]
     if not np.isfinite(gap):
-        return {"accepted": none, "exclusions": _row(trial, "tracking_gap", "no poses in the action", max_gap,
+        return {"accepted": none, "exclusions": trial_exclusion(trial, "tracking_gap", "no poses in the action", max_gap,
                                                      "no fork-tip poses during the action")}
     if rate <= min_rate:
-        return {"accepted": none, "exclusions": _row(
+        return {"accepted": none, "exclusions": trial_exclusion(
             trial, "tracking_rate", f"{rate:.6g}", min_rate,
             f"fork-tip tracking lost: mean pose rate {rate:.3g} Hz <= {min_rate:g} Hz over the action")}
     if gap >= max_gap:
-        return {"accepted": none, "exclusions": _row(
+        return {"accepted": none, "exclusions": trial_exclusion(
             trial, "tracking_gap", f"{gap:.6g}", max_gap,
             f"fork-tip tracking lost for {gap:.3g} s >= {max_gap:g} s during the action")}
     out = pd.DataFrame([{"trial_id": trial["trial_id"], "participant": int(trial["participant"]),

@@ -25,6 +25,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames, schema
+from stages.common.exclusions import trial_exclusion
 
 STAGE = {
     "name": "fit_schema",
@@ -94,25 +95,20 @@ def fit_point(T: np.ndarray, seg: pd.Series, T_world_food: np.ndarray, wrench_t:
     return dict(zip(schema.SCHEMA_COLUMNS, (float(v) for v in values)))
 
 
-def _exclusion(trial, rule, value, threshold, reason):
-    return pd.DataFrame([{"trial_id": trial["trial_id"], "rule": rule, "file": str(trial.get("path", "")),
-                          "value": str(value), "threshold": str(threshold), "reason": reason}])
-
-
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     trial = tables["trials"].iloc[0]
     none = pd.DataFrame(columns=COLUMNS)
     seg_t, sp, food = tables["segments"], tables["smoothed_poses"].sort_values("i"), tables["food_frames"]
     if seg_t.empty or sp.empty:
-        return {"schema_points": none, "exclusions": _exclusion(trial, "not_segmented", "", "",
+        return {"schema_points": none, "exclusions": trial_exclusion(trial, "not_segmented", "", "",
                                                                 "accepted but without segments or poses")}
     seg = seg_t.iloc[0]
     for col, what in (("pose_contact", "contact"), ("pose_extraction", "extraction")):
         if int(seg[col]) < 0:
-            return {"schema_points": none, "exclusions": _exclusion(
+            return {"schema_points": none, "exclusions": trial_exclusion(
                 trial, "no_pose_after", what, "", f"no fork-tip sample after the {what} time")}
     if food.empty:
-        return {"schema_points": none, "exclusions": _exclusion(trial, "no_food_frame", "0 items", "",
+        return {"schema_points": none, "exclusions": trial_exclusion(trial, "no_food_frame", "0 items", "",
                                                                 "no food frame (not even the plate fallback)")}
 
     rot = frames.from_xyz_euler(sp[["rx", "ry", "rz"]].to_numpy(dtype=float))
@@ -137,6 +133,6 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     }
     bad = [c for c in CHECKED if not np.isfinite(row[c])]
     if bad:
-        return {"schema_points": none, "exclusions": _exclusion(
+        return {"schema_points": none, "exclusions": trial_exclusion(
             trial, "non_finite_schema", ",".join(bad), "finite", f"NaN or inf in {len(bad)} schema column(s)")}
     return {"schema_points": pd.DataFrame([row])[COLUMNS]}

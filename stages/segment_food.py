@@ -33,6 +33,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames, vision
+from stages.common.exclusions import exclusion
 from stages.common.vision import first_image
 
 _KEYS = ["crop_x_min", "crop_y_min", "cable_lo", "cable_hi", "glare_lo", "glare_hi", "background_k", "blue_ratio",
@@ -63,11 +64,6 @@ STAGE = {
 
 COLUMNS = ["trial_id", "item", "is_target", "u", "v", "angle", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry",
            "rz", "radius_major", "radius_minor", "height", "method"]
-
-
-def _exclusion(tid, rule, reason, file="", value="", threshold=""):
-    return {"trial_id": tid, "stage": "", "rule": rule, "file": str(file), "value": str(value),
-            "threshold": str(threshold), "reason": reason}
 
 
 def _first(images, kind):
@@ -127,13 +123,13 @@ def food_frames_of_trial(tid, t, p):
     rgb, depth = _first(t["images"], "rgb"), _first(t["images"], "depth")
     if (rgb is None or rgb.ndim != 3 or depth is None or depth.ndim != 2 or depth.dtype != np.uint16
             or depth.shape != rgb.shape[:2]):
-        return [], _exclusion(tid, "no_image", "no decodable first RGB and depth image of one size")
+        return [], exclusion(tid, "no_image", "no decodable first RGB and depth image of one size")
     if t["camera"].empty:
-        return [], _exclusion(tid, "no_camera", "no camera intrinsics")
+        return [], exclusion(tid, "no_camera", "no camera intrinsics")
     cam = t["camera"].iloc[0]
     T_wc = _camera_pose(t["static_transforms"], p)
     if T_wc is None:
-        return [], _exclusion(tid, "no_camera_transform", f"no {p['world_frame']} -> {p['camera_frame']} transform")
+        return [], exclusion(tid, "no_camera_transform", f"no {p['world_frame']} -> {p['camera_frame']} transform")
     surf = t["surfaces"]
     plate = plane = None
     if len(surf) and bool(surf.iloc[0]["plate_found"]):
@@ -154,11 +150,11 @@ def food_frames_of_trial(tid, t, p):
     method = f"{source}+{p['orientation']}"
     if not items:
         if plate is None:
-            return [], _exclusion(tid, "no_food_no_plate", "no food item and no plate circle in the first image")
+            return [], exclusion(tid, "no_food_no_plate", "no food item and no plate circle in the first image")
         items = [((plate[0], plate[1]), (plate[2], plate[2]), 0.0, None)]
         method = "plate"
     if plane is None and p["depth"] == "plane":
-        return [], _exclusion(tid, "no_table", "no valid depth to fit the table plane")
+        return [], exclusion(tid, "no_table", "no valid depth to fit the table plane")
 
     fx, fy, cx, cy = (float(cam[c]) for c in ("fx", "fy", "cx", "cy"))
     h, w = depth.shape
@@ -194,7 +190,7 @@ def food_frames_of_trial(tid, t, p):
             "height": (z - food_depth) / 2 if food_depth > 0 else np.nan, "method": method,
         })
     if not rows:
-        return [], _exclusion(tid, "no_food_depth", "no food item with a valid depth")
+        return [], exclusion(tid, "no_food_depth", "no food item with a valid depth")
     # stable item numbering: by image position
     rows.sort(key=lambda r: (r["v"], r["u"]))
     for i, r in enumerate(rows):
@@ -232,7 +228,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         try:
             r, ex = food_frames_of_trial(tid, t, p)
         except (cv2.error, ValueError, KeyError, np.linalg.LinAlgError) as e:  # bad input never stops the run
-            r, ex = [], _exclusion(tid, "vision_error", f"{type(e).__name__}: {e}")
+            r, ex = [], exclusion(tid, "vision_error", f"{type(e).__name__}: {e}")
         rows += r
         if ex is not None:
             excl.append(ex)

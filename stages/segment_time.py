@@ -46,13 +46,14 @@ never_over_plate. A trial without a surfaces row was excluded by the surface sta
 """
 from __future__ import annotations
 
-import cv2
 import numpy as np
 import pandas as pd
 from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames
+from stages.common.vision import decode_png
+from stages.common.exclusions import trial_exclusion
 
 STAGE = {
     "name": "segment_time",
@@ -197,15 +198,8 @@ def pose_after(t: np.ndarray, times, last_if_none: bool = False) -> np.ndarray:
     return np.where(idx < len(t), idx, len(t) - 1 if last_if_none else -1)
 
 
-def _exclusion(trial, rule, value, threshold, reason):
-    return pd.DataFrame([{"trial_id": trial["trial_id"], "rule": rule, "file": str(trial.get("path", "")),
-                          "value": str(value), "threshold": str(threshold), "reason": reason}])
-
-
 def _decode_depth(png) -> np.ndarray | None:
-    if png is None or len(png) == 0:
-        return None
-    img = cv2.imdecode(np.frombuffer(bytes(png), np.uint8), cv2.IMREAD_UNCHANGED)
+    img = decode_png(png)
     return img if img is not None and img.ndim == 2 else None
 
 
@@ -223,11 +217,11 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         return empty  # the surface stage (or ingest) excluded this trial and wrote its row
     surf = surfaces.iloc[0]
     if not bool(surf["plate_found"]):
-        return {**empty, "exclusions": _exclusion(trial, "plate_not_found", "no circle", "",
+        return {**empty, "exclusions": trial_exclusion(trial, "plate_not_found", "no circle", "",
                                                   "no plate circle in the first colour image")}
     surface_mm = _decode_depth(surf["surface_png"])
     if surface_mm is None:
-        return {**empty, "exclusions": _exclusion(trial, "no_surface", "unreadable surface_png", "",
+        return {**empty, "exclusions": trial_exclusion(trial, "no_surface", "unreadable surface_png", "",
                                                   "surface depth image missing or unreadable")}
     cam = tables["camera"].iloc[0]
     window = int(params["expected_hz"] / params["window_hz"])
@@ -239,7 +233,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     plate = (float(surf["plate_u"]), float(surf["plate_v"]), float(surf["plate_r"]))
     surf_idx, surf_dist = fork_surface_distance(pos, T_wc, cam, plate, surface_mm, window)
     if len(surf_idx) == 0:
-        return {**empty, "exclusions": _exclusion(
+        return {**empty, "exclusions": trial_exclusion(
             trial, "never_over_plate", 0, "> 0 samples",
             "the fork tip never projects into the plate circle with a valid depth (never picked up the fork)")}
 

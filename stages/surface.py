@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from stages.common import vision
+from stages.common.exclusions import exclusion
 from stages.common.vision import first_image
 
 _KEYS = ["hough_y_min", "hough_dp", "hough_min_dist", "hough_param1", "hough_param2", "hough_min_radius",
@@ -34,11 +35,6 @@ STAGE = {
 }
 
 COLUMNS = ["trial_id", "plate_u", "plate_v", "plate_r", "plane_a", "plane_b", "plane_c", "surface_png", "plate_found"]
-
-
-def exclusion(tid, rule, reason, file="", value="", threshold="") -> dict:
-    return {"trial_id": tid, "stage": "", "rule": rule, "file": str(file), "value": str(value),
-            "threshold": str(threshold), "reason": reason}
 
 
 def surface_of_trial(tid: str, images: pd.DataFrame, p: dict):
