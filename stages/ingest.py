@@ -10,6 +10,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames
+from stages.common.exclusions import exclusion
 from stages.common.schema import normalise_food
 
 STAGE = {
@@ -39,10 +40,7 @@ OUTPUT_COLUMNS = {  # what each table holds, also when every trial was excluded
 
 
 def _exclusion(trial_id, path, rule, file="", value="", reason=""):
-    return {"exclusions": pd.DataFrame([{
-        "trial_id": trial_id, "rule": rule, "file": file or path, "value": str(value), "threshold": "",
-        "reason": reason or rule.replace("_", " "),
-    }])}
+    return {"exclusions": pd.DataFrame([exclusion(trial_id, rule, reason or rule.replace("_", " "), file or path, value)])}
 
 
 def _check_series(t: np.ndarray, name: str):
