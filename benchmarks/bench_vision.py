@@ -100,8 +100,8 @@ def main(argv=None):
             a, b = fast[["x", "y", "z"]].to_numpy(), ref[["x", "y", "z"]].to_numpy()
             d = float(np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1).max())
         im = t["images"]
-        rgb = vision.decode_png(im.loc[im["kind"] == "rgb", "png"].iloc[0], cv2.IMREAD_COLOR)
-        depth = vision.decode_png(im.loc[im["kind"] == "depth", "png"].iloc[0], cv2.IMREAD_ANYDEPTH)
+        rgb = vision.decode_png(im.loc[im["kind"] == "rgb", "encoded"].iloc[0], cv2.IMREAD_COLOR)
+        depth = vision.decode_png(im.loc[im["kind"] == "depth", "encoded"].iloc[0], cv2.IMREAD_ANYDEPTH)
         food = str(t["trials"]["food_raw"].iloc[0])
         img_fast = cpu_ms(lambda: image_steps(rgb, depth, food, True), args.repeat)
         img_ref = cpu_ms(lambda: image_steps(rgb, depth, food, False), 1)

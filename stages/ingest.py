@@ -34,7 +34,7 @@ OUTPUT_COLUMNS = {  # what each table holds, also when every trial was excluded
     "wrenches": WRENCH_COLUMNS,
     "static_transforms": ["trial_id", "parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"],
     "camera": ["trial_id", "width", "height", "fx", "fy", "cx", "cy"],
-    "images": ["trial_id", "kind", "stamp", "t", "width", "height", "png"],
+    "images": ["trial_id", "kind", "stamp", "t", "width", "height", "encoded"],
     "image_index": ["trial_id", "kind", "stamp", "t", "ref"],
 }
 
@@ -102,7 +102,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         if of_kind.empty:
             return _exclusion(tid, path, "missing_image", value=kind)
         row = of_kind.sort_values("stamp", kind="stable").iloc[0]
-        if row["error"] or row["png"] is None:
+        if row["error"] or row["encoded"] is None:
             return _exclusion(tid, path, "unreadable_image", file=row["ref"], value=row["error"] or "no data")
         first[kind] = row
 
@@ -132,7 +132,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         {"width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float})
     image_rows = pd.DataFrame([{
         "trial_id": tid, "kind": k, "stamp": int(r["stamp"]), "t": float(r["t"]), "width": int(r["width"]),
-        "height": int(r["height"]), "png": bytes(r["png"]),
+        "height": int(r["height"]), "encoded": bytes(r["encoded"]),
     } for k, r in first.items()])
     index = images.assign(trial_id=tid)[["trial_id", "kind", "stamp", "t", "ref"]].astype({"stamp": "int64",
                                                                                          "t": float})

@@ -25,8 +25,8 @@ STAGE = {
 
 
 def _first_rgb(images: pd.DataFrame):
-    rows = images[(images["kind"] == "rgb") & images["png"].notna()].sort_values("stamp", kind="stable")
-    return None if rows.empty else vision.decode_png(rows.iloc[0]["png"], cv2.IMREAD_COLOR)
+    rows = images[(images["kind"] == "rgb") & images["encoded"].notna()].sort_values("stamp", kind="stable")
+    return None if rows.empty else vision.decode_png(rows.iloc[0]["encoded"], cv2.IMREAD_COLOR)
 
 
 def _camera_depths(ff: pd.DataFrame, static: pd.DataFrame, p: dict) -> np.ndarray:

@@ -163,10 +163,10 @@ def test_round_trip_images_rows_and_first_pixels(tmp_path):
         assert rows["stamp"].tolist() == stems
         np.testing.assert_allclose(rows["t"], np.array(stems) * 1e-9, rtol=0, atol=1e-6)
         assert rows["ref"].tolist() == [f"{topic}@{s}" for s in stems]   # log_time = stamp
-        assert rows["png"].iloc[0] is not None and rows["png"].iloc[1:].isna().all()
+        assert rows["encoded"].iloc[0] is not None and rows["encoded"].iloc[1:].isna().all()
         assert (rows["width"] == 64).all() and (rows["height"] == 48).all() and (rows["error"] == "").all()
-    rgb = cv2.imdecode(np.frombuffer(im[im.kind == "rgb"]["png"].iloc[0], np.uint8), cv2.IMREAD_UNCHANGED)
-    depth = cv2.imdecode(np.frombuffer(im[im.kind == "depth"]["png"].iloc[0], np.uint8), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.imdecode(np.frombuffer(im[im.kind == "rgb"]["encoded"].iloc[0], np.uint8), cv2.IMREAD_UNCHANGED)
+    depth = cv2.imdecode(np.frombuffer(im[im.kind == "depth"]["encoded"].iloc[0], np.uint8), cv2.IMREAD_UNCHANGED)
     # colour: exactly the pixels the CSV layout's JPEG decodes to, back in BGR order
     np.testing.assert_array_equal(rgb, jpeg_pixels(trial.images[0][1]))
     assert depth.dtype == np.uint16
@@ -177,7 +177,7 @@ def test_bgr8_colour_and_ms_stems_round_trip(tmp_path):
     trial = make_trial(stamp_unit=1e-3)
     _, _, out = write_and_read(tmp_path, trial=trial, colour_encoding="bgr8", jpeg_quality=None)
     im = out["raw_images"]
-    rgb = cv2.imdecode(np.frombuffer(im[im.kind == "rgb"]["png"].iloc[0], np.uint8), cv2.IMREAD_COLOR)
+    rgb = cv2.imdecode(np.frombuffer(im[im.kind == "rgb"]["encoded"].iloc[0], np.uint8), cv2.IMREAD_COLOR)
     np.testing.assert_array_equal(rgb, trial.images[0][1])     # no JPEG: the raw pixels
     assert im[im.kind == "rgb"]["stamp"].tolist() == [s * 1_000_000 for s, _, _ in trial.images]  # ms -> ns
 
@@ -191,9 +191,9 @@ def test_compressed_colour_decodes_like_the_csv_jpeg(tmp_path):
     assert types["/camera/color/image_raw"] == "sensor_msgs/msg/CompressedImage"
     im = out["raw_images"]
     rgb = im[im.kind == "rgb"]
-    assert out["raw_problems"].empty and rgb["png"].notna().sum() == 1
+    assert out["raw_problems"].empty and rgb["encoded"].notna().sum() == 1
     assert (rgb["width"].tolist(), rgb["height"].tolist()) == ([64, 0, 0, 0], [48, 0, 0, 0])  # later: not decoded
-    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(rgb["png"].iloc[0], np.uint8), cv2.IMREAD_COLOR),
+    np.testing.assert_array_equal(cv2.imdecode(np.frombuffer(rgb["encoded"].iloc[0], np.uint8), cv2.IMREAD_COLOR),
                                   jpeg_pixels(trial.images[0][1]))
 
 
@@ -265,7 +265,7 @@ def test_truncated_file_falls_back_to_linear_scan(tmp_path):
     assert 0 < n < len(trial.poses)
     np.testing.assert_array_equal(out["raw_poses"][["x", "y", "z"]], trial.poses[["x", "y", "z"]].iloc[:n])
     assert out["raw_trial"]["trial_id"].iloc[0] == "subject3_broccoli/7"   # metadata comes first, survives the cut
-    assert out["raw_images"]["png"].notna().sum() == 2
+    assert out["raw_images"]["encoded"].notna().sum() == 2
 
 
 def test_truncated_to_nothing_usable_is_fatal(tmp_path):

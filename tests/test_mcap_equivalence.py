@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -71,14 +72,19 @@ def assert_raw_equal(c, m):
     a, b = c["raw_images"], m["raw_images"]
     assert a["kind"].tolist() == b["kind"].tolist() and a["stamp"].tolist() == b["stamp"].tolist()
     np.testing.assert_allclose(a["t"], b["t"], rtol=0, atol=1e-6)
-    assert a["png"].notna().tolist() == b["png"].notna().tolist()
+    assert a["encoded"].notna().tolist() == b["encoded"].notna().tolist()
     for kind in ("rgb", "depth"):
-        pa = a.loc[a.kind == kind, "png"].iloc[0]
-        pb = b.loc[b.kind == kind, "png"].iloc[0]
-        assert pa == pb, f"first {kind} image differs"
-    first = a["png"].notna()
+        pa = a.loc[a.kind == kind, "encoded"].iloc[0]
+        pb = b.loc[b.kind == kind, "encoded"].iloc[0]
+        # bytes differ by layout (the CSV's JPEG/PNG files as recorded, MCAP's raw pixels as PNG); pixels do not
+        np.testing.assert_array_equal(decoded(pa), decoded(pb), err_msg=f"first {kind} image differs")
+    first = a["encoded"].notna()
     assert a.loc[first, ["width", "height"]].equals(b.loc[first, ["width", "height"]])
     assert (a["error"] == "").all() and (b["error"] == "").all()
+
+
+def decoded(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
 
 
 def test_raw_tables_equal_across_layouts(layouts):
@@ -111,8 +117,9 @@ def assert_ingested_equal(oc, om):
     np.testing.assert_allclose(tc[floats], tm[floats], rtol=0, atol=2e-6)
     pd.testing.assert_frame_equal(oc["camera"], om["camera"])
     a, b = oc["images"], om["images"]
-    assert a["png"].tolist() == b["png"].tolist()                              # identical pixels
-    pd.testing.assert_frame_equal(a.drop(columns=["png", "t"]), b.drop(columns=["png", "t"]))
+    for pa, pb in zip(a["encoded"], b["encoded"]):
+        np.testing.assert_array_equal(decoded(pa), decoded(pb))                    # identical pixels
+    pd.testing.assert_frame_equal(a.drop(columns=["encoded", "t"]), b.drop(columns=["encoded", "t"]))
     np.testing.assert_allclose(a["t"], b["t"], rtol=0, atol=1e-6)
     a, b = oc["image_index"], om["image_index"]
     pd.testing.assert_frame_equal(a.drop(columns=["ref", "t"]), b.drop(columns=["ref", "t"]))

@@ -112,7 +112,7 @@ def test_fallbacks_and_degenerate_inputs():
         assert out["exclusions"]["rule"].tolist() == ["no_food_no_plate"]
     # corrupt image bytes and missing transforms: exclusions
     t = _with_surfaces(handmade_trial()[0])
-    t["images"].loc[0, "png"] = b"\x89PNG garbage"
+    t["images"].loc[0, "encoded"] = b"\x89PNG garbage"
     assert segment_food.run(t, {})["exclusions"]["rule"].tolist() == ["no_image"]
     t = _with_surfaces(handmade_trial()[0])
     t["static_transforms"] = t["static_transforms"].iloc[:0]
@@ -255,10 +255,10 @@ def test_report_draws_sampled_trials():
     html_text = out["files"][report_food.REPORT_PATH].decode()
     assert html_text.count("<figure") == 2 and html_text.count("data:image/png;base64,") == 2
     assert "colour+ellipse" in html_text or "plate" in html_text
-    png = report_food.draw_trial(vision.decode_png(tables["images"]["png"].iloc[0]), tables["surfaces"].iloc[:1],
+    png = report_food.draw_trial(vision.decode_png(tables["images"]["encoded"].iloc[0]), tables["surfaces"].iloc[:1],
                                  tables["food_frames"][tables["food_frames"]["trial_id"] == "subject1_banana/0"],
                                  tables["camera"].iloc[:1], tables["static_transforms"].iloc[:1],
                                  report_food.STAGE["params"])
     drawn = vision.decode_png(png)
-    original = vision.decode_png(tables["images"]["png"].iloc[0])
+    original = vision.decode_png(tables["images"]["encoded"].iloc[0])
     assert drawn.shape == original.shape and (drawn != original).any(axis=2).sum() > 1000  # ellipses and circle

@@ -65,9 +65,9 @@ def handmade_trial(tid="subject1_banana/1", plate=True, food=True, blank=False, 
     tables = {
         "images": pd.DataFrame([
             {"trial_id": tid, "kind": "rgb", "stamp": 1, "t": 0.0, "width": W, "height": H,
-             "png": vision.encode_png(img)},
+             "encoded": vision.encode_png(img)},
             {"trial_id": tid, "kind": "depth", "stamp": 1, "t": 0.0, "width": W, "height": H,
-             "png": vision.encode_png(depth)}]),
+             "encoded": vision.encode_png(depth)}]),
         "camera": pd.DataFrame([{"trial_id": tid, "width": W, "height": H, "fx": f, "fy": f, "cx": W / 2,
                                  "cy": H / 2}]),
         "static_transforms": pd.DataFrame([{"trial_id": tid, "parent": "world", "child": "camera_color_optical_frame",
@@ -96,7 +96,7 @@ def test_plate_found_in_every_synthetic_trial(synth_tables):
     for r in s.itertuples():
         surf = vision.decode_png(r.surface_png, cv2.IMREAD_ANYDEPTH)
         depth = vision.decode_png(synth_tables["images"].query("trial_id == @r.trial_id and kind == 'depth'")
-                                  ["png"].iloc[0], cv2.IMREAD_ANYDEPTH)
+                                  ["encoded"].iloc[0], cv2.IMREAD_ANYDEPTH)
         assert surf.shape == depth.shape and surf.dtype == np.uint16
         table = vision.plane_image((r.plane_a, r.plane_b, r.plane_c), depth.shape)
         assert (surf.astype(float) <= table + 1).all()
@@ -129,7 +129,7 @@ def test_fast_plane_equals_reference_morphology():
 def test_degenerate_trials_are_excluded(kind):
     tables, _ = handmade_trial(plate=kind != "no_plate", blank=kind == "blank")
     if kind == "corrupt":
-        tables["images"].loc[0, "png"] = b"not a png"
+        tables["images"].loc[0, "encoded"] = b"not a png"
     if kind == "missing_depth":
         tables["images"] = tables["images"][tables["images"]["kind"] == "rgb"]
     out = surface.run(tables, {})

@@ -149,13 +149,25 @@ def stem_unit(stamps: np.ndarray, t_ref: float | None) -> float:
     return float(units[np.argmin(np.abs(np.log10(s * units / t_ref)))])
 
 
+# Lossless and fast: light deflate, no per-row filter search (OpenCV's default adaptive filtering costs ~2x the time).
+_PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+
+
 def encode_png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
+    """PNG bytes of pixels that arrived unencoded (MCAP's raw Image messages)."""
+    ok, buf = cv2.imencode(".png", img, _PNG_FAST)
     return buf.tobytes() if ok else b""
 
 
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError:
+        return b""
+
+
 def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -> pd.DataFrame:
-    cols = ["kind", "stamp", "t", "ref", "png", "width", "height", "error"]
+    cols = ["kind", "stamp", "t", "ref", "encoded", "width", "height", "error"]
     if not img_dir.is_dir():
         problems.add(img_dir, "missing_image_dir")
         return pd.DataFrame(columns=cols)
@@ -169,19 +181,22 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
     df = pd.DataFrame(rows).sort_values(["kind", "stamp"], kind="stable").reset_index(drop=True)
     unit = stem_unit(df["stamp"].to_numpy(), t_ref)
     df["t"] = df["stamp"].to_numpy(dtype=float) * unit
-    df["png"], df["width"], df["height"], df["error"] = None, 0, 0, ""
+    df["encoded"], df["width"], df["height"], df["error"] = None, 0, 0, ""
     for kind, flag in (("rgb", cv2.IMREAD_COLOR), ("depth", cv2.IMREAD_UNCHANGED)):
         idx = df.index[df["kind"] == kind]
         if len(idx) == 0:
             continue
         i = idx[0]  # only the first image of each kind is used downstream, so only it is decoded
-        img = cv2.imread(str(df.at[i, "path"]), flag)
+        # The file's own bytes are kept (JPEG for colour, PNG for depth): decoding them gives these very pixels, and
+        # re-encoding would cost more than the whole decode (a 640x480 JPEG decodes in ~1.3 ms, its PNG in ~4.6 ms).
+        data = _read_bytes(df.at[i, "path"])
+        img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8), flag)
         if img is None:
             df.at[i, "error"] = "cannot decode"
         elif kind == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
             df.at[i, "error"] = f"depth is {img.dtype} with {img.ndim} dims, expected uint16 2-D"
         else:
-            df.at[i, "png"], df.at[i, "height"], df.at[i, "width"] = encode_png(img), img.shape[0], img.shape[1]
+            df.at[i, "encoded"], df.at[i, "height"], df.at[i, "width"] = data, img.shape[0], img.shape[1]
     return df[cols]
 
 

@@ -61,7 +61,7 @@ COLS = {
     "raw_wrenches": ["t", "fx", "fy", "fz", "tx", "ty", "tz"],
     "raw_static": ["parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"],
     "raw_camera": ["frame_id", "width", "height", "fx", "fy", "cx", "cy"],
-    "raw_images": ["kind", "stamp", "t", "ref", "png", "width", "height", "error"],
+    "raw_images": ["kind", "stamp", "t", "ref", "encoded", "width", "height", "error"],
     "raw_problems": ["file", "rule", "value", "fatal"],
 }
 _HEAD_DECODER = generate_dynamic(ros2_msgdefs.IMAGE_HEAD_TYPE, ros2_msgdefs.msgdef(ros2_msgdefs.IMAGE_HEAD_TYPE))[
@@ -322,7 +322,7 @@ class _Collector:
             arr = sorted(self.images[kind], key=lambda r: (r[0], r[1]))
             stamps = np.array([r[0] for r in arr], dtype=np.int64)
             df = pd.DataFrame({"kind": kind, "stamp": stamps, "t": _stamp_s(stamps),
-                               "ref": [f"{r[2]}@{r[1]}" for r in arr], "png": None,
+                               "ref": [f"{r[2]}@{r[1]}" for r in arr], "encoded": None,
                                "width": np.array([r[3] for r in arr], dtype=np.int64),
                                "height": np.array([r[4] for r in arr], dtype=np.int64), "error": ""})
             stamp, log_time, schema, channel, message = self.first[kind]
@@ -332,7 +332,8 @@ class _Collector:
                 df.at[0, "error"] = err
                 self.problems.add(self.file, "mcap_image_encoding", f"{channel.topic}@{log_time}: {err}", fatal=True)
             else:
-                df.at[0, "png"] = encode_png(img)
+                # CompressedImage bytes are kept as recorded (as the CSV layout keeps its JPEG files); raw pixels get a PNG
+                df.at[0, "encoded"] = bytes(msg.data) if not hasattr(msg, "encoding") else encode_png(img)
                 df.at[0, "height"], df.at[0, "width"] = img.shape[:2]
             if cam is not None:
                 known = df["width"] > 0

@@ -62,9 +62,9 @@ def decode_png(data, flags=cv2.IMREAD_UNCHANGED):
 def first_image(images, kind: str):
     """(stamp, decoded array) of the first (smallest stamp) image of a kind with pixels in an `images` table of one
     trial, or (None, None)."""
-    if images is None or images.empty or not {"kind", "png", "stamp"} <= set(images.columns):
+    if images is None or images.empty or not {"kind", "encoded", "stamp"} <= set(images.columns):
         return None, None
-    png = images["png"].to_numpy()
+    png = images["encoded"].to_numpy()
     ok = (images["kind"].to_numpy() == kind) & np.array([isinstance(b, (bytes, bytearray)) and len(b) > 0 for b in png], bool)
     if not ok.any():
         return None, None
