@@ -29,7 +29,7 @@ What it measures (no --raw: a default-size synthetic dataset is written with `ac
   - acqlib, per trial, in this process: every extraction stage's run() called on one trial's slice of the tables the
     run wrote (the same slicing the runner does), timed per trial; ingest timed separately per trial from the raw files.
 Options: --set STAGE.PARAM=VALUE overrides an acqlib parameter for both acqlib measurements (e.g.
-segment_food.image_path=reference runs acqlib's exact, slow image path); --no-cli skips the reference's CLI run.
+first_frame.image_path=reference runs acqlib's exact, slow image path); --no-cli skips the reference's CLI run.
 Agreement: trial-by-trial accept/exclude, the five times in samples at 50 Hz, food frame origin (mm) and yaw, and
 every schema column (absolute and relative differences) with the tolerances of the "Correct means measured" list.
 Trial_Duration is left out: the reference takes max() over CSV seconds and image stems in ns, so its value is ~1.6e18.
@@ -152,7 +152,7 @@ def acqlib_per_trial(raw: Path, data: Path, sets: list[str]) -> pd.DataFrame:
         st, k, v = parse_override(kv)
         overrides.setdefault(st, {})[k] = v
     runner = Runner(RunConfig(data=data, raw=raw, overrides=overrides))
-    stages = [s for s in runner.stages if s.name in ("smooth", "surface", "segment_time", "exclude",
+    stages = [s for s in runner.stages if s.name in ("smooth", "first_frame", "segment_time", "exclude",
                                                       "segment_food", "fit_schema")]
     names = {n for s in stages for n in s.inputs}
     tables = {}
@@ -240,7 +240,7 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--no-cli", action="store_true", help="skip the whole-CLI run of the reference")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                    help="acqlib parameter override, as for `acqlib run` (e.g. segment_food.image_path=reference)")
+                    help="acqlib parameter override, as for `acqlib run` (e.g. first_frame.image_path=reference)")
     a = ap.parse_args(argv)
     a.work.mkdir(parents=True, exist_ok=True)
     raw = a.raw
@@ -307,7 +307,7 @@ def main(argv=None):
     print(per[["trial_id", "ref_wall_s", "ref_cpu_s", "extract_wall_s", "extract_cpu_s", "ingest_wall_s",
                "acq_total_wall_s"]].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     st_cols = [c for c in per.columns if c.endswith("_s") and c[:-2] in
-               ("smooth", "surface", "segment_time", "exclude", "segment_food", "fit_schema")]
+               ("smooth", "first_frame", "segment_time", "exclude", "segment_food", "fit_schema")]
     print("acqlib per-trial mean by stage (s): " + ", ".join(f"{c[:-2]} {per[c].mean():.4f}" for c in st_cols))
     n = len(per)
     summ = {

@@ -1,11 +1,11 @@
-"""Per-trial cost of acqlib's vision stages (surface + segment_food) against a straightforward transcription of the
+"""Per-trial cost of acqlib's vision stages (first_frame + segment_food) against a straightforward transcription of the
 reference's image steps (full-image Telea inpaints, 10-attempt k-means on every pixel, full-image morphology).
 
     python benchmarks/bench_vision.py [RAW_DIR] [--trials N] [--repeat R]
 
 Without RAW_DIR a synthetic dataset (pipeline.synth, seed 0) is written to a temporary directory. Each trial's
-tables come through the real reader and ingest stage; the timed part is surface.run + segment_food.run on one
-trial (PNG decoding and the surface PNG encoding included: the artifacts carry images as PNG). The image steps
+tables come through the real reader and ingest stage; the timed part is first_frame.run + segment_food.run on one
+trial (image decoding and the surface PNG encoding included: the artifacts carry images encoded). The image steps
 alone (plate, plane, surface, food ellipses on decoded arrays) are timed too. Prints per-trial CPU and wall times,
 their ratios and the largest food-origin difference between the two paths (each item against its nearest).
 """
@@ -24,7 +24,7 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import raw  # noqa: E402
-from stages import ingest, segment_food, surface  # noqa: E402
+from stages import first_frame, ingest, segment_food  # noqa: E402
 from stages.common import vision  # noqa: E402
 
 
@@ -59,9 +59,9 @@ def cpu_ms(f, repeat):
 
 
 def run_trial(t, image_path):
-    s = surface.run(t, {"image_path": image_path})
-    tables = {**t, "surfaces": s["surfaces"]}
-    return segment_food.run(tables, {"image_path": image_path})["food_frames"]
+    items = first_frame.run(t, {"image_path": image_path})["food_items"]
+    return segment_food.run({**t, "food_items": items, "segments": pd.DataFrame(), "smoothed_poses": pd.DataFrame()},
+                            {})["food_frames"]
 
 
 def timed(t, image_path, repeat):

@@ -38,7 +38,8 @@ def load(name: str, root=None) -> pd.DataFrame:
     if name == "exclusions":
         from pipeline.graph import load_stages
         order = {s.name: i for i, s in enumerate(load_stages())}
-        parts = sorted((r / "exclusions").glob("*.parquet"), key=lambda p: (order.get(p.stem, len(order)), p.stem))
+        # only the stages in the graph: a file left by a stage an older version had would count its trials twice
+        parts = sorted((p for p in (r / "exclusions").glob("*.parquet") if p.stem in order), key=lambda p: order[p.stem])
         frames = [store.read_table(p) for p in parts]
         frames = [f for f in frames if len(f)] or frames[:1]
         return pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()

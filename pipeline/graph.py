@@ -8,7 +8,7 @@ STAGE_MODULES = [
     "stages.ingest",
     # extraction (paper Sec. 4.2.1, Appendix B)
     "stages.smooth",
-    "stages.surface",
+    "stages.first_frame",
     "stages.segment_time",
     "stages.exclude",
     "stages.segment_food",

@@ -17,6 +17,9 @@ def test_load_and_list_follow_the_root_rules(tmp_path, monkeypatch):
     assert catalog.list(root) == ["exclusions", "poses"]
     pd.testing.assert_frame_equal(catalog.load("poses", root), df)
     assert list(catalog.load("exclusions", root)["rule"]) == ["missing_file"]
+    # rows left by a stage the graph no longer has (an older version's) are not counted
+    store.write_atomic(store.exclusions_path(root, "surface"), store.parquet_bytes(exc.assign(stage="surface")))
+    assert list(catalog.load("exclusions", root)["stage"]) == ["ingest"]
     monkeypatch.setenv("ACQLIB_DATA", str(root))
     assert catalog.list() == ["exclusions", "poses"]
     monkeypatch.delenv("ACQLIB_DATA")

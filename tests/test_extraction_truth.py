@@ -20,14 +20,14 @@ import pytest
 from stages.common import frames, schema
 
 SAMPLE = 1 / 50.0
-STAGE_ORDER = ["surface", "smooth", "segment_time", "segment_food", "exclude", "fit_schema"]
+STAGE_ORDER = ["first_frame", "smooth", "segment_time", "segment_food", "exclude", "fit_schema"]
 
 
 def _direct(data) -> dict:
     from pipeline import catalog
-    from stages import exclude, fit_schema, segment_food, segment_time, smooth, surface
-    mods = {"surface": (surface, "images"), "smooth": (smooth, "trials"), "segment_time": (segment_time, "trials"),
-            "segment_food": (segment_food, "images"), "exclude": (exclude, "trials"),
+    from stages import exclude, first_frame, fit_schema, segment_food, segment_time, smooth
+    mods = {"first_frame": (first_frame, "images"), "smooth": (smooth, "trials"), "segment_time": (segment_time, "trials"),
+            "segment_food": (segment_food, "food_items"), "exclude": (exclude, "trials"),
             "fit_schema": (fit_schema, "accepted")}
     tables = {n: catalog.load(n, root=data) for n in ("trials", "poses", "wrenches", "static_transforms", "camera",
                                                       "images")}

@@ -1,4 +1,4 @@
-"""segment_food: food items and frames on hand-made trials (options, fallbacks, degenerate input, external masks,
+"""first_frame + segment_food: food items and frames on hand-made trials (options, fallbacks, degenerate input, external masks,
 target choice) and the fast image pipeline against the slow transcription of the reference's image steps."""
 from __future__ import annotations
 
@@ -9,14 +9,27 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stages import segment_food, surface
+from stages import first_frame, segment_food
 from stages.common import vision
-from test_surface import handmade_trial, synth_tables  # noqa: F401 (a fixture)
+from test_first_frame import handmade_trial, synth_tables  # noqa: F401 (a fixture)
 
 
 def _with_surfaces(tables):
     out = dict(tables)
-    out["surfaces"] = surface.run(tables, {})["surfaces"]
+    out["surfaces"] = first_frame.run(tables, {})["surfaces"]
+    return out
+
+
+def food(t, params=None):
+    """first_frame then segment_food, chained as the runner chains them: their tables, exclusions together."""
+    a = first_frame.run(t, params or {})
+    b = segment_food.run({"static_transforms": t["static_transforms"], "food_items": a["food_items"],
+                          "segments": t.get("segments", pd.DataFrame()),
+                          "smoothed_poses": t.get("smoothed_poses", pd.DataFrame())}, {})
+    out = {"surfaces": a["surfaces"], "food_items": a["food_items"], "food_frames": b["food_frames"]}
+    ex = [x["exclusions"] for x in (a, b) if "exclusions" in x]
+    if ex:
+        out["exclusions"] = pd.concat(ex, ignore_index=True)
     return out
 
 
@@ -33,7 +46,7 @@ def _match(frames: pd.DataFrame, truth_foods):
 
 def test_items_and_angles_on_handmade_trial():
     tables, truth = handmade_trial()
-    out = segment_food.run(_with_surfaces(tables), {})
+    out = food(_with_surfaces(tables), {})
     ff = out["food_frames"]
     assert len(ff) == 3 and "exclusions" not in out
     for e, r in zip(truth["foods"], _match(ff, truth["foods"])):
@@ -62,8 +75,8 @@ def vision_rot(r):
 
 def test_pca_agrees_with_ellipse_on_elongated_items():
     t = _with_surfaces(handmade_trial(seed=1)[0])
-    ell = segment_food.run(t, {})["food_frames"]
-    pca = segment_food.run(t, {"orientation": "pca"})["food_frames"]
+    ell = food(t, {})["food_frames"]
+    pca = food(t, {"orientation": "pca"})["food_frames"]
     assert len(ell) == len(pca) == 3
     assert (np.degrees(_angle_diff_mod_pi(ell["angle"], pca["angle"])) < 2).all()
     assert np.allclose(ell[["x", "y", "z"]], pca[["x", "y", "z"]], atol=0.002)
@@ -72,8 +85,8 @@ def test_pca_agrees_with_ellipse_on_elongated_items():
 
 def test_mean_valid_depth_reads_the_food_top():
     t = _with_surfaces(handmade_trial(seed=2)[0])
-    plane = segment_food.run(t, {})["food_frames"]
-    top = segment_food.run(t, {"depth": "mean_valid"})["food_frames"]
+    plane = food(t, {})["food_frames"]
+    top = food(t, {"depth": "mean_valid"})["food_frames"]
     # the food top is 28 mm above the table (8 mm plate + 20 mm food): nearer the camera, higher in world y
     assert np.allclose(top["y"] - plane["y"], 0.028, atol=0.003)
 
@@ -85,21 +98,21 @@ def test_external_masks_replace_the_colour_segmentation():
         cv2.ellipse(labels, e, i + 7, -1)
     t = _with_surfaces(tables)
     t["instance_masks"] = pd.DataFrame([{"trial_id": "subject1_banana/1", "png": vision.encode_png(labels)}])
-    ff = segment_food.run(t, {"masks": "external"})["food_frames"]
+    ff = food(t, {"masks": "external"})["food_frames"]
     assert len(ff) == 2 and set(ff["method"]) == {"external+ellipse"}
     for e, r in zip(truth["foods"][:2], _match(ff, truth["foods"][:2])):
         assert np.hypot(r.u - e[0][0], r.v - e[0][1]) < 1.0
         assert np.degrees(_angle_diff_mod_pi(r.angle, np.radians(e[2]))) < 2
     # the optional input may be an empty table (what the runner passes when no masks exist)
     t["instance_masks"] = pd.DataFrame(columns=["trial_id", "png"])
-    out = segment_food.run(t, {"masks": "external"})
+    out = food(t, {"masks": "external"})
     assert set(out["food_frames"]["method"]) == {"plate"}  # no mask -> no item -> the plate fallback
 
 
 def test_fallbacks_and_degenerate_inputs():
     # no food: the plate circle is the single item
     t = _with_surfaces(handmade_trial(food=False)[0])
-    out = segment_food.run(t, {})
+    out = food(t, {})
     ff = out["food_frames"]
     assert len(ff) == 1 and ff["method"].iloc[0] == "plate"
     assert (ff["u"].iloc[0], ff["v"].iloc[0]) == (t["surfaces"]["plate_u"].iloc[0], t["surfaces"]["plate_v"].iloc[0])
@@ -107,21 +120,21 @@ def test_fallbacks_and_degenerate_inputs():
     for kw in ({"plate": False, "food": False}, {"blank": True}):
         t = _with_surfaces(handmade_trial(**kw)[0])
         assert t["surfaces"].empty
-        out = segment_food.run(t, {})
+        out = food(t, {})
         assert out["food_frames"].empty
-        assert out["exclusions"]["rule"].tolist() == ["no_food_no_plate"]
+        assert out["exclusions"]["rule"].tolist() == ["no_plate", "no_food_no_plate"]
     # corrupt image bytes and missing transforms: exclusions
     t = _with_surfaces(handmade_trial()[0])
     t["images"].loc[0, "encoded"] = b"\x89PNG garbage"
-    assert segment_food.run(t, {})["exclusions"]["rule"].tolist() == ["no_image"]
+    assert food(t, {})["exclusions"]["rule"].tolist() == ["no_image"]
     t = _with_surfaces(handmade_trial()[0])
     t["static_transforms"] = t["static_transforms"].iloc[:0]
-    assert segment_food.run(t, {})["exclusions"]["rule"].tolist() == ["no_camera_transform"]
+    assert food(t, {})["exclusions"]["rule"].tolist() == ["no_camera_transform"]
 
 
 def test_target_is_the_item_nearest_the_fork_tip_at_contact():
     t = _with_surfaces(handmade_trial()[0])
-    ff = segment_food.run(t, {})["food_frames"]
+    ff = food(t, {})["food_frames"]
     goal = ff.iloc[2]
     tid = "subject1_banana/1"
     t["smoothed_poses"] = pd.DataFrame({"trial_id": tid, "i": [0, 1, 2], "t": [100.0, 100.5, 101.0],
@@ -129,17 +142,17 @@ def test_target_is_the_item_nearest_the_fork_tip_at_contact():
                                         "z": [0.0, goal.z, 0.0]})
     t["segments"] = pd.DataFrame([{"trial_id": tid, "t_start": 99.0, "contact": 1.2, "t_contact": 100.2,
                                    "pose_contact": 1}])
-    out = segment_food.run(t, {})["food_frames"]
+    out = food(t, {})["food_frames"]
     assert out["is_target"].tolist() == [False, False, True]
     # without pose_contact: the first sample after t_contact
     t["segments"] = t["segments"].drop(columns="pose_contact")
-    assert segment_food.run(t, {})["food_frames"]["is_target"].tolist() == [False, False, True]
+    assert food(t, {})["food_frames"]["is_target"].tolist() == [False, False, True]
 
 
 def test_deterministic():
     t = _with_surfaces(handmade_trial(seed=5)[0])
-    a = segment_food.run(t, {})["food_frames"]
-    b = segment_food.run(t, {})["food_frames"]
+    a = food(t, {})["food_frames"]
+    b = food(t, {})["food_frames"]
     pd.testing.assert_frame_equal(a, b)
 
 
@@ -149,9 +162,9 @@ def test_fast_image_pipeline_agrees_with_the_reference_transcription():
     for seed in (6, 7):
         t = _with_surfaces(handmade_trial(seed=seed)[0])
         t0 = time.perf_counter()
-        fast = segment_food.run(t, {})["food_frames"]
+        fast = food(t, {})["food_frames"]
         t1 = time.perf_counter()
-        ref = segment_food.run(t, {"image_path": "reference"})["food_frames"]
+        ref = food(t, {"image_path": "reference"})["food_frames"]
         t2 = time.perf_counter()
         fast_s, ref_s = fast_s + t1 - t0, ref_s + t2 - t1
         assert len(fast) == len(ref) == 3
@@ -170,16 +183,16 @@ def _slice(tables, tid):
 
 @pytest.fixture(scope="module")
 def synth_frames(synth_raw, synth_tables):
-    """The chain ingest -> surface -> smooth -> segment_time -> segment_food over the whole synthetic dataset."""
+    """The chain ingest -> first_frame -> smooth -> segment_time -> segment_food over the whole synthetic dataset."""
     from stages import segment_time, smooth
     tables = dict(synth_tables)
-    tables["surfaces"] = surface.run(tables, {})["surfaces"]
+    tables["surfaces"] = first_frame.run(tables, {})["surfaces"]
     out, excl = [], []
     for tid in sorted(tables["trials"]["trial_id"]):
         t = _slice(tables, tid)
         t["smoothed_poses"] = smooth.run(t, dict(smooth.STAGE["params"]))["smoothed_poses"]
         t["segments"] = segment_time.run(t, dict(segment_time.STAGE["params"]))["segments"]
-        r = segment_food.run(t, {})
+        r = food(t, {})
         out.append(r["food_frames"])
         if "exclusions" in r:
             excl.append(r["exclusions"])
@@ -218,11 +231,11 @@ def test_synthetic_fast_agrees_with_reference_transcription(synth_tables):
     for tid in sorted(tables["trials"]["trial_id"])[::9][:3]:
         t = _slice(tables, tid)
         t0 = time.perf_counter()
-        t["surfaces"] = surface.run(t, {})["surfaces"]
-        fast = segment_food.run(t, {})["food_frames"]
+        t["surfaces"] = first_frame.run(t, {})["surfaces"]
+        fast = food(t, {})["food_frames"]
         t1 = time.perf_counter()
-        t["surfaces"] = surface.run(t, {"image_path": "reference"})["surfaces"]
-        ref = segment_food.run(t, {"image_path": "reference"})["food_frames"]
+        t["surfaces"] = first_frame.run(t, {"image_path": "reference"})["surfaces"]
+        ref = food(t, {"image_path": "reference"})["food_frames"]
         t2 = time.perf_counter()
         fast_s, ref_s = fast_s + t1 - t0, ref_s + t2 - t1
         assert len(fast) == len(ref), tid
@@ -236,7 +249,7 @@ def test_synthetic_pca_agrees_with_ellipse_on_elongated_foods(synth_frames):
     ids = sorted(i for i in tables["trials"]["trial_id"] if "fries" in i or "chicken" in i)[:6]
     for tid in ids:
         t = _slice(tables, tid)
-        pca = segment_food.run(t, {"orientation": "pca"})["food_frames"]
+        pca = food(t, {"orientation": "pca"})["food_frames"]
         ell = ff[ff["trial_id"] == tid]
         big = (ell["radius_major"] / ell["radius_minor"]).to_numpy() > 2  # elongated pieces (not rim slivers)
         d = np.linalg.norm(ell[["x", "y", "z"]].to_numpy()[:, None] - pca[["x", "y", "z"]].to_numpy()[None], axis=2)
@@ -249,8 +262,8 @@ def test_report_draws_sampled_trials():
     from stages import report_food
     parts = [handmade_trial(tid=f"subject1_banana/{i}", seed=i, food=i != 2) for i in range(3)]
     tables = {n: pd.concat([p[0][n] for p in parts], ignore_index=True) for n in parts[0][0]}
-    tables["surfaces"] = surface.run(tables, {})["surfaces"]
-    tables["food_frames"] = segment_food.run(tables, {})["food_frames"]
+    tables["surfaces"] = first_frame.run(tables, {})["surfaces"]
+    tables["food_frames"] = food(tables, {})["food_frames"]
     out = report_food.run(tables, {"n_sample": 2})
     html_text = out["files"][report_food.REPORT_PATH].decode()
     assert html_text.count("<figure") == 2 and html_text.count("data:image/png;base64,") == 2

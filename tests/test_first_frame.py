@@ -1,4 +1,5 @@
-"""Surface stage: plate circle, table plane and surface depth, on the synthetic dataset and on degenerate images.
+"""first_frame stage, surface part: plate circle, table plane and surface depth, on the synthetic dataset and on
+degenerate images (its food items are tested in test_segment_food.py).
 
 Also holds the helpers the segment_food tests share: ingest a raw dir through the real reader + ingest stage, and
 draw one small hand-made trial (plate / food / blank variants).
@@ -11,7 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages import surface
+from stages import first_frame
 from stages.common import vision
 
 TABLES = ["trials", "poses", "wrenches", "static_transforms", "camera", "images"]
@@ -86,7 +87,7 @@ def synth_tables(synth_raw):
 
 
 def test_plate_found_in_every_synthetic_trial(synth_tables):
-    out = surface.run(synth_tables, {})
+    out = first_frame.run(synth_tables, {})
     s = out["surfaces"]
     ids = set(synth_tables["images"]["trial_id"])
     assert set(s["trial_id"]) == ids, out.get("exclusions")
@@ -110,7 +111,7 @@ def test_plate_found_in_every_synthetic_trial(synth_tables):
 
 def test_handmade_plate_and_plane():
     tables, truth = handmade_trial()
-    s = surface.run(tables, {})["surfaces"].iloc[0]
+    s = first_frame.run(tables, {})["surfaces"].iloc[0]
     pu, pv, pr = truth["plate"]
     assert abs(s.plate_u - pu) <= 3 and abs(s.plate_v - pv) <= 3 and abs(s.plate_r - pr) <= 4
     assert s.plane_a == pytest.approx(0.02, abs=0.01) and s.plane_b == pytest.approx(0.05, abs=0.01)
@@ -118,8 +119,8 @@ def test_handmade_plate_and_plane():
 
 def test_fast_plane_equals_reference_morphology():
     tables, _ = handmade_trial(seed=3)
-    fast = surface.run(tables, {})["surfaces"].iloc[0]
-    ref = surface.run(tables, {"image_path": "reference"})["surfaces"].iloc[0]
+    fast = first_frame.run(tables, {})["surfaces"].iloc[0]
+    ref = first_frame.run(tables, {"image_path": "reference"})["surfaces"].iloc[0]
     for c in ("plane_a", "plane_b", "plane_c"):
         assert fast[c] == pytest.approx(ref[c], rel=1e-12)
     assert fast.surface_png == ref.surface_png
@@ -132,8 +133,10 @@ def test_degenerate_trials_are_excluded(kind):
         tables["images"].loc[0, "encoded"] = b"not a png"
     if kind == "missing_depth":
         tables["images"] = tables["images"][tables["images"]["kind"] == "rgb"]
-    out = surface.run(tables, {})
+    out = first_frame.run(tables, {})
     assert out["surfaces"].empty
     ex = out["exclusions"]
-    assert len(ex) == 1 and ex["trial_id"].iloc[0] == "subject1_banana/1"
+    assert (ex["trial_id"] == "subject1_banana/1").all()
     assert ex["rule"].iloc[0] == ("no_plate" if kind in ("no_plate", "blank") else "no_image")
+    # without the blue plate the colour segmentation finds no food either; a bad image stops at the first rule
+    assert ex["rule"].tolist()[1:] == (["no_food_no_plate"] if kind in ("no_plate", "blank") else [])
