@@ -55,6 +55,8 @@ def _check_series(t: np.ndarray, name: str):
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
+    # Checks and outputs work on plain numpy columns, and every output is built once: pandas' per-call overhead on
+    # these small tables, not the arithmetic, is what a trial costs here.
     info = tables["raw_trial"].iloc[0]
     tid, path = info["trial_id"], info["path"]
     if info.get("duplicate_of", ""):
@@ -67,74 +69,83 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         return _exclusion(tid, path, p["rule"], file=p["file"], value=p["value"],
                           reason="; ".join(f"{r.rule}: {r.value}" for r in fatal.itertuples()))
 
-    poses, wrenches = tables["raw_poses"], tables["raw_wrenches"]
-    for name, df in (("poses", poses), ("wrenches", wrenches)):
-        values = df.drop(columns=[]).to_numpy(dtype=float)
+    series = {}  # name -> {column: float array}
+    for name in ("poses", "wrenches"):
+        df = tables[f"raw_{name}"]
+        values = df.to_numpy(dtype=float)
         if len(values) and not np.isfinite(values).all():
             r, c = np.argwhere(~np.isfinite(values))[0]
             return _exclusion(tid, path, "nan_value", value=f"{name} sample {r}, column {df.columns[c]}")
-        bad = _check_series(df["t"].to_numpy(dtype=float), name)
+        series[name] = dict(zip(df.columns, values.T))
+        bad = _check_series(series[name]["t"], name)
         if bad:
             return _exclusion(tid, path, bad[0], value=bad[1])
+    poses, wrenches = series["poses"], series["wrenches"]
 
-    for name, df in (("poses", poses), ("static transforms", tables["raw_static"])):
-        q = df[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)
+    static = tables["raw_static"]
+    static_values = np.column_stack([static[c].to_numpy(dtype=float) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
+    pose_q = np.column_stack([poses[c] for c in ("qx", "qy", "qz", "qw")])
+    for name, q in (("poses", pose_q), ("static transforms", static_values[:, 3:])):
         if len(q) and (np.linalg.norm(q, axis=1) < 1e-9).any():
             i = int(np.argmax(np.linalg.norm(q, axis=1) < 1e-9))
             return _exclusion(tid, path, "bad_quaternion", value=f"{name} row {i}: zero-norm quaternion")
 
-    static = tables["raw_static"]
-    have = set(static.loc[static["parent"] == params["static_parent"], "child"])
+    have = set(static["child"].to_numpy()[static["parent"].to_numpy() == params["static_parent"]])
     missing = [f for f in params["required_static_frames"] if f not in have]
     if missing:
         return _exclusion(tid, path, "missing_static_frame", value=",".join(missing))
-    if not np.isfinite(static[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)).all():
+    if not np.isfinite(static_values).all():
         return _exclusion(tid, path, "nan_value", value="static transforms")
 
     camera = tables["raw_camera"]
-    if len(camera) != 1 or not (camera[["fx", "fy", "width", "height"]].to_numpy(dtype=float) > 0).all():
+    cam = {c: camera[c].to_numpy(dtype=float) for c in ("width", "height", "fx", "fy", "cx", "cy")}
+    if len(camera) != 1 or not all(((cam[c] > 0) & np.isfinite(cam[c])).all() for c in ("fx", "fy", "width", "height")):
         return _exclusion(tid, path, "missing_camera", value=f"{len(camera)} intrinsics rows")
 
     images = tables["raw_images"]
-    first = {}
+    img = {c: images[c].to_numpy() for c in ("kind", "stamp", "t", "ref", "encoded", "width", "height", "error")}
+    first = {}  # kind -> row of its earliest image
     for kind in ("rgb", "depth"):
-        of_kind = images[images["kind"] == kind]
-        if of_kind.empty:
+        rows = np.flatnonzero(img["kind"] == kind)
+        if len(rows) == 0:
             return _exclusion(tid, path, "missing_image", value=kind)
-        row = of_kind.sort_values("stamp", kind="stable").iloc[0]
-        if row["error"] or row["encoded"] is None:
-            return _exclusion(tid, path, "unreadable_image", file=row["ref"], value=row["error"] or "no data")
-        first[kind] = row
+        i = rows[np.argmin(img["stamp"][rows])]  # the first of equal stamps, as a stable sort would give
+        if img["error"][i] or img["encoded"][i] is None:
+            return _exclusion(tid, path, "unreadable_image", file=img["ref"][i], value=img["error"][i] or "no data")
+        first[kind] = i
 
     # Robot fork-tip convention: R_robot = R_file * Rz(+90 deg); keep XYZ Euler too (the reference filters those).
-    rot = frames.robot_fork_rotation(Rotation.from_quat(poses[["qx", "qy", "qz", "qw"]].to_numpy(dtype=float)))
+    rot = frames.robot_fork_rotation(Rotation.from_quat(pose_q))
     q, e = rot.as_quat(), frames.xyz_euler(rot)
     pose_out = pd.DataFrame({
-        "trial_id": tid, "t": poses["t"].to_numpy(dtype=float),
-        "x": poses["x"].to_numpy(dtype=float), "y": poses["y"].to_numpy(dtype=float),
-        "z": poses["z"].to_numpy(dtype=float),
+        "trial_id": tid, "t": poses["t"], "x": poses["x"], "y": poses["y"], "z": poses["z"],
         "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3], "rx": e[:, 0], "ry": e[:, 1], "rz": e[:, 2],
     })
-    wrench_out = wrenches.astype(float).assign(trial_id=tid)[WRENCH_COLUMNS]
-    first_img_t = min(float(first["rgb"]["t"]), float(first["depth"]["t"]))
-    t_start = min(float(poses["t"].iloc[0]), float(wrenches["t"].iloc[0]), first_img_t)
-    t_end = max(float(poses["t"].iloc[-1]), float(wrenches["t"].iloc[-1]), float(images["t"].max()))
-    trial_row = pd.DataFrame([{
-        "trial_id": tid, "participant": int(info["participant"]), "food": normalise_food(info["food_raw"]),
-        "food_raw": info["food_raw"], "trial": int(info["trial"]), "source": info["source"], "path": path,
-        "n_poses": len(pose_out), "n_wrenches": len(wrench_out),
-        "n_rgb": int((images["kind"] == "rgb").sum()), "n_depth": int((images["kind"] == "depth").sum()),
-        "t_start": t_start, "t_end": t_end, "duration": t_end - t_start,
-        "warnings": "; ".join(f"{r.rule}: {r.value}" for r in problems.itertuples()) if len(problems) else "",
-    }])
-    static_out = static.assign(trial_id=tid)[["trial_id", "parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"]]
-    camera_out = camera.assign(trial_id=tid)[["trial_id", "width", "height", "fx", "fy", "cx", "cy"]].astype(
-        {"width": int, "height": int, "fx": float, "fy": float, "cx": float, "cy": float})
-    image_rows = pd.DataFrame([{
-        "trial_id": tid, "kind": k, "stamp": int(r["stamp"]), "t": float(r["t"]), "width": int(r["width"]),
-        "height": int(r["height"]), "encoded": bytes(r["encoded"]),
-    } for k, r in first.items()])
-    index = images.assign(trial_id=tid)[["trial_id", "kind", "stamp", "t", "ref"]].astype({"stamp": "int64",
-                                                                                         "t": float})
+    wrench_out = pd.DataFrame({"trial_id": tid, **{c: wrenches[c] for c in WRENCH_COLUMNS[1:]}})
+    first_img_t = min(float(img["t"][first["rgb"]]), float(img["t"][first["depth"]]))
+    t_start = min(float(poses["t"][0]), float(wrenches["t"][0]), first_img_t)
+    t_end = max(float(poses["t"][-1]), float(wrenches["t"][-1]), float(images["t"].max()))
+    trial_row = pd.DataFrame({
+        "trial_id": [tid], "participant": [int(info["participant"])], "food": [normalise_food(info["food_raw"])],
+        "food_raw": [info["food_raw"]], "trial": [int(info["trial"])], "source": [info["source"]], "path": [path],
+        "n_poses": [len(pose_out)], "n_wrenches": [len(wrench_out)],
+        "n_rgb": [int((img["kind"] == "rgb").sum())], "n_depth": [int((img["kind"] == "depth").sum())],
+        "t_start": [t_start], "t_end": [t_end], "duration": [t_end - t_start],
+        "warnings": ["; ".join(f"{r.rule}: {r.value}" for r in problems.itertuples()) if len(problems) else ""],
+    })
+    static_out = pd.DataFrame({"trial_id": tid, "parent": static["parent"].to_numpy(),
+                               "child": static["child"].to_numpy(),
+                               **dict(zip(["x", "y", "z", "qx", "qy", "qz", "qw"], static_values.T))})
+    camera_out = pd.DataFrame({"trial_id": tid, "width": camera["width"].astype(int).to_numpy(),
+                               "height": camera["height"].astype(int).to_numpy(),
+                               **{c: cam[c] for c in ("fx", "fy", "cx", "cy")}})
+    image_rows = pd.DataFrame({
+        "trial_id": tid, "kind": list(first), "stamp": [int(img["stamp"][i]) for i in first.values()],
+        "t": [float(img["t"][i]) for i in first.values()], "width": [int(img["width"][i]) for i in first.values()],
+        "height": [int(img["height"][i]) for i in first.values()],
+        "encoded": [bytes(img["encoded"][i]) for i in first.values()],
+    })
+    index = pd.DataFrame({"trial_id": tid, "kind": img["kind"], "stamp": images["stamp"].astype("int64").to_numpy(),
+                          "t": img["t"].astype(float), "ref": img["ref"]})
     return {"trials": trial_row, "poses": pose_out, "wrenches": wrench_out, "static_transforms": static_out,
             "camera": camera_out, "images": image_rows, "image_index": index}

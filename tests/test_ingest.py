@@ -124,3 +124,68 @@ def test_zero_norm_quaternion_is_an_exclusion_not_a_crash(synth_raw, tmp_path):
     tables["raw_poses"].loc[3, ["qx", "qy", "qz", "qw"]] = 0.0  # as an MCAP PoseStamped may carry
     out = ingest.run(tables, ingest.STAGE["params"])
     assert list(out) == ["exclusions"] and out["exclusions"].iloc[0]["rule"] == "bad_quaternion"
+
+
+def test_fast_and_careful_csv_paths_read_the_same_tables(synth_raw, tmp_path, monkeypatch):
+    """A clean CSV is parsed in one go straight to floats; anything unusual takes the careful cell-by-cell path that
+    names the problem. On clean files (here also with CRLF line ends and spaces after commas) both give the same
+    tables, value for value and dtype for dtype."""
+    from pipeline import raw
+    from pipeline.raw import csv_layout
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=2)
+    sub, trial = ids[1].split("/")
+    for f in (tmp_path / "raw" / sub).glob(f"{trial}_*.csv"):
+        f.write_bytes(f.read_bytes().replace(b",", b", ").replace(b"\n", b"\r\n"))
+    sources = raw.discover(tmp_path / "raw")
+    clean_csv, fast_files = csv_layout._clean_csv, []
+
+    def spy(*args, **kw):
+        fast_files.append(clean_csv(*args, **kw))
+        return fast_files[-1]
+
+    monkeypatch.setattr(csv_layout, "_clean_csv", spy)
+    csv_layout._camera_of.cache_clear()
+    fast = [raw.read(s) for s in sources]
+    # the fast path read every file: two trials' two CSVs and the shared intrinsics (parsed once)
+    assert len(fast_files) == 5 and all(f is not None for f in fast_files)
+    monkeypatch.setattr(csv_layout, "_clean_csv", lambda *a, **k: None)
+    csv_layout._camera_of.cache_clear()
+    careful = [raw.read(s) for s in sources]
+    for f, c in zip(fast, careful):
+        assert list(f) == list(c)
+        for name in f:
+            pd.testing.assert_frame_equal(f[name], c[name], check_exact=True)
+    assert len(fast[1]["raw_poses"]) > 0 and fast[1]["raw_problems"].empty
+
+
+def test_camera_intrinsics_edited_in_place_are_read_anew(synth_raw, tmp_path):
+    """The intrinsics file is parsed once per content, not once per path: an edit of the same size is seen."""
+    from pipeline import raw
+    copy_trials(synth_raw, tmp_path / "raw", n=1)
+    source = raw.discover(tmp_path / "raw")[0]
+    cam = tmp_path / "raw" / "camera_intrinsics.csv"
+    header, row = cam.read_text().splitlines()[:2]
+    fx = row.split(",")[4]
+    before = raw.read(source)["raw_camera"]
+    cam.write_text(f"{header}\n{row.replace(fx, fx[:-1] + ('1' if fx[-1] != '1' else '2'), 1)}\n")
+    after = raw.read(source)["raw_camera"]
+    assert len(cam.read_text()) == len(header) + len(row) + 2  # same size
+    assert after.at[0, "fx"] != before.at[0, "fx"]
+    after.loc[0, "fx"] = -1.0  # a caller's edit stays its own
+    assert raw.read(source)["raw_camera"].at[0, "fx"] == pd.to_numeric(cam.read_text().splitlines()[1].split(",")[4])
+    cam.write_text(f"{header}\n{row.replace(fx, 'abc', 1)}\n")
+    problems = raw.read(source)["raw_problems"]
+    assert list(problems["rule"]) == ["non_numeric"] and "camera_intrinsics" in problems.iloc[0]["file"]
+
+
+def test_infinite_intrinsics_are_an_exclusion(synth_raw, tmp_path):
+    from pipeline import raw
+    from stages import ingest
+    copy_trials(synth_raw, tmp_path / "raw", n=1)
+    cam = tmp_path / "raw" / "camera_intrinsics.csv"
+    header, row = cam.read_text().splitlines()[:2]
+    cells = row.split(",")
+    cells[header.split(",").index("Width")] = "inf"
+    cam.write_text(f"{header}\n{','.join(cells)}\n")
+    out = ingest.run(raw.read(raw.discover(tmp_path / "raw")[0]), dict(ingest.STAGE["params"]))
+    assert out["exclusions"]["rule"].tolist() == ["missing_camera"] and "trials" not in out

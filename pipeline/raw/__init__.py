@@ -14,8 +14,9 @@ report what they could not parse; the ingest stage (stages/ingest.py) decides wh
     raw_static    parent, child, x, y, z, qx, qy, qz, qw
     raw_camera    frame_id, width, height, fx, fy, cx, cy     (0 or 1 row)
     raw_images    kind ("rgb" | "depth"), stamp (int64 as on disk / in the header, ns for MCAP), t (UNIX s),
-                  ref (file path or "topic@log_time"), png (bytes: lossless PNG of the decoded image, OpenCV channel
-                  order BGR for colour, uint16 mm for depth; only for the first image of each kind, else None),
+                  ref (file path or "topic@log_time"), encoded (bytes that cv2.imdecode reads: the file or
+                  CompressedImage bytes as recorded, or a lossless PNG of raw Image pixels; BGR colour, uint16 mm
+                  depth; only for the first image of each kind, else None),
                   width, height, error (str, "" when fine)
     raw_problems  file, rule, value, fatal (bool)    everything the reader could not read as expected
 

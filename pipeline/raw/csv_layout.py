@@ -5,6 +5,7 @@ RAW/camera_intrinsics.csv, RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {tr
 """
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -90,19 +91,53 @@ def _numeric(cells: np.ndarray, path: Path, problems: _Problems) -> np.ndarray:
     return num
 
 
-def _wrenches_poses(path: Path, problems: _Problems):
-    cells = _read_text_csv(path, WRENCH_POSE_HEADER, 13, problems)
-    if cells is None:
-        return None, None
-    filled = cells != ""
+def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFrame | None:
+    """Fast path for a file exactly as expected: its data rows, every column but text_cols parsed as float (NaN only
+    where empty). None for anything unusual (missing or empty file, header, column count, a cell that is not a
+    number, ...): the careful path (_read_text_csv, _numeric) then finds and reports it. Both paths parse numbers with
+    pandas' own float parser, so a clean file gives the same numbers either way."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            first = f.readline()
+        names = first.rstrip("\r\n").split(",")
+        if '"' in first or len(names) != ncols or names[0].strip() != header:
+            return None
+        if text_cols:  # per-column options cost a little more, so only when needed
+            dtype = {j: object if j in text_cols else float for j in range(ncols)}
+            na_values = {j: [""] for j in range(ncols) if j not in text_cols}
+        else:
+            dtype, na_values = float, [""]
+        df = pd.read_csv(path, header=None, skiprows=1, skipinitialspace=True, keep_default_na=False,
+                         na_values=na_values, dtype=dtype)
+    except Exception:  # any problem at all: the careful path names it
+        return None
+    return df if df.shape[1] == ncols else None
+
+
+def _row_kinds(filled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(is_wrench, is_pose) per row: all six wrench cells and no pose cell filled, or the other way round."""
     w_full, w_empty = filled[:, 1:7].all(axis=1), ~filled[:, 1:7].any(axis=1)
     p_full, p_empty = filled[:, 7:13].all(axis=1), ~filled[:, 7:13].any(axis=1)
-    is_wrench, is_pose = w_full & p_empty, p_full & w_empty
-    neither = ~(is_wrench | is_pose)
-    if neither.any():
-        i = int(np.argmax(neither))
-        problems.add(path, "row_neither_wrench_nor_pose", f"line {i + 2}: {','.join(cells[i])}")
-    num = _numeric(cells, path, problems)
+    return w_full & p_empty, p_full & w_empty
+
+
+def _wrenches_poses(path: Path, problems: _Problems):
+    clean = _clean_csv(path, WRENCH_POSE_HEADER, 13)
+    num = None if clean is None else clean.to_numpy(dtype=float)
+    if num is not None:
+        is_wrench, is_pose = _row_kinds(~np.isnan(num))
+        if not (is_wrench | is_pose).all():
+            num = None  # the careful path reports the row
+    if num is None:
+        cells = _read_text_csv(path, WRENCH_POSE_HEADER, 13, problems)
+        if cells is None:
+            return None, None
+        is_wrench, is_pose = _row_kinds(cells != "")
+        neither = ~(is_wrench | is_pose)
+        if neither.any():
+            i = int(np.argmax(neither))
+            problems.add(path, "row_neither_wrench_nor_pose", f"line {i + 2}: {','.join(cells[i])}")
+        num = _numeric(cells, path, problems)
     wrenches = pd.DataFrame(num[is_wrench][:, :7], columns=["t"] + WRENCH_COLS)
     p = num[is_pose]
     q = frames.rotation_from_file_euler(p[:, 10], p[:, 11], p[:, 12]).as_quat() if len(p) else np.zeros((0, 4))
@@ -112,29 +147,57 @@ def _wrenches_poses(path: Path, problems: _Problems):
 
 def _static(path: Path, problems: _Problems) -> pd.DataFrame:
     cols = ["parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"]
-    cells = _read_text_csv(path, STATIC_HEADER, 8, problems)
-    if cells is None:
-        return pd.DataFrame(columns=cols)
-    num = _numeric(cells[:, 2:], path, problems)
+    clean = _clean_csv(path, STATIC_HEADER, 8, text_cols=(0, 1))
+    if clean is not None:  # an empty numeric cell is NaN on both paths, and not reported here (ingest excludes it)
+        parent, child, num = clean[0].to_numpy(), clean[1].to_numpy(), clean.iloc[:, 2:].to_numpy(dtype=float)
+    else:
+        cells = _read_text_csv(path, STATIC_HEADER, 8, problems)
+        if cells is None:
+            return pd.DataFrame(columns=cols)
+        parent, child, num = cells[:, 0], cells[:, 1], _numeric(cells[:, 2:], path, problems)
     q = frames.rotation_from_file_euler(num[:, 3], num[:, 4], num[:, 5]).as_quat() if len(num) else np.zeros((0, 4))
     return pd.DataFrame({
-        "parent": [str(c).strip() for c in cells[:, 0]], "child": [str(c).strip() for c in cells[:, 1]],
+        "parent": [str(c).strip() for c in parent], "child": [str(c).strip() for c in child],
         "x": num[:, 0], "y": num[:, 1], "z": num[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3],
     })
 
 
 def _camera(path: Path, problems: _Problems) -> pd.DataFrame:
+    """The intrinsics, parsed once per process for each content of the file (one file serves every trial)."""
+    try:
+        content = path.read_bytes()
+    except OSError:
+        return _read_camera(path, problems)  # reports the missing file
+    frame, found = _camera_of(str(path), content)
+    problems.extend(dict(p) for p in found)
+    return frame.copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _camera_of(path: str, content: bytes) -> tuple[pd.DataFrame, tuple]:
+    # content is the cache key only: the same bytes at the same path give the same table and problems.
+    problems = _Problems()
+    return _read_camera(Path(path), problems), tuple(problems)
+
+
+def _read_camera(path: Path, problems: _Problems) -> pd.DataFrame:
     cols = ["frame_id", "width", "height", "fx", "fy", "cx", "cy"]
-    cells = _read_text_csv(path, INTRINSICS_HEADER, 8, problems)
-    if cells is None or len(cells) == 0:
-        if cells is not None:
-            problems.add(path, "no_intrinsics_row")
-        return pd.DataFrame(columns=cols)
-    row = cells[0]
-    vals = pd.to_numeric(row[[1, 2, 4, 5, 6, 7]], errors="coerce").astype(float)
-    if np.isnan(vals).any():
-        problems.add(path, "non_numeric", ",".join(row))
-    return pd.DataFrame([{"frame_id": str(row[0]).strip(), "width": vals[0], "height": vals[1], "fx": vals[2],
+    clean = _clean_csv(path, INTRINSICS_HEADER, 8, text_cols=(0, 3))
+    vals = clean.iloc[0, [1, 2, 4, 5, 6, 7]].to_numpy(dtype=float) if clean is not None and len(clean) else None
+    if vals is not None and not np.isnan(vals).any():
+        frame_id = clean.iat[0, 0]
+    else:  # the careful path reports a missing row or a cell that is not a number
+        cells = _read_text_csv(path, INTRINSICS_HEADER, 8, problems)
+        if cells is None or len(cells) == 0:
+            if cells is not None:
+                problems.add(path, "no_intrinsics_row")
+            return pd.DataFrame(columns=cols)
+        row = cells[0]
+        vals = pd.to_numeric(row[[1, 2, 4, 5, 6, 7]], errors="coerce").astype(float)
+        if np.isnan(vals).any():
+            problems.add(path, "non_numeric", ",".join(row))
+        frame_id = row[0]
+    return pd.DataFrame([{"frame_id": str(frame_id).strip(), "width": vals[0], "height": vals[1], "fx": vals[2],
                           "fy": vals[3], "cx": vals[4], "cy": vals[5]}])
 
 
@@ -171,33 +234,36 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
     if not img_dir.is_dir():
         problems.add(img_dir, "missing_image_dir")
         return pd.DataFrame(columns=cols)
-    rows = []
+    found = []  # (kind, stamp, file name)
     for f in img_dir.iterdir():
         if (m := IMAGE_FILE.match(f.name)):
-            rows.append({"kind": "rgb" if m.group(2).startswith("rgb") else "depth", "stamp": int(m.group(1)),
-                         "ref": f"{rel}/{f.name}", "path": f})
-    if not rows:
+            found.append(("rgb" if m.group(2).startswith("rgb") else "depth", int(m.group(1)), f.name))
+    if not found:
         return pd.DataFrame(columns=cols)
-    df = pd.DataFrame(rows).sort_values(["kind", "stamp"], kind="stable").reset_index(drop=True)
-    unit = stem_unit(df["stamp"].to_numpy(), t_ref)
-    df["t"] = df["stamp"].to_numpy(dtype=float) * unit
-    df["encoded"], df["width"], df["height"], df["error"] = None, 0, 0, ""
+    found.sort(key=lambda r: (r[0], r[1]))  # stable: ties keep the directory's order
+    kinds, stamps, names = (list(c) for c in zip(*found))
+    n = len(found)
+    encoded, width, height, error = [None] * n, [0] * n, [0] * n, [""] * n
     for kind, flag in (("rgb", cv2.IMREAD_COLOR), ("depth", cv2.IMREAD_UNCHANGED)):
-        idx = df.index[df["kind"] == kind]
-        if len(idx) == 0:
+        if kind not in kinds:
             continue
-        i = idx[0]  # only the first image of each kind is used downstream, so only it is decoded
+        i = kinds.index(kind)  # only the first image of each kind is used downstream, so only it is decoded
         # The file's own bytes are kept (JPEG for colour, PNG for depth): decoding them gives these very pixels, and
         # re-encoding would cost more than the whole decode (a 640x480 JPEG decodes in ~1.3 ms, its PNG in ~4.6 ms).
-        data = _read_bytes(df.at[i, "path"])
+        data = _read_bytes(img_dir / names[i])
         img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8), flag)
         if img is None:
-            df.at[i, "error"] = "cannot decode"
+            error[i] = "cannot decode"
         elif kind == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
-            df.at[i, "error"] = f"depth is {img.dtype} with {img.ndim} dims, expected uint16 2-D"
+            error[i] = f"depth is {img.dtype} with {img.ndim} dims, expected uint16 2-D"
         else:
-            df.at[i, "encoded"], df.at[i, "height"], df.at[i, "width"] = data, img.shape[0], img.shape[1]
-    return df[cols]
+            encoded[i], height[i], width[i] = data, img.shape[0], img.shape[1]
+    stamp = pd.Series(stamps).to_numpy()  # the dtype pandas gives a column of Python ints (int64)
+    unit = stem_unit(stamp, t_ref)
+    return pd.DataFrame({
+        "kind": kinds, "stamp": stamp, "t": stamp.astype(float) * unit, "ref": [f"{rel}/{x}" for x in names],
+        "encoded": pd.Series(encoded, dtype=object), "width": width, "height": height, "error": error,
+    })
 
 
 def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
