@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from stages.common.tables import matrix, one_row
 from stages.common.schema import normalise_food
 from stages.common.exclusions import trial_exclusion
 
@@ -52,50 +53,55 @@ def tracking_stats(t: np.ndarray, start: float, end: float) -> tuple[float, floa
 def _manual_match(trial, manual: pd.DataFrame):
     if manual is None or manual.empty:
         return None
-    # compared as text so that a malformed list row matches nothing instead of raising
-    hit = manual[(manual["participant"].astype(str).str.strip() == str(int(trial["participant"])))
-                 & (manual["food"].map(normalise_food) == normalise_food(trial.get("food_raw", trial["food"])))
-                 & (manual["trial"].astype(str).str.strip() == str(int(trial["trial"])))]
-    return None if hit.empty else str(hit["reason"].iloc[0])
+    # compared as text so that a malformed list row matches nothing instead of raising (the list is a few rows)
+    want = (str(int(trial["participant"])), normalise_food(trial.get("food_raw", trial["food"])),
+            str(int(trial["trial"])))
+    columns = (manual[c].to_numpy() for c in ("participant", "food", "trial", "reason"))
+    for participant, food, number, reason in zip(*columns):
+        if (str(participant).strip(), normalise_food(food), str(number).strip()) == want:
+            return str(reason)
+    return None
+
+
+def _none() -> pd.DataFrame:
+    return pd.DataFrame(columns=COLUMNS)  # built only when needed: an empty frame costs more than a row
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     trial = tables["trials"].iloc[0]
-    none = pd.DataFrame(columns=COLUMNS)
 
     reason = _manual_match(trial, tables.get("manual_exclusions"))
     if reason is not None:
-        return {"accepted": none, "exclusions": trial_exclusion(trial, "manual", "listed", "", reason)}
+        return {"accepted": _none(), "exclusions": trial_exclusion(trial, "manual", "listed", "", reason)}
 
     static = tables["static_transforms"]
-    rows = static[static["parent"] == params["static_parent"]]
-    finite = np.isfinite(rows[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(dtype=float)).all(axis=1)
-    have = set(rows.loc[finite, "child"])
+    finite = np.isfinite(matrix(static, ["x", "y", "z", "qx", "qy", "qz", "qw"])).all(axis=1)
+    have = set(static["child"].to_numpy()[(static["parent"].to_numpy() == params["static_parent"]) & finite])
     missing = [f for f in params["required_static_frames"] if f not in have]
     if missing:
-        return {"accepted": none, "exclusions": trial_exclusion(trial, "missing_static_frame", ",".join(missing), "present",
-                                                     "stationary object poses (camera, mouth) not recorded")}
+        return {"accepted": _none(), "exclusions": trial_exclusion(
+            trial, "missing_static_frame", ",".join(missing), "present",
+            "stationary object poses (camera, mouth) not recorded")}
 
     seg = tables["segments"]
     if seg.empty:
-        return {"accepted": none}  # excluded upstream, which wrote its row
-    s = seg.iloc[0]
+        return {"accepted": _none()}  # excluded upstream, which wrote its row
     t = np.sort(tables["poses"]["t"].to_numpy(dtype=float))
-    rate, gap = tracking_stats(t, float(s["t_action_start"]), float(s["t_action_end"]))
+    rate, gap = tracking_stats(t, float(seg["t_action_start"].iloc[0]), float(seg["t_action_end"].iloc[0]))
     min_rate = params["min_rate_fraction"] * params["expected_hz"]
     max_gap = params["max_gap_samples"] / params["expected_hz"]
     if not np.isfinite(gap):
-        return {"accepted": none, "exclusions": trial_exclusion(trial, "tracking_gap", "no poses in the action", max_gap,
-                                                     "no fork-tip poses during the action")}
+        return {"accepted": _none(), "exclusions": trial_exclusion(
+            trial, "tracking_gap", "no poses in the action", max_gap, "no fork-tip poses during the action")}
     if rate <= min_rate:
-        return {"accepted": none, "exclusions": trial_exclusion(
+        return {"accepted": _none(), "exclusions": trial_exclusion(
             trial, "tracking_rate", f"{rate:.6g}", min_rate,
             f"fork-tip tracking lost: mean pose rate {rate:.3g} Hz <= {min_rate:g} Hz over the action")}
     if gap >= max_gap:
-        return {"accepted": none, "exclusions": trial_exclusion(
+        return {"accepted": _none(), "exclusions": trial_exclusion(
             trial, "tracking_gap", f"{gap:.6g}", max_gap,
             f"fork-tip tracking lost for {gap:.3g} s >= {max_gap:g} s during the action")}
-    out = pd.DataFrame([{"trial_id": trial["trial_id"], "participant": int(trial["participant"]),
-                         "food": trial["food"], "trial": int(trial["trial"]), "path": str(trial.get("path", "")),
-                         "action_pose_rate": rate, "max_pose_gap": gap}])
-    return {"accepted": out[COLUMNS]}
+    row = {"trial_id": trial["trial_id"], "participant": int(trial["participant"]), "food": trial["food"],
+           "trial": int(trial["trial"]), "path": str(trial.get("path", "")),
+           "action_pose_rate": rate, "max_pose_gap": gap}
+    return {"accepted": one_row(row, COLUMNS)}

@@ -25,6 +25,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames, schema
+from stages.common.tables import matrix, one_row, sort_order
 from stages.common.exclusions import trial_exclusion
 
 STAGE = {
@@ -50,12 +51,12 @@ def _max_norm(values: np.ndarray, t: np.ndarray, lo: float, hi: float) -> float:
     return float(np.linalg.norm(values[inside], axis=1).max()) if inside.any() else float("nan")
 
 
-def _target_food(food: pd.DataFrame, p_contact: np.ndarray) -> pd.Series:
-    flagged = food[food["is_target"].astype(bool)] if "is_target" in food else food.iloc[:0]
+def _target_food(food: pd.DataFrame, p_contact: np.ndarray) -> int:
+    """Row of the target item: the first flagged is_target, else the item whose origin is nearest the tip."""
+    flagged = np.flatnonzero(food["is_target"].to_numpy().astype(bool)) if "is_target" in food else []
     if len(flagged):
-        return flagged.iloc[0]
-    d = np.linalg.norm(food[["x", "y", "z"]].to_numpy(dtype=float) - p_contact, axis=1)
-    return food.iloc[int(np.argmin(d))]
+        return int(flagged[0])
+    return int(np.argmin(np.linalg.norm(matrix(food, ["x", "y", "z"]) - p_contact, axis=1)))
 
 
 def fit_point(T: np.ndarray, seg: pd.Series, T_world_food: np.ndarray, wrench_t: np.ndarray, forces: np.ndarray,
@@ -95,32 +96,38 @@ def fit_point(T: np.ndarray, seg: pd.Series, T_world_food: np.ndarray, wrench_t:
     return dict(zip(schema.SCHEMA_COLUMNS, (float(v) for v in values)))
 
 
+def _none() -> pd.DataFrame:
+    return pd.DataFrame(columns=COLUMNS)  # built only when needed: an empty frame costs more than a row
+
+
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     trial = tables["trials"].iloc[0]
-    none = pd.DataFrame(columns=COLUMNS)
-    seg_t, sp, food = tables["segments"], tables["smoothed_poses"].sort_values("i"), tables["food_frames"]
+    seg_t, sp, food = tables["segments"], tables["smoothed_poses"], tables["food_frames"]
     if seg_t.empty or sp.empty:
-        return {"schema_points": none, "exclusions": trial_exclusion(trial, "not_segmented", "", "",
+        return {"schema_points": _none(), "exclusions": trial_exclusion(trial, "not_segmented", "", "",
                                                                 "accepted but without segments or poses")}
     seg = seg_t.iloc[0]
     for col, what in (("pose_contact", "contact"), ("pose_extraction", "extraction")):
         if int(seg[col]) < 0:
-            return {"schema_points": none, "exclusions": trial_exclusion(
+            return {"schema_points": _none(), "exclusions": trial_exclusion(
                 trial, "no_pose_after", what, "", f"no fork-tip sample after the {what} time")}
     if food.empty:
-        return {"schema_points": none, "exclusions": trial_exclusion(trial, "no_food_frame", "0 items", "",
+        return {"schema_points": _none(), "exclusions": trial_exclusion(trial, "no_food_frame", "0 items", "",
                                                                 "no food frame (not even the plate fallback)")}
 
-    rot = frames.from_xyz_euler(sp[["rx", "ry", "rz"]].to_numpy(dtype=float))
-    T = frames.make_transforms(sp[["x", "y", "z"]].to_numpy(dtype=float), rot)
-    target = _target_food(food, T[int(seg["pose_contact"]), :3, 3])
-    food_rot = Rotation.from_quat([[float(target[c]) for c in ("qx", "qy", "qz", "qw")]])
-    food_xyz = np.array([float(target[c]) for c in ("x", "y", "z")])
+    order = sort_order(sp["i"].to_numpy())  # sample order, nearly always already so
+    rot = frames.from_xyz_euler(matrix(sp, ["rx", "ry", "rz"], order=order))
+    T = frames.make_transforms(matrix(sp, ["x", "y", "z"], order=order), rot)
+    k = _target_food(food, T[int(seg["pose_contact"]), :3, 3])
+    food_rot = Rotation.from_quat(matrix(food, ["qx", "qy", "qz", "qw"])[k:k + 1])
+    food_xyz = matrix(food, ["x", "y", "z"])[k]
     T_world_food = frames.make_transforms(food_xyz[None], food_rot)[0]
 
-    w = tables["wrenches"].sort_values("t", kind="stable")
-    point = fit_point(T, seg, T_world_food, w["t"].to_numpy(dtype=float), w[["fx", "fy", "fz"]].to_numpy(dtype=float),
-                      w[["tx", "ty", "tz"]].to_numpy(dtype=float), params)
+    w = tables["wrenches"]
+    w_t = w["t"].to_numpy(dtype=float)
+    order = sort_order(w_t)  # time order (stable), nearly always already so
+    point = fit_point(T, seg, T_world_food, w_t[order], matrix(w, ["fx", "fy", "fz"], order=order),
+                      matrix(w, ["tx", "ty", "tz"], order=order), params)
     t0 = float(trial["t_start"])
     row = {
         "trial_id": trial["trial_id"], "Save Timestamp": t0, "Participant": int(trial["participant"]),
@@ -133,6 +140,6 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     }
     bad = [c for c in CHECKED if not np.isfinite(row[c])]
     if bad:
-        return {"schema_points": none, "exclusions": trial_exclusion(
+        return {"schema_points": _none(), "exclusions": trial_exclusion(
             trial, "non_finite_schema", ",".join(bad), "finite", f"NaN or inf in {len(bad)} schema column(s)")}
-    return {"schema_points": pd.DataFrame([row])[COLUMNS]}
+    return {"schema_points": one_row(row, COLUMNS)}

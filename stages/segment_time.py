@@ -52,6 +52,7 @@ from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames
+from stages.common.tables import matrix, one_row, sort_order
 from stages.common.vision import decode_png
 from stages.common.exclusions import trial_exclusion
 
@@ -88,14 +89,19 @@ COLUMNS = [
 ]
 
 
+def static_transforms(static: pd.DataFrame, parent: str, children) -> list[np.ndarray | None]:
+    """world <- child (4, 4) for each child, from its first static_transforms row (None when it has none)."""
+    parents, kids = static["parent"].to_numpy(), static["child"].to_numpy()
+    xyz, quat = matrix(static, ["x", "y", "z"]), matrix(static, ["qx", "qy", "qz", "qw"])
+    out = []
+    for child in children:
+        k = np.flatnonzero((parents == parent) & (kids == child))[:1]
+        out.append(frames.make_transforms(xyz[k], Rotation.from_quat(quat[k]))[0] if len(k) else None)
+    return out
+
+
 def static_transform(static: pd.DataFrame, parent: str, child: str) -> np.ndarray | None:
-    """world <- child (4, 4) from the static_transforms table, or None when missing."""
-    rows = static[(static["parent"] == parent) & (static["child"] == child)]
-    if rows.empty:
-        return None
-    r = rows.iloc[0]
-    rot = Rotation.from_quat([[float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]])
-    return frames.make_transforms([[float(r["x"]), float(r["y"]), float(r["z"])]], rot)[0]
+    return static_transforms(static, parent, [child])[0]
 
 
 def fork_surface_distance(pos: np.ndarray, T_world_camera: np.ndarray, camera: dict, plate: tuple,
@@ -203,37 +209,40 @@ def _decode_depth(png) -> np.ndarray | None:
     return img if img is not None and img.ndim == 2 else None
 
 
+def _empty() -> dict:
+    return {"segments": pd.DataFrame(columns=COLUMNS)}  # built only when needed: it costs more than a row
+
+
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     trial = tables["trials"].iloc[0]
-    empty = {"segments": pd.DataFrame(columns=COLUMNS)}
-    sp = tables["smoothed_poses"].sort_values("i")
+    sp = tables["smoothed_poses"]
     static = tables["static_transforms"]
-    T_wc = static_transform(static, params["parent_frame"], params["camera_frame"])
-    T_wm = static_transform(static, params["parent_frame"], params["mouth_frame"])
+    T_wc, T_wm = static_transforms(static, params["parent_frame"], [params["camera_frame"], params["mouth_frame"]])
     if T_wc is None or T_wm is None or sp.empty:
-        return empty  # the exclude stage records missing static frames; smooth records missing poses
+        return _empty()  # the exclude stage records missing static frames; smooth records missing poses
     surfaces = tables["surfaces"]
     if surfaces.empty or tables["camera"].empty:
-        return empty  # the surface stage (or ingest) excluded this trial and wrote its row
+        return _empty()  # the surface stage (or ingest) excluded this trial and wrote its row
     surf = surfaces.iloc[0]
     if not bool(surf["plate_found"]):
-        return {**empty, "exclusions": trial_exclusion(trial, "plate_not_found", "no circle", "",
+        return {**_empty(), "exclusions": trial_exclusion(trial, "plate_not_found", "no circle", "",
                                                   "no plate circle in the first colour image")}
     surface_mm = _decode_depth(surf["surface_png"])
     if surface_mm is None:
-        return {**empty, "exclusions": trial_exclusion(trial, "no_surface", "unreadable surface_png", "",
+        return {**_empty(), "exclusions": trial_exclusion(trial, "no_surface", "unreadable surface_png", "",
                                                   "surface depth image missing or unreadable")}
     cam = tables["camera"].iloc[0]
     window = int(params["expected_hz"] / params["window_hz"])
 
-    t_abs = sp["t"].to_numpy(dtype=float)
-    pos = sp[["x", "y", "z"]].to_numpy(dtype=float)
-    raw = sp[["raw_x", "raw_y", "raw_z"]].to_numpy(dtype=float)
+    order = sort_order(sp["i"].to_numpy())  # sample order, nearly always already so
+    t_abs = sp["t"].to_numpy(dtype=float)[order]
+    pos = matrix(sp, ["x", "y", "z"], order=order)
+    raw = matrix(sp, ["raw_x", "raw_y", "raw_z"], order=order)
     mouth_dist = np.linalg.norm(raw - T_wm[:3, 3], axis=1)   # |T_mouth^-1 p| = |p - mouth origin|
     plate = (float(surf["plate_u"]), float(surf["plate_v"]), float(surf["plate_r"]))
     surf_idx, surf_dist = fork_surface_distance(pos, T_wc, cam, plate, surface_mm, window)
     if len(surf_idx) == 0:
-        return {**empty, "exclusions": trial_exclusion(
+        return {**_empty(), "exclusions": trial_exclusion(
             trial, "never_over_plate", 0, "> 0 samples",
             "the fork tip never projects into the plate circle with a valid depth (never picked up the fork)")}
 
@@ -269,4 +278,4 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         "contact_distance": seg["contact_distance"], "n_surface_samples": int(len(surf_idx)),
         "warnings": "; ".join(warnings),
     }
-    return {"segments": pd.DataFrame([row])[COLUMNS]}
+    return {"segments": one_row(row, COLUMNS)}

@@ -22,6 +22,7 @@ import pandas as pd
 from scipy.ndimage import median_filter
 
 from stages.common import frames
+from stages.common.tables import matrix, sort_order
 
 STAGE = {
     "name": "smooth",
@@ -49,31 +50,47 @@ def smooth_pose_arrays(xyz: np.ndarray, euler: np.ndarray, window: int, threshol
     ang = np.array(euler, dtype=float, copy=True)
     ang[:, 0] = frames.unwrap_jumps(ang[:, 0], threshold)
     ang[:, 2] = frames.unwrap_jumps(ang[:, 2], threshold)
-    # size (window, 1): each column on its own, exactly one 1-D median_filter per coordinate
-    return (median_filter(np.asarray(xyz, dtype=float), size=(window, 1)),
-            median_filter(ang, size=(window, 1)))
+    return median_columns(np.asarray(xyz, dtype=float), window), median_columns(ang, window)
+
+
+def median_columns(a: np.ndarray, window: int) -> np.ndarray:
+    """median_filter(a, size=(window, 1)): each column on its own, exactly one 1-D median filter per coordinate.
+
+    scipy's 1-D routine (taken for 1-D input) is ~5x faster than the n-D one, and picks the same sample except on
+    a tie of 0.0 with -0.0 or around NaN: a column holding either keeps the n-D call, so results never depend on it.
+    """
+    out = np.empty_like(a)
+    for k in range(a.shape[1]):  # the coordinates, not the samples
+        col = np.ascontiguousarray(a[:, k])
+        if np.isnan(col).any() or np.signbit(col[col == 0]).any():
+            out[:, k] = median_filter(col[:, None], size=(window, 1))[:, 0]
+        else:
+            out[:, k] = median_filter(col, size=window)
+    return out
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     trial_id = tables["trials"]["trial_id"].iloc[0]
-    poses = tables["poses"].sort_values("t", kind="stable")
+    poses = tables["poses"]
     if poses.empty:
         return {"smoothed_poses": pd.DataFrame(columns=COLUMNS),
                 "exclusions": pd.DataFrame([{"trial_id": trial_id, "rule": "no_poses",
                                              "file": _path(tables), "value": "0", "threshold": "",
                                              "reason": "no fork-tip poses to smooth"}])}
-    xyz = poses[["x", "y", "z"]].to_numpy(dtype=float)
-    euler = poses[["rx", "ry", "rz"]].to_numpy(dtype=float)
+    t = poses["t"].to_numpy(dtype=float)
+    order = sort_order(t)  # time order (stable), nearly always already so
+    t = t[order]
+    xyz, euler = matrix(poses, ["x", "y", "z"], order=order), matrix(poses, ["rx", "ry", "rz"], order=order)
     sx, se = smooth_pose_arrays(xyz, euler, window_samples(params), params["continuity_threshold"])
     q = frames.from_xyz_euler(se).as_quat()
-    out = pd.DataFrame({
-        "trial_id": trial_id, "i": np.arange(len(poses)), "t": poses["t"].to_numpy(dtype=float),
+    out = pd.DataFrame({  # in COLUMNS order
+        "trial_id": trial_id, "i": np.arange(len(t)), "t": t,
         "x": sx[:, 0], "y": sx[:, 1], "z": sx[:, 2], "rx": se[:, 0], "ry": se[:, 1], "rz": se[:, 2],
         "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3],
         "raw_x": xyz[:, 0], "raw_y": xyz[:, 1], "raw_z": xyz[:, 2],
         "raw_rx": euler[:, 0], "raw_ry": euler[:, 1], "raw_rz": euler[:, 2],
     })
-    return {"smoothed_poses": out[COLUMNS]}
+    return {"smoothed_poses": out}
 
 
 def _path(tables) -> str:

@@ -403,3 +403,48 @@ def test_report_draws_sampled_trials_and_counts(tmp_path):
     row = cat["schema_points"].iloc[0]
     assert pred["t"].iloc[0] == row["Action_Start_Time"]
     assert pred["t"].iloc[-1] == pytest.approx(row["Action_End_Time"], abs=1e-9)
+
+
+def test_rows_out_of_order_give_the_same_outputs():
+    """The stages skip sorting inputs that are already in order; shuffled inputs still give exactly the same tables."""
+    tables = make_trial(seed=1, dropout=(3.0, 0.3))
+    want = run_chain(tables)
+    assert [list(want[n].columns) for n in ("smoothed_poses", "segments", "accepted", "schema_points")] == [
+        smooth.COLUMNS, segment_time.COLUMNS, exclude.COLUMNS, fit_schema.COLUMNS]
+    rng = np.random.default_rng(0)
+    shuffle = {k: tables[k].iloc[rng.permutation(len(tables[k]))].reset_index(drop=True)
+               for k in ("poses", "wrenches")}
+    got = run_chain({**tables, **shuffle})
+    for name in ("smoothed_poses", "segments", "accepted", "schema_points"):
+        pd.testing.assert_frame_equal(got[name], want[name], check_exact=True)
+    # smoothed poses out of order, straight into the stages that read them
+    sp = want["smoothed_poses"]
+    sp = sp.iloc[rng.permutation(len(sp))].reset_index(drop=True)
+    seg = segment_time.run({**{k: want[k] for k in segment_time.STAGE["inputs"]}, "smoothed_poses": sp},
+                           params_of(segment_time))["segments"]
+    pd.testing.assert_frame_equal(seg, want["segments"], check_exact=True)
+    pts = fit_schema.run({**{k: want[k] for k in fit_schema.STAGE["inputs"]}, "smoothed_poses": sp,
+                          "wrenches": shuffle["wrenches"]}, params_of(fit_schema))["schema_points"]
+    pd.testing.assert_frame_equal(pts, want["schema_points"], check_exact=True)
+
+
+def test_median_columns_is_the_two_d_filter_bit_for_bit():
+    """smooth's per-column fast path picks exactly the samples of median_filter(size=(w, 1)), even -0.0 and NaN."""
+    rng = np.random.default_rng(11)
+    for k in range(120):
+        n = int(rng.integers(1, 300))
+        a = rng.normal(size=(n, 3)) if k % 2 else rng.choice([0.0, -0.0, 1.0, -2.0, np.inf, np.nan], size=(n, 3))
+        for w in (1, 2, 16):
+            want, got = median_filter(a, size=(w, 1)), smooth.median_columns(a, w)
+            np.testing.assert_array_equal(got, want)
+            assert (np.signbit(got) == np.signbit(want)).all()
+
+
+def test_manual_list_rows_compare_as_text():
+    """Manual rows match on stripped text and normalised food names; the first match wins; odd rows never raise."""
+    manual = pd.DataFrame({"participant": ["2", None, " 1 ", "1"], "food": ["bagel", "bagel", "Bagels ", "bagel"],
+                           "trial": [1, 1, " 1", 1],
+                           "reason": ["other participant", "no participant", "first", "second"]})
+    out = run_chain(make_trial(seed=0, participant=1, food="bagel", trial=1), manual=manual)
+    assert out["accepted"].empty and out["exclusions"][["rule", "reason"]].values.tolist() == [["manual", "first"]]
+    assert len(run_chain(make_trial(seed=0, participant=1, food="bagel", trial=2), manual=manual)["accepted"]) == 1

@@ -1,21 +1,48 @@
-"""Per-trial access to whole tables: split a table by trial_id, and build an output table from row dicts.
+"""Cheap access to the per-trial tables stages receive, for the per-trial stages.
 
-NOTE (extraction-speed helper): this file was overwritten by mistake at ~06:17 UTC and reconstructed from its uses in
-stages/first_frame.py and stages/segment_food.py; its author should check it against the original.
+A trial holds a few hundred rows, where each pandas operation (list indexing df[[...]], boolean masks, sort_values,
+row Series, groupby, DataFrame from row dicts) costs more than the numeric work itself. Taking each needed column out
+once as a numpy array, and building each output table once, keeps the per-trial overhead small.
 """
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 
 
-def by_trial(df: pd.DataFrame | None) -> dict:
-    """{trial_id: that trial's rows, index reset} ({} for a missing or empty table)."""
-    if df is None or df.empty or "trial_id" not in df.columns:
+def by_trial(table: pd.DataFrame | None) -> dict:
+    """{trial_id: rows}; the table itself when it holds one trial (the runner's per-trial slices: no grouping)."""
+    if table is None or len(table) == 0 or "trial_id" not in table:
         return {}
-    return {tid: df.iloc[idx].reset_index(drop=True)
-            for tid, idx in df.groupby("trial_id", sort=False).indices.items()}
+    ids = table["trial_id"].to_numpy()
+    if (ids == ids[0]).all():
+        return {ids[0]: table}
+    return {k: table.iloc[v] for k, v in table.groupby("trial_id", sort=False).indices.items()}
+
+
+def matrix(df: pd.DataFrame, names, dtype=float, order: np.ndarray | slice = slice(None)) -> np.ndarray:
+    """(N, len(names)) array of the columns (rows taken in `order`): df[list(names)].to_numpy(dtype), without the
+    sub-frame. Column-major like pandas' own result, since layout-sensitive numpy (einsum) rounds by layout."""
+    return np.vstack([df[c].to_numpy(dtype=dtype)[order] for c in names]).T
+
+
+def sort_order(values: np.ndarray) -> np.ndarray | slice:
+    """Index that puts values in stable-sort order (NaN last, as sort_values does).
+
+    Recorded tables come in order, so this is almost always slice(None): no sort and no copy.
+    """
+    v = np.asarray(values)
+    if len(v) < 2 or bool(np.all(v[1:] >= v[:-1])):
+        return slice(None)
+    return np.argsort(v, kind="stable")
+
+
+def one_row(row: dict, columns) -> pd.DataFrame:
+    """A one-row table with exactly these columns, in order (dtypes inferred as pd.DataFrame([row]) does)."""
+    return pd.DataFrame({c: [row[c]] for c in columns})
 
 
 def frame(rows: list[dict], columns) -> pd.DataFrame:
-    """A table of row dicts with exactly these columns, in order (no rows: an empty table with the columns)."""
-    return pd.DataFrame(rows, columns=list(columns)) if rows else pd.DataFrame(columns=list(columns))
+    """A table of row dicts with exactly these columns, in order, built column by column (several times faster than
+    from the list of dicts)."""
+    return pd.DataFrame({c: [r[c] for r in rows] for c in columns}, columns=list(columns))
