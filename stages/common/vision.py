@@ -148,12 +148,14 @@ def fit_table_plane(depth: np.ndarray, plate, p: dict, fast: bool = True):
     keep = np.abs(d - d.mean()) <= p["table_outlier_sigma"] * d.std()
     if keep.sum() < 3:
         return None
-    # least squares through the 3x3 normal equations, in centred pixels (well conditioned; an SVD of the whole
-    # ring's n x 3 matrix costs 20x more for the same plane)
+    # least squares through the normal equations, in centred pixels (well conditioned; an SVD of the whole ring's
+    # n x 3 matrix costs 20x more for the same plane). Plain sums, not BLAS dot products: a multi-threaded BLAS
+    # spins its threads against the per-trial worker processes.
     u, v, z = us[keep].astype(float), vs[keep].astype(float), d[keep]
     mu, mv, mz = u.mean(), v.mean(), z.mean()
-    u, v = u - mu, v - mv
-    a, b = np.linalg.solve([[u @ u, u @ v], [u @ v, v @ v]], [u @ (z - mz), v @ (z - mz)])
+    u, v, z = u - mu, v - mv, z - mz
+    uu, uv, vv = (u * u).sum(), (u * v).sum(), (v * v).sum()
+    a, b = np.linalg.solve([[uu, uv], [uv, vv]], [(u * z).sum(), (v * z).sum()])
     return float(a), float(b), float(mz - a * mu - b * mv)
 
 
