@@ -7,7 +7,6 @@ import html
 import cv2
 import numpy as np
 import pandas as pd
-from scipy.spatial.transform import Rotation
 
 from stages.common import frames, vision
 from stages.common.report import img_tag, page, table_html
@@ -31,12 +30,10 @@ def _first_rgb(images: pd.DataFrame):
 
 def _camera_depths(ff: pd.DataFrame, static: pd.DataFrame, p: dict) -> np.ndarray:
     """Camera-frame z of each food origin (to turn metric radii back into pixels); NaN without the transform."""
-    sel = static[(static["parent"] == p["world_frame"]) & (static["child"] == p["camera_frame"])]
-    if sel.empty or ff.empty:
+    T_wc = frames.static_poses(static, p["world_frame"], [p["camera_frame"]])[0] if len(static) else None
+    if T_wc is None or ff.empty:
         return np.full(len(ff), np.nan)
-    s = sel.iloc[0]
-    T_wc = frames.make_transforms([s["x"], s["y"], s["z"]], Rotation.from_quat([s["qx"], s["qy"], s["qz"], s["qw"]]))
-    return frames.apply(frames.invert(T_wc[0]), ff[["x", "y", "z"]].to_numpy(float))[:, 2]
+    return frames.apply(frames.invert(T_wc), ff[["x", "y", "z"]].to_numpy(float))[:, 2]
 
 
 def draw_trial(rgb, surf: pd.DataFrame, ff: pd.DataFrame, cam: pd.DataFrame, static: pd.DataFrame, p: dict):

@@ -35,17 +35,6 @@ COLUMNS = ["trial_id", "item", "is_target", "u", "v", "angle", "x", "y", "z", "q
            "rz", "radius_major", "radius_minor", "height", "method"]
 
 
-def _camera_pose(static, p):
-    if static.empty or "parent" not in static:
-        return None
-    sel = np.flatnonzero((static["parent"].to_numpy() == p["world_frame"])
-                         & (static["child"].to_numpy() == p["camera_frame"]))
-    if not len(sel):
-        return None
-    v = np.array([static[c].to_numpy(dtype=float)[sel[0]] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
-    return frames.make_transforms(v[:3], Rotation.from_quat(v[3:]))[0]
-
-
 def world_frames(items: pd.DataFrame, T_wc: np.ndarray) -> dict[str, np.ndarray]:
     """food_frames columns (is_target all False) of one trial's items, given world <- camera."""
     angle = items["angle"].to_numpy(dtype=float)
@@ -92,7 +81,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     parts, excl = [], []
     for tid in sorted(per_trial):
         its, t = per_trial[tid], {n: split[n].get(tid, tables[n].iloc[:0]) for n in names}
-        T_wc = _camera_pose(t["static_transforms"], p)
+        T_wc = frames.static_poses(t["static_transforms"], p["world_frame"], [p["camera_frame"]])[0]
         if T_wc is None:
             excl.append(exclusion(tid, "no_camera_transform", f"no {p['world_frame']} -> {p['camera_frame']} transform"))
             continue

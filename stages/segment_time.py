@@ -49,7 +49,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 from scipy.ndimage import median_filter
-from scipy.spatial.transform import Rotation
 
 from stages.common import frames
 from stages.common.tables import matrix, one_row, sort_order
@@ -87,21 +86,6 @@ COLUMNS = [
     "pose_contact_window", "pose_contact", "pose_extraction", "pose_end",
     "start_rule", "start_motion", "contact_rule", "contact_distance", "n_surface_samples", "warnings",
 ]
-
-
-def static_transforms(static: pd.DataFrame, parent: str, children) -> list[np.ndarray | None]:
-    """world <- child (4, 4) for each child, from its first static_transforms row (None when it has none)."""
-    parents, kids = static["parent"].to_numpy(), static["child"].to_numpy()
-    xyz, quat = matrix(static, ["x", "y", "z"]), matrix(static, ["qx", "qy", "qz", "qw"])
-    out = []
-    for child in children:
-        k = np.flatnonzero((parents == parent) & (kids == child))[:1]
-        out.append(frames.make_transforms(xyz[k], Rotation.from_quat(quat[k]))[0] if len(k) else None)
-    return out
-
-
-def static_transform(static: pd.DataFrame, parent: str, child: str) -> np.ndarray | None:
-    return static_transforms(static, parent, [child])[0]
 
 
 def fork_surface_distance(pos: np.ndarray, T_world_camera: np.ndarray, camera: dict, plate: tuple,
@@ -217,7 +201,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     trial = tables["trials"].iloc[0]
     sp = tables["smoothed_poses"]
     static = tables["static_transforms"]
-    T_wc, T_wm = static_transforms(static, params["parent_frame"], [params["camera_frame"], params["mouth_frame"]])
+    T_wc, T_wm = frames.static_poses(static, params["parent_frame"], [params["camera_frame"], params["mouth_frame"]])
     if T_wc is None or T_wm is None or sp.empty:
         return _empty()  # the exclude stage records missing static frames; smooth records missing poses
     surfaces = tables["surfaces"]

@@ -161,9 +161,9 @@ def ref_smooth(poses):
 def ref_times(tables, sm):
     """The reference's get_forktip_to_table_distances + get_deliminating_timestamps, sample by sample."""
     st = tables["static_transforms"]
-    T_wc = segment_time.static_transform(st, "world", "camera_color_optical_frame")
+    T_wc = frames.static_poses(st, "world", ["camera_color_optical_frame"])[0]
     T_cw = np.linalg.inv(T_wc)
-    mouth = segment_time.static_transform(st, "world", "MouthBody")[:3, 3]
+    mouth = frames.static_poses(st, "world", ["MouthBody"])[0][:3, 3]
     cam = tables["camera"].iloc[0]
     surf_row = tables["surfaces"].iloc[0]
     surf = cv2.imdecode(np.frombuffer(surf_row["surface_png"], np.uint8), cv2.IMREAD_UNCHANGED)
