@@ -34,13 +34,13 @@ class Progress:
 
 
 class _DaskProgress(Callback):
-    def __init__(self, progress: Progress, keys: set):
+    def __init__(self, progress: Progress, sizes: dict):
         super().__init__()
-        self.progress, self.keys = progress, keys
+        self.progress, self.sizes = progress, sizes
 
     def _posttask(self, key, result, dsk, state, worker_id):
-        if key in self.keys:
-            self.progress.step()
+        if key in self.sizes:
+            self.progress.step(self.sizes[key])
 
 
 class Executor:
@@ -75,9 +75,11 @@ class Executor:
             self._pool = ProcessPoolExecutor(self.workers or os.cpu_count() or 1, mp_context=ctx)
         return self._pool
 
-    def map(self, func, items: list, label: str = "tasks") -> list:
-        """[func(item) for item in items], in parallel, in order."""
-        progress = Progress(label, len(items))
+    def map(self, func, items: list, label: str = "tasks", sizes: list[int] | None = None) -> list:
+        """[func(item) for item in items], in parallel, in order. sizes: how many units (trials) each item holds, so
+        progress counts trials when a task is a chunk of them."""
+        sizes = sizes or [1] * len(items)
+        progress = Progress(label, sum(sizes))
         try:
             desc = self.description
             if not items:
@@ -86,14 +88,14 @@ class Executor:
                 from distributed import as_completed
                 client = self.client()
                 futures = client.map(func, items, pure=False)
-                for _ in as_completed(futures):
-                    progress.step()
+                size = {f.key: n for f, n in zip(futures, sizes)}
+                for done in as_completed(futures):
+                    progress.step(size[done.key])
                 return client.gather(futures)
             tasks = [dask.delayed(func, pure=False)(item) for item in items]
-            keys = {t.key for t in tasks}
             kwargs = {"scheduler": "synchronous"} if desc == "synchronous" else {
                 "scheduler": "processes", "pool": self.pool()}
-            with _DaskProgress(progress, keys):
+            with _DaskProgress(progress, {t.key: n for t, n in zip(tasks, sizes)}):
                 return list(dask.compute(*tasks, **kwargs))
         finally:
             progress.close()

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
+from threadpoolctl import threadpool_limits
 
 from pipeline import graph, store
 from pipeline.execute import Executor
@@ -38,6 +40,11 @@ class RunConfig:
     schema_csv: Path | None = None          # regression entry point: schema points from a paper-format CSV
     manual_exclusions: Path = DEFAULT_MANUAL_EXCLUSIONS
     masks: Path | None = None               # optional externally produced instance masks (label PNGs)
+    # Fan-out granularity: keys (trials) per task, at most chunk_size, but few enough per task that there are at
+    # least min_tasks tasks (a stage with few heavy keys, e.g. rollouts' foods, still spreads over the workers).
+    # It depends only on the keys, never on the workers, so task boundaries are the same on every scheduler.
+    chunk_size: int = 16
+    min_tasks: int = 32
 
     def __post_init__(self):
         self.data = Path(self.data)
@@ -135,15 +142,56 @@ def _declared_columns(stage: Stage, name: str) -> list[str]:
 
 # ---------------------------------------------------------------- tasks run in workers (module-level: picklable)
 
-def _stage_task(item):
-    module, tables, params = item
-    return importlib.import_module(module).run(tables, params)
+def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """Row-wise concatenation in order; empty frames are dropped (their dtypes must not widen the others')."""
+    frames = [f for f in frames if f is not None]
+    nonempty = [f for f in frames if len(f)]
+    if nonempty:
+        return pd.concat(nonempty, ignore_index=True)
+    return frames[0].iloc[0:0].reset_index(drop=True) if frames else pd.DataFrame()
 
 
-def _ingest_task(item):
+def _merge(results: list[dict]) -> dict:
+    """A chunk's per-key results as one result: each table concatenated in key order, "files" merged.
+
+    A table no key returned stays absent, so the parent's concatenation of chunk results equals the concatenation of
+    the per-key results it replaces."""
+    out = {name: _concat([r.get(name) for r in results])
+           for name in dict.fromkeys(n for r in results for n in r if n != "files")}
+    files = {rel: data for r in results for rel, data in sorted((r.get("files") or {}).items())}
+    if files:
+        out["files"] = files
+    return out
+
+
+def _stage_chunk(item):
+    """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract)."""
+    module, params, n_keys, tables, offsets = item
+    run = importlib.import_module(module).run
+    results = []
+    # One BLAS thread in every stage call, whatever the scheduler: a threaded BLAS reduction (a long dot product)
+    # sums in an order set by its thread count, and dask workers run with 1 thread (distributed even sets
+    # OPENBLAS_NUM_THREADS=1 in the environment of the process that starts a cluster), so results would otherwise
+    # differ between schedulers in the last bit.
+    with threadpool_limits(1):
+        for i in range(n_keys):
+            # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
+            part = {name: df if offsets[name] is None else
+                    df.iloc[offsets[name][i]:offsets[name][i + 1]].reset_index(drop=True)
+                    for name, df in tables.items()}
+            results.append(run(part, params))
+    return _merge(results)
+
+
+def _ingest_chunk(item):
     from pipeline import raw
-    module, source, params = item
-    return importlib.import_module(module).run(raw.read(source, params), params)
+    module, sources, params = item
+    run = importlib.import_module(module).run
+    with threadpool_limits(1):  # as in _stage_chunk
+        return _merge([run(raw.read(source, params), params) for source in sources])
+
+
+_NO_ROWS = np.array([], dtype=np.intp)
 
 
 # ---------------------------------------------------------------- the runner
@@ -290,52 +338,63 @@ class Runner:
             elif name == "exclusions":
                 parts = [store.read_table(p) for s in self.upstream(stage)
                          if (p := store.exclusions_path(self.cfg.data, s.name)).exists()]
-                tables[name] = self._concat(parts).reindex(columns=EXCLUSION_COLUMNS)
+                tables[name] = _concat(parts).reindex(columns=EXCLUSION_COLUMNS)
             else:
                 tables[name] = store.read_table(store.table_path(self.cfg.data, name))
         return tables
 
-    def _execute(self, stage: Stage, executor: Executor) -> tuple[list[dict], int]:
+    def _chunks(self, keys: list) -> list[list]:
+        per_task = max(1, min(self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
+        return [keys[i:i + per_task] for i in range(0, len(keys), per_task)]
+
+    def _execute(self, stage: Stage, executor: Executor) -> tuple[list[dict], int, int]:
+        """(results, keys, tasks): one result per task (a chunk of keys), in key order."""
         params = self.params(stage)
         if "raw" in stage.inputs:
             from pipeline import raw
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
-            sources = raw.discover(self.cfg.raw)
-            items = [(stage.module, s, params) for s in sources]
-            return executor.map(_ingest_task, items, label=f"{stage.name} ({len(items)} trials)"), len(items)
+            chunks = self._chunks(raw.discover(self.cfg.raw))
+            items = [(stage.module, chunk, params) for chunk in chunks]
+            n = sum(map(len, chunks))
+            return executor.map(_ingest_chunk, items, sizes=[len(c) for c in chunks],
+                                label=f"{stage.name} ({n} trials, {len(items)} tasks)"), n, len(items)
         tables = self._load_inputs(stage)
         if not stage.per_trial:
-            return [stage.func(tables, params)], 1
+            return [stage.func(tables, params)], 1, 1
         key = stage.partition_by
         driver = tables[stage.trials_from]
         keys = sorted(driver[key].dropna().unique().tolist()) if key in driver else []
+        chunks = self._chunks(keys)
         groups = {name: (df.groupby(key, sort=False).indices if key in df.columns else None)
                   for name, df in tables.items()}
         items = []
-        for k in keys:
-            part = {}
+        for chunk in chunks:
+            part, offsets = {}, {}
             for name, df in tables.items():
                 idx = groups[name]
-                if idx is None:
-                    part[name] = df
+                if idx is None:  # a table without the key goes whole to every call
+                    part[name], offsets[name] = df, None
+                    continue
+                rows = [idx.get(k, _NO_ROWS) for k in chunk]
+                offsets[name] = np.cumsum([0] + [len(r) for r in rows])
+                rows = np.concatenate(rows)
+                # One slice per chunk and table, not one per key: the parent's per-key slicing was the overhead.
+                # Tables the runner wrote are already in key order, so this is mostly a contiguous view.
+                if len(rows) == 0 or (np.diff(rows) == 1).all():
+                    start = int(rows[0]) if len(rows) else 0
+                    part[name] = df.iloc[start:start + len(rows)]
                 else:
-                    part[name] = df.iloc[idx[k]].reset_index(drop=True) if k in idx else df.iloc[0:0]
-            items.append((stage.module, part, params))
-        return executor.map(_stage_task, items, label=f"{stage.name} ({len(items)} {key}s)"), len(items)
-
-    @staticmethod
-    def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
-        frames = [f for f in frames if f is not None]
-        nonempty = [f for f in frames if len(f)]
-        if nonempty:
-            return pd.concat(nonempty, ignore_index=True)
-        return frames[0].iloc[0:0].reset_index(drop=True) if frames else pd.DataFrame()
+                    part[name] = df.take(rows)
+                part[name] = part[name].reset_index(drop=True)
+            items.append((stage.module, params, len(chunk), part, offsets))
+        return executor.map(_stage_chunk, items, sizes=[len(c) for c in chunks],
+                            label=f"{stage.name} ({len(keys)} {key}s, {len(items)} tasks)"), len(keys), len(items)
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
         t0 = time.perf_counter()
-        results, n_tasks = self._execute(stage, executor)
-        record = {"stage": stage.name, "ran": True, "reasons": reasons, "tasks": n_tasks,
+        results, n_keys, n_tasks = self._execute(stage, executor)
+        record = {"stage": stage.name, "ran": True, "reasons": reasons, "keys": n_keys, "tasks": n_tasks,
                   "scheduler": executor.description, "params": self.params(stage), "code": stage.code_hash(),
                   "inputs": {n: self.input_hash(n, stage) for n in stage.inputs}, "outputs": {}, "files": {}}
         if not stage.per_trial:  # a per-trial stage returns no tables for a trial it excluded
@@ -343,13 +402,13 @@ class Runner:
             if missing:
                 raise RuntimeError(f"stage {stage.name} returned no table for {missing}")
         for name in stage.outputs:
-            df = self._concat([r.get(name) for r in results])
+            df = _concat([r.get(name) for r in results])
             if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
                 df = pd.DataFrame(columns=_declared_columns(stage, name))
             digest, _ = store.write_if_changed(store.table_path(self.cfg.data, name), store.parquet_bytes(df))
             record["outputs"][name] = {"hash": digest, "rows": len(df),
                                        "path": str(store.table_path(self.cfg.data, name))}
-        exc = self._concat([r.get("exclusions") for r in results])
+        exc = _concat([r.get("exclusions") for r in results])
         exc = exc.reindex(columns=EXCLUSION_COLUMNS)
         exc["stage"] = stage.name
         exc = exc.fillna("").astype(str)

@@ -23,7 +23,8 @@ Each module under stages/ that is a pipeline step defines, at module level:
 
 Per-trial stages get every input table that has a "trial_id" column sliced to one trial (tables without it
 whole) and are mapped over trials with dask; the runner concatenates their outputs in trial order, so the
-result does not depend on the scheduler. A trial a per-trial stage excludes simply has no output rows.
+result does not depend on the scheduler. (Trials travel to the workers in chunks of consecutive trials, one task
+per chunk, but `run` is still called once per trial.) A trial a per-trial stage excludes simply has no output rows.
 "partition_by" generalises this to any key column (e.g. one task per food); per_trial is partition_by "trial_id".
 """
 from __future__ import annotations

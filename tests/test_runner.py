@@ -102,12 +102,29 @@ def test_usage_errors_are_clear(raw4, tmp_path):
 def test_two_worker_dask_cluster_gives_identical_artifacts(raw4, tmp_path):
     from distributed import LocalCluster
     make(tmp_path / "local", raw4).run([TARGET])
+    chunked = {"chunk_size": 3, "min_tasks": 1}  # tasks of 3 trials and 1: chunk boundaries cross the schedulers too
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        make(tmp_path / "cluster", raw4, workers=None, scheduler=cluster.scheduler_address).run([TARGET])
-    make(tmp_path / "procs", raw4, workers=2).run([TARGET])
+        make(tmp_path / "cluster", raw4, workers=None, scheduler=cluster.scheduler_address, **chunked).run([TARGET])
+    make(tmp_path / "procs", raw4, workers=2, **chunked).run([TARGET])
     local = artifact_hashes(tmp_path / "local" / "data")
     assert local == artifact_hashes(tmp_path / "cluster" / "data")
     assert local == artifact_hashes(tmp_path / "procs" / "data")
+
+
+def test_chunked_tasks_give_the_same_bytes_as_one_trial_per_task(synth_raw, tmp_path):
+    """The runner sends trials to workers in chunks; each stage call still sees one trial, so no artifact may change."""
+    one = make(tmp_path / "one", synth_raw, chunk_size=1).run([TARGET])
+    chunked = {"chunk_size": 4, "min_tasks": 1}  # 30 trials: 7 tasks of 4 and one of 2
+    many = make(tmp_path / "four", synth_raw, **chunked).run([TARGET])
+    make(tmp_path / "four2", synth_raw, workers=2, **chunked).run([TARGET])
+    rec = {s["stage"]: s for s in many["stages"]}
+    assert rec["smooth"]["keys"] == 30 and rec["smooth"]["tasks"] == 8 and rec["ingest"]["tasks"] == 8
+    assert {s["stage"]: s["tasks"] for s in one["stages"]}["smooth"] == 30
+    hashes = artifact_hashes(tmp_path / "one" / "data")
+    assert "schema_points.parquet" in hashes and "exclusions/exclude.parquet" in hashes
+    assert sum(s["excluded"]["trials"] for s in one["stages"] if s.get("ran")) > 0  # exclusion rows are merged too
+    assert artifact_hashes(tmp_path / "four" / "data") == hashes
+    assert artifact_hashes(tmp_path / "four2" / "data") == hashes
 
 
 def test_interrupted_run_recovers(synth_raw, tmp_path):
