@@ -41,7 +41,7 @@ Output `segments`, one row per segmented trial:
     n_surface_samples  samples that projected into the plate on a valid depth
     warnings         "; "-separated notes (zero or negative phase durations, fallbacks), "" when none
 Exclusions: plate_not_found (a surfaces row with plate_found false), no_surface (unreadable surface_png),
-never_over_plate. A trial without a surfaces row was excluded by the surface stage, and one without the world -> camera
+never_over_plate. A trial without a surfaces row was excluded by the first_frame stage, and one without the world -> camera
 / world -> MouthBody transforms is left to the `exclude` stage: both write their own rows, so none is written here.
 """
 from __future__ import annotations
@@ -206,7 +206,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         return _empty()  # the exclude stage records missing static frames; smooth records missing poses
     surfaces = tables["surfaces"]
     if surfaces.empty or tables["camera"].empty:
-        return _empty()  # the surface stage (or ingest) excluded this trial and wrote its row
+        return _empty()  # the first_frame stage (or ingest) excluded this trial and wrote its row
     surf = surfaces.iloc[0]
     if not bool(surf["plate_found"]):
         return {**_empty(), "exclusions": trial_exclusion(trial, "plate_not_found", "no circle", "",
