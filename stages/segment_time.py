@@ -41,8 +41,9 @@ Output `segments`, one row per segmented trial:
     n_surface_samples  samples that projected into the plate on a valid depth
     warnings         "; "-separated notes (zero or negative phase durations, fallbacks), "" when none
 Exclusions: plate_not_found (a surfaces row with plate_found false), no_surface (unreadable surface_png),
-never_over_plate. A trial without a surfaces row was excluded by the first_frame stage, and one without the world -> camera
-/ world -> MouthBody transforms is left to the `exclude` stage: both write their own rows, so none is written here.
+never_over_plate. A trial without a surfaces row was excluded by the first_frame stage, and one without the
+world -> camera / world -> MouthBody transforms is left to the `exclude` stage: both write their own rows, so none is
+written here.
 """
 from __future__ import annotations
 
