@@ -103,7 +103,11 @@ def fork_surface_distance(pos: np.ndarray, T_world_camera: np.ndarray, camera: d
     depth = surface_mm[v[idx].astype(int), u[idx].astype(int)] / 1000.0
     keep = depth > 0
     idx, dist = idx[keep], depth[keep] - z[idx[keep]]
-    if len(dist):
+    if 0 < len(dist) < window:
+        # scipy reads past its buffer when the window outgrows the input: reflect it explicitly ("reflect" is numpy's
+        # "symmetric"), as smooth.median_columns does
+        dist = median_filter(np.pad(dist, window, mode="symmetric"), size=window)[window:window + len(dist)]
+    elif len(dist):
         dist = median_filter(dist, size=window)
     return idx, dist
 

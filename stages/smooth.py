@@ -58,7 +58,13 @@ def median_columns(a: np.ndarray, window: int) -> np.ndarray:
 
     scipy's 1-D routine (taken for 1-D input) is ~5x faster than the n-D one, and picks the same sample except on
     a tie of 0.0 with -0.0 or around NaN: a column holding either keeps the n-D call, so results never depend on it.
+    Boundaries are scipy's "reflect" (d c b a | a b c d | d c b a), also for an input shorter than the window.
     """
+    n = a.shape[0]
+    if 0 < n < window:
+        # scipy reads past its buffer when the window outgrows the input (values then differ run to run): reflect
+        # the input explicitly (scipy's "reflect" is numpy's "symmetric"), filter, and keep the original rows
+        return median_columns(np.pad(a, ((window, window), (0, 0)), mode="symmetric"), window)[window:window + n]
     out = np.empty_like(a)
     for k in range(a.shape[1]):  # the coordinates, not the samples
         col = np.ascontiguousarray(a[:, k])

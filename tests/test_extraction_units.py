@@ -435,9 +435,24 @@ def test_median_columns_is_the_two_d_filter_bit_for_bit():
         n = int(rng.integers(1, 300))
         a = rng.normal(size=(n, 3)) if k % 2 else rng.choice([0.0, -0.0, 1.0, -2.0, np.inf, np.nan], size=(n, 3))
         for w in (1, 2, 16):
+            if n < w:
+                continue  # scipy itself is unreliable there (below)
             want, got = median_filter(a, size=(w, 1)), smooth.median_columns(a, w)
             np.testing.assert_array_equal(got, want)
             assert (np.signbit(got) == np.signbit(want)).all()
+
+
+def test_median_columns_on_inputs_shorter_than_the_window():
+    """scipy's median_filter reads past its buffer when the window outgrows the input (e.g. [1, -2] with size 16 gives
+    1.6e-322); smooth reflects such inputs itself: each output is the upper median of its reflected window."""
+    rng = np.random.default_rng(5)
+    for n in range(1, 16):
+        a = rng.choice([0.5, 1.0, -2.0, 3.0], size=(n, 3))
+        got = smooth.median_columns(a, 16)
+        ext = np.pad(a, ((64, 64), (0, 0)), mode="symmetric")
+        want = np.array([np.sort(ext[64 + i - 8:64 + i + 8], axis=0)[8] for i in range(n)])
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(smooth.median_columns(a, 16), got)  # and the same every time
 
 
 def test_manual_list_rows_compare_as_text():
@@ -448,3 +463,14 @@ def test_manual_list_rows_compare_as_text():
     out = run_chain(make_trial(seed=0, participant=1, food="bagel", trial=1), manual=manual)
     assert out["accepted"].empty and out["exclusions"][["rule", "reason"]].values.tolist() == [["manual", "first"]]
     assert len(run_chain(make_trial(seed=0, participant=1, food="bagel", trial=2), manual=manual)["accepted"]) == 1
+
+
+def test_surface_distance_filter_on_fewer_samples_than_its_window():
+    """Three samples over the plate (fewer than the 16-sample window): medians of the reflected input, every call."""
+    T = np.eye(4)
+    cam = {"fx": 600.0, "fy": 600.0, "cx": 320.0, "cy": 240.0}
+    pos = np.array([[0.0, 0.0, 0.50], [0.001, 0.0, 0.49], [0.002, 0.0, 0.47]])
+    surf = np.full((480, 640), 520, np.uint16)
+    runs = [segment_time.fork_surface_distance(pos, T, cam, (320, 240, 100), surf, 16)[1] for _ in range(200)]
+    assert all(np.array_equal(r, runs[0]) for r in runs)
+    np.testing.assert_allclose(runs[0], [0.03, 0.03, 0.03])  # the upper median of {0.02, 0.03, 0.05} reflected
