@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from stages.common.tables import matrix, one_row
+from stages.common.tables import frame, matrix
 from stages.common.schema import normalise_food
 from stages.common.exclusions import trial_exclusion
 
@@ -104,4 +104,4 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     row = {"trial_id": trial["trial_id"], "participant": int(trial["participant"]), "food": trial["food"],
            "trial": int(trial["trial"]), "path": str(trial.get("path", "")),
            "action_pose_rate": rate, "max_pose_gap": gap}
-    return {"accepted": one_row(row, COLUMNS)}
+    return {"accepted": frame([row], COLUMNS)}

@@ -25,7 +25,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from stages.common import frames, schema
-from stages.common.tables import matrix, one_row, sort_order
+from stages.common.tables import frame, matrix, sort_order
 from stages.common.exclusions import trial_exclusion
 
 STAGE = {
@@ -142,4 +142,4 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     if bad:
         return {"schema_points": _none(), "exclusions": trial_exclusion(
             trial, "non_finite_schema", ",".join(bad), "finite", f"NaN or inf in {len(bad)} schema column(s)")}
-    return {"schema_points": one_row(row, COLUMNS)}
+    return {"schema_points": frame([row], COLUMNS)}

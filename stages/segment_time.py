@@ -52,7 +52,7 @@ import pandas as pd
 from scipy.ndimage import median_filter
 
 from stages.common import frames
-from stages.common.tables import matrix, one_row, sort_order
+from stages.common.tables import frame, matrix, sort_order
 from stages.common.vision import decode_png
 from stages.common.exclusions import trial_exclusion
 
@@ -267,4 +267,4 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         "contact_distance": seg["contact_distance"], "n_surface_samples": int(len(surf_idx)),
         "warnings": "; ".join(warnings),
     }
-    return {"segments": one_row(row, COLUMNS)}
+    return {"segments": frame([row], COLUMNS)}

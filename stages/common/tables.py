@@ -37,12 +37,9 @@ def sort_order(values: np.ndarray) -> np.ndarray | slice:
     return np.argsort(v, kind="stable")
 
 
-def one_row(row: dict, columns) -> pd.DataFrame:
-    """A one-row table with exactly these columns, in order (dtypes inferred as pd.DataFrame([row]) does)."""
-    return pd.DataFrame({c: [row[c]] for c in columns})
-
-
 def frame(rows: list[dict], columns) -> pd.DataFrame:
     """A table of row dicts with exactly these columns, in order, built column by column (several times faster than
-    from the list of dicts)."""
+    from the list of dicts; dtypes inferred as pd.DataFrame(rows) does). No rows: the empty table with the columns."""
+    if not rows:
+        return pd.DataFrame(columns=list(columns))
     return pd.DataFrame({c: [r[c] for r in rows] for c in columns}, columns=list(columns))
