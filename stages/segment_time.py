@@ -49,9 +49,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from scipy.ndimage import median_filter
 
-from stages.common import frames
+from stages.common import frames, signal
 from stages.common.tables import frame, matrix, sort_order
 from stages.common.vision import decode_png
 from stages.common.exclusions import trial_exclusion
@@ -103,12 +102,8 @@ def fork_surface_distance(pos: np.ndarray, T_world_camera: np.ndarray, camera: d
     depth = surface_mm[v[idx].astype(int), u[idx].astype(int)] / 1000.0
     keep = depth > 0
     idx, dist = idx[keep], depth[keep] - z[idx[keep]]
-    if 0 < len(dist) < window:
-        # scipy reads past its buffer when the window outgrows the input: reflect it explicitly ("reflect" is numpy's
-        # "symmetric"), as smooth.median_columns does
-        dist = median_filter(np.pad(dist, window, mode="symmetric"), size=window)[window:window + len(dist)]
-    elif len(dist):
-        dist = median_filter(dist, size=window)
+    if len(dist):
+        dist = signal.median(dist, window)
     return idx, dist
 
 

@@ -19,9 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from scipy.ndimage import median_filter
 
-from stages.common import frames
+from stages.common import frames, signal
 from stages.common.tables import matrix, sort_order
 
 STAGE = {
@@ -58,20 +57,15 @@ def median_columns(a: np.ndarray, window: int) -> np.ndarray:
 
     scipy's 1-D routine (taken for 1-D input) is ~5x faster than the n-D one, and picks the same sample except on
     a tie of 0.0 with -0.0 or around NaN: a column holding either keeps the n-D call, so results never depend on it.
-    Boundaries are scipy's "reflect" (d c b a | a b c d | d c b a), also for an input shorter than the window.
+    Boundaries are scipy's "reflect", also for an input shorter than the window (stages.common.signal.median).
     """
-    n = a.shape[0]
-    if 0 < n < window:
-        # scipy reads past its buffer when the window outgrows the input (values then differ run to run): reflect
-        # the input explicitly (scipy's "reflect" is numpy's "symmetric"), filter, and keep the original rows
-        return median_columns(np.pad(a, ((window, window), (0, 0)), mode="symmetric"), window)[window:window + n]
     out = np.empty_like(a)
     for k in range(a.shape[1]):  # the coordinates, not the samples
         col = np.ascontiguousarray(a[:, k])
         if np.isnan(col).any() or np.signbit(col[col == 0]).any():
-            out[:, k] = median_filter(col[:, None], size=(window, 1))[:, 0]
+            out[:, k] = signal.median(col[:, None], window)[:, 0]
         else:
-            out[:, k] = median_filter(col, size=window)
+            out[:, k] = signal.median(col, window)
     return out
 
 
