@@ -23,9 +23,9 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline import catalog  # noqa: E402
 from pipeline.runner import RunConfig, Runner  # noqa: E402
-from stages import food_models, rollouts  # noqa: E402
+from stages import food_models, reference, rollouts  # noqa: E402
 
-REF = ROOT.parent / "shared" / "reference" / "corl23"
+REF = reference.path("action_schema_data.csv").parent
 
 
 def paper_actions() -> pd.DataFrame:

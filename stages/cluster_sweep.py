@@ -1,6 +1,6 @@
 """Elbow sweep: k-medoids inertia for k = k_min..k_max on the standardised schema points, knee by kneed.
 
-Follows the paper's clustering (../shared/docs/action-library.md): the 23 CLUSTER_FEATURES, StandardScaler,
+Follows the paper's clustering (the paper's released clustering script): the 23 CLUSTER_FEATURES, StandardScaler,
 scikit-learn-extra KMedoids (alternate / heuristic), knee by KneeLocator(convex, decreasing, interp1d, S=1).
 With compare_pam the sweep is repeated with method "pam" for comparison; the chosen k is always taken
 from the rows of `method` (the paper-faithful alternate by default).

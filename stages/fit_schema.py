@@ -1,6 +1,6 @@
 """Fit schema: one trial's segments, smoothed poses, wrenches and food frame -> one schema point (Appendix B).
 
-Numbers and rules are the released reference's (../shared/docs/extraction.md "Schema point"):
+Numbers and rules are the released reference's (its schema-point rules):
 - poses "at" a time are the first smoothed sample strictly after it (segments.pose_*; the end: the last sample if none);
 - target offset: fork tip at contact in the food frame;
 - initial utensil transform: d = unit(p(contact - 0.5 s) - p(contact)), position p(contact) + 0.1 m * d, orientation

@@ -7,7 +7,7 @@ Outputs
 - library/acquisition_library.yaml: ada_feeding's acquisition_library.yaml (AcquisitionSchema fields, quaternions
   scalar first [w, x, y, z]), baselines first.
 
-Profiles (../shared/docs/action-library.md): "paper" exports the medoids unchanged and leaves the thresholds the
+Profiles (the authors' robot adjustments): "paper" exports the medoids unchanged and leaves the thresholds the
 schema does not define as NaN (no threshold); "robot" applies the authors' adjustments before their robot runs
 (in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, optionally a fixed
 pre_offset). The adjustments touch the medoids only: the baselines already are robot actions.

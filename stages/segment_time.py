@@ -1,6 +1,6 @@
 """Segment time: the four significant times of one trial (Appendix B "Significant Timestamps").
 
-Rules and numbers are the released reference script's (../shared/docs/extraction.md "Timestamps"), vectorised.
+Rules and numbers are the released reference script's (its timestamp rules), vectorised.
 Everything works on `smoothed_poses`; "height" is world y.
 
 1. Crop at the sample closest to the mouth (distance from the *raw* fork-tip position to the MouthBody origin).

@@ -1,4 +1,4 @@
-"""Smooth: median-filter the fork-tip poses of one trial (Appendix B "Pre-processing", ../shared/docs/extraction.md).
+"""Smooth: median-filter the fork-tip poses of one trial (Appendix B "Pre-processing", as the released extraction script does it).
 
 Output `smoothed_poses`, one row per recorded pose of the trial, in time order:
     trial_id

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
+from stages import reference
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-REFERENCE = SHARED / "reference" / "corl23"
+REFERENCE = Path(str(reference.path("action_schema_data.csv"))).parent   # the paper's data, shipped in the package
 
 
 @pytest.fixture(scope="session")

@@ -10,15 +10,15 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from stages import cluster, library
+from stages import cluster, library, reference
 from stages.common.schema import (
     CLUSTER_FEATURES, EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR, INITIAL_ROTATION,
     INITIAL_TRANSLATION, SCHEMA_COLUMNS, TARGET_OFFSET, approach_angle, from_paper_csv,
 )
 
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "corl23"
+REF = reference.path("action_schema_data.csv").parent
 
-# ../shared/docs/action-library.md
+# the paper's released clustering script and the authors' robot adjustments
 DOC_BASELINES = {
     "VS": ([0, 0, 1], [0, 0.7071068, -0.7071068, 0], 20.0),
     "TV": ([0, 0, 1], [-0.174941, 0.6851245, 0.6851245, -0.174941], 20.0),

@@ -7,10 +7,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from stages import cluster, cluster_sweep, report_library
+from stages import cluster, cluster_sweep, reference, report_library
 from stages.common.schema import from_paper_csv
 
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "corl23"
+REF = reference.path("action_schema_data.csv").parent
 
 
 @pytest.fixture(scope="module")

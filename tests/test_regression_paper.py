@@ -1,4 +1,4 @@
-"""Regression against the paper's published clustering (../shared/reference/corl23)."""
+"""Regression against the paper's published clustering (stages/reference/corl23)."""
 from __future__ import annotations
 
 import time
@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stages import cluster, cluster_sweep
+from stages import cluster, cluster_sweep, reference
 from stages.common.schema import CLUSTER_FEATURES, SCHEMA_COLUMNS, from_paper_csv
 
-REF = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "corl23"
+REF = reference.path("action_schema_data.csv").parent
 PAPER_ROWS = [38, 42, 191, 204, 233, 261, 270, 288, 299, 304, 332]
 
 

@@ -1,5 +1,5 @@
 """The synthetic generator: determinism, conformance to the published layout, and ground truth that the documented
-rules can recover from what was written (../shared/docs/dataset-format.md, extraction.md)."""
+rules can recover from what was written (the published dataset's layout and the released extraction rules)."""
 from __future__ import annotations
 
 import csv
@@ -12,11 +12,10 @@ import pytest
 from scipy.ndimage import median_filter
 
 from pipeline.synth import generate, synthesize
+from stages import reference
 from stages.common import frames, schema
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-REF_CSV = SHARED / "reference" / "corl23" / "action_schema_data.csv"
-pytestmark = pytest.mark.skipif(not REF_CSV.exists(), reason="needs ../shared/reference/corl23")
+REF_CSV = reference.path("action_schema_data.csv")
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Reader for the published dataset layout (see ../shared/docs/dataset-format.md).
+"""Reader for the published dataset layout (the published dataset's layout).
 
 RAW/camera_intrinsics.csv, RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {trial}_static_transforms.csv and
 {trial}/{stamp}_rgb.jpg, {stamp}_depth.png. Parsing only: every deviation becomes a raw_problems row.

@@ -1,4 +1,4 @@
-"""Writes SynthTrials in the published CSV/PNG/JPG layout (../shared/docs/dataset-format.md).
+"""Writes SynthTrials in the published CSV/PNG/JPG layout (the published dataset's layout).
 
 Headers are the ones the dataset's own export script writes; only their first cells are load-bearing.
 """

@@ -1,7 +1,7 @@
 """Synthetic recordings in the published dataset layout, with ground truth.
 
 Each trial executes a ground-truth schema point sampled near one of the paper's 407 schema points of the same food
-(../shared/reference/corl23/action_schema_data.csv) as a human-like motion (motion.py) over a rendered plate scene
+(stages/reference/corl23/action_schema_data.csv) as a human-like motion (motion.py) over a rendered plate scene
 (scene.py), with motion-capture noise, tracking dropouts and an F/T signal; the truth is what the documented rules give
 on the noise-free recording (truth.py). Everything is seeded per trial: same seed -> byte-identical files.
 
@@ -41,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.synth import motion, scene, truth
 from pipeline.synth.model import Camera, SynthTrial
+from stages import reference
 from stages.common import frames, schema
 
 STAMP_UNIT = 1e-9               # image file stems are integer nanoseconds (as the dataset's export script writes)
@@ -52,12 +53,8 @@ DEFAULT_TRIALS = 2
 MOUTH_OFFSET = (0.40, 0.42)     # horizontal distance toward the participant, height above the table (m)
 
 
-def shared_dir() -> Path:
-    return Path(__file__).resolve().parents[2].parent / "shared"
-
-
 def load_reference(path: Path | None = None) -> pd.DataFrame:
-    path = Path(path) if path else shared_dir() / "reference" / "corl23" / "action_schema_data.csv"
+    path = Path(path) if path else reference.path("action_schema_data.csv")
     df = pd.read_csv(path)
     df["food_norm"] = df["Food"].map(schema.normalise_food)
     return df

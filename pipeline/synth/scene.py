@@ -1,6 +1,6 @@
 """The synthetic scene: camera rig, table, blue plate, food pieces, and how a camera sees them.
 
-World frame as in the published dataset (../shared/docs/dataset-format.md): the motion-capture table body, +Y up,
+World frame as in the published dataset (the published dataset's layout): the motion-capture table body, +Y up,
 table surface at y = TABLE_Y. The camera's orientation is the one the paper's food frames imply: every food frame in
 the paper CSV has XYZ Euler X ~ -1.6008, Y ~ -0.026 and Z in [-2.86, 0.27], which is world <- camera * Rx(pi) * Rz(-angle)
 with world <- camera = Rxyz(-1.6008, -0.026, CAMERA_YAW) * Rx(pi) and angle in [pi, 2 pi). So the synthetic food frames

@@ -1,4 +1,4 @@
-"""Ground truth by the documented rules (../shared/docs/extraction.md), applied to the noise-free recording.
+"""Ground truth by the documented rules (the released extraction script's rules), applied to the noise-free recording.
 
 The generator executes an intended schema point; where the documented timestamp rules could place a boundary a sample
 or two away from the intent (a median-filtered minimum, the end of a 0.5 s window), the truth is what the rules give on

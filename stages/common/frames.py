@@ -1,6 +1,6 @@
 """Shared rigid-body math: every stage and tool uses these, none writes its own.
 
-Conventions (see ../shared/docs/dataset-format.md):
+Conventions (the published dataset's layout):
 - Transforms are 4x4 homogeneous matrices, batched as (N, 4, 4); T_a_b maps points in frame b into frame a.
 - Dataset CSV angles: R = Rz(yaw) Ry(pitch) Rx(roll)  -> scipy "ZYX" with [yaw, pitch, roll].
 - Schema angles (paper CSV, twists): intrinsic X-Y-Z Euler -> scipy "XYZ".

@@ -37,3 +37,16 @@ def page(title: str, sections: list[tuple[str, str]]) -> bytes:
 {body}
 </body></html>
 """.encode()
+
+
+def safe_name(text: str, limit: int = 80) -> str:
+    """A file-name-safe, bounded form of a name that came from disk or metadata (trial ids, food names).
+
+    Anything but letters, digits, '-', '_' and '.' becomes '_' (so NUL, '/' and '..' cannot escape a folder); a name
+    longer than `limit` keeps its head and a short hash of the whole, so two long names stay distinct."""
+    import hashlib
+    import re
+    clean = re.sub(r"[^A-Za-z0-9._-]", "_", str(text)).strip(".") or "_"
+    if len(clean) > limit:
+        clean = f"{clean[:limit - 9]}-{hashlib.sha256(str(text).encode()).hexdigest()[:8]}"
+    return clean

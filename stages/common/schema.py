@@ -35,7 +35,7 @@ SCHEMA_COLUMNS = (
 )
 PAPER_COLUMNS = KEY_COLUMNS + TIME_COLUMNS + FOOD_FRAME_COLUMNS + SCHEMA_COLUMNS  # 45 columns
 
-# The 23 clustering features, in the order of the paper's medoid file (../shared/docs/action-library.md).
+# The 23 clustering features, in the order of the paper's medoid file (the paper's released clustering script).
 CLUSTER_FEATURES = [
     c for c in SCHEMA_COLUMNS if c not in TARGET_OFFSET and c not in APPROACH_ROTATION
 ]

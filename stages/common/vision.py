@@ -1,4 +1,4 @@
-"""Image helpers for the plate/table/food stages (../shared/docs/extraction.md, "Surface and plate", "Food frame").
+"""Image helpers for the plate/table/food stages (the released extraction script's plate and food-frame rules).
 
 The rules and numbers are the paper's released extraction script's. The image work is done differently so that
 it costs a small fraction of the reference's (which spends ~1.4 s per trial in four full-image Telea inpaints and

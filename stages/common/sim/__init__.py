@@ -1,4 +1,4 @@
-"""PyBullet simulation of food acquisition, used to validate an action library (../shared/docs/validation.md).
+"""PyBullet simulation of food acquisition, used to validate an action library (the paper's Experiment 1, Sec. 5).
 
 world: client, table, plate with rim.  utensils: fork (four tines at real dimensions) and spoon.
 foods: food models from foods.toml, built as rigid pieces, layers or particle clusters.
