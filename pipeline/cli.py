@@ -1,26 +1,51 @@
-"""The `acqlib` command: run | status | dag | synth | list."""
+"""acqlib: human food-acquisition demonstrations -> a validated robot action library (make-style pipeline).
+
+Commands: init | run | status | dag | list | synth. Run inside a workspace (a directory with acqlib.toml, found upward
+from the current directory, like git); `acqlib init DIR` makes one.
+"""
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+import traceback
 from pathlib import Path
 
+from pipeline import workspace
+from pipeline.catalog import CatalogError
 from pipeline.runner import RunConfig, Runner, UsageError, parse_override
+from pipeline.stage import StageError
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("acqlib")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _path(text):
+    return Path(text) if text else None
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", default=os.environ.get("ACQLIB_DATA", "data"),
-                   help="artifact root (default: data/ or $ACQLIB_DATA)")
-    p.add_argument("--raw", help="raw recordings directory (default: <data>/raw)")
-    p.add_argument("--reports", default="reports", help="where HTML reports go (default: reports/)")
-    p.add_argument("--manifests", default=str(Path("manifests") / "runs"),
-                   help="where run manifests go (default: manifests/runs/)")
+    p.add_argument("--workspace", metavar="DIR",
+                   help="the workspace to use (default: the nearest directory with acqlib.toml, upward from here)")
+    p.add_argument("--data", metavar="DIR", default=os.environ.get("ACQLIB_DATA"),
+                   help="artifact root (default: $ACQLIB_DATA, else <workspace>/data)")
+    p.add_argument("--raw", metavar="DIR", help="raw recordings directory (default: <data>/raw)")
+    p.add_argument("--reports", metavar="DIR", help="where HTML reports go (default: <workspace>/reports)")
+    p.add_argument("--manifests", metavar="DIR", help="where run manifests go (default: <workspace>/manifests/runs)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
-                   help="override a stage parameter for this run (value parsed as JSON when it can be)")
-    p.add_argument("--schema-csv", help="take schema points from a CSV in the paper's format instead of extraction")
-    p.add_argument("--masks", help="directory of external instance masks: subject{N}_{food}/{trial}.png label images")
-    p.add_argument("--manual-exclusions", help="CSV of manual exclusions (default: manifests/manual_exclusions.csv)")
+                   help="override a stage parameter for this run (value read as JSON when it parses, else a "
+                        "string; checked against the parameter's type and range before anything runs)")
+    p.add_argument("--schema-csv", metavar="FILE",
+                   help="take schema points from a CSV in the paper's format instead of extracting them")
+    p.add_argument("--masks", metavar="DIR",
+                   help="external instance masks: subject{N}_{food}/{trial}.png label images")
+    p.add_argument("--manual-exclusions", metavar="FILE",
+                   help="CSV of manual exclusions (default: <workspace>/manifests/manual_exclusions.csv)")
 
 
 def _config(args) -> RunConfig:
@@ -28,14 +53,12 @@ def _config(args) -> RunConfig:
     for text in args.overrides:
         stage, param, value = parse_override(text)
         overrides.setdefault(stage, {})[param] = value
-    cfg = RunConfig(data=Path(args.data), raw=args.raw, reports=Path(args.reports), manifests=Path(args.manifests),
-                    scheduler=getattr(args, "scheduler", None), workers=getattr(args, "workers", None),
-                    overrides=overrides, force=set(getattr(args, "force", []) or []),
-                    schema_csv=Path(args.schema_csv) if args.schema_csv else None,
-                    masks=Path(args.masks) if args.masks else None)
-    if args.manual_exclusions:
-        cfg.manual_exclusions = Path(args.manual_exclusions)
-    return cfg
+    return RunConfig(data=_path(args.data), raw=_path(args.raw), reports=_path(args.reports),
+                     manifests=_path(args.manifests), workspace=_path(args.workspace),
+                     scheduler=getattr(args, "scheduler", None), workers=getattr(args, "workers", None),
+                     overrides=overrides, force=set(getattr(args, "force", []) or []),
+                     schema_csv=_path(args.schema_csv), masks=_path(args.masks),
+                     manual_exclusions=_path(args.manual_exclusions))
 
 
 def _ensure_raw(cfg: RunConfig, explicit_raw: bool) -> None:
@@ -52,11 +75,28 @@ def _ensure_raw(cfg: RunConfig, explicit_raw: bool) -> None:
 
 def cmd_run(args) -> int:
     cfg = _config(args)
+    runner = Runner(cfg)  # checks every --set, and plan() the targets, first: a typo must not synthesise or write
+    runner.plan(args.targets)
     _ensure_raw(cfg, explicit_raw=bool(args.raw))
-    runner = Runner(cfg)
     manifest = runner.run(args.targets)
     ran = manifest["executed"]
+    summary = manifest.get("exclusion_summary")
+    if summary:
+        top = ", ".join(f"{rule} {n}" for rule, n in list(summary["by_rule"].items())[:3])
+        print(f"{summary['excluded']} of {summary['trials']} trials excluded{f' ({top})' if top else ''}; "
+              f"`acqlib list` / catalog.load('exclusions') for the rows")
     print(f"{len(ran)} stage(s) executed{': ' + ', '.join(ran) if ran else ''}; manifest {manifest['path']}")
+    return 0
+
+
+def cmd_init(args) -> int:
+    root = Path(args.dir)
+    existing = workspace.find(root) if root.exists() else None
+    created = workspace.init(root)
+    if existing and existing != root.resolve():
+        print(f"note: {root} is inside the workspace {existing}; commands run below {root} now use {root}")
+    print(f"{root} is an acqlib workspace ({len(created)} path(s) created); put recordings in {root / 'data' / 'raw'} "
+          f"(or leave it empty for the synthetic default) and run `acqlib run` there")
     return 0
 
 
@@ -68,13 +108,18 @@ def cmd_status(args) -> int:
 
 
 def cmd_dag(args) -> int:
-    runner = Runner(_config(args))
-    for st in runner.stages:
+    from pipeline import graph
+    overrides: dict = {}
+    for text in args.overrides:
+        stage, param, value = parse_override(text)
+        overrides.setdefault(stage, {})[param] = value
+    for st in graph.load_stages():
         kind = f"per {st.partition_by}" if st.per_trial else "whole tables"
         print(f"{st.name}  [{kind}]")
         print(f"    in:  {', '.join(st.inputs) or '-'}")
         print(f"    out: {', '.join(st.outputs) or '-'}{' + files' if st.files else ''}")
-        shown = {k: v for k, v in runner.params(st).items() if not isinstance(v, dict) or len(str(v)) < 80}
+        params = {**st.params, **overrides.get(st.name, {})}
+        shown = {k: v for k, v in params.items() if not isinstance(v, dict) or len(str(v)) < 80}
         if shown:
             print(f"    params: {', '.join(f'{k}={v!r}' for k, v in shown.items())}")
     return 0
@@ -82,7 +127,8 @@ def cmd_dag(args) -> int:
 
 def cmd_list(args) -> int:
     from pipeline import catalog
-    for name in catalog.list(args.data):
+    root = args.data or (Path(args.workspace) / "data" if args.workspace else None)
+    for name in catalog.list(root):
         print(name)
     return 0
 
@@ -108,38 +154,74 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="acqlib", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("run", help="build targets (stages or artifacts) and whatever they need; only stale stages run")
-    p.add_argument("targets", nargs="*")
+def build_parser() -> argparse.ArgumentParser:
+    debug = argparse.ArgumentParser(add_help=False)
+    debug.add_argument("--debug", action="store_true", help="show the full traceback when something fails")
+    parser = argparse.ArgumentParser(prog="acqlib", description=__doc__, parents=[debug],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"acqlib {_version()}", help="print the version")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = sub.add_parser("init", parents=[debug], help="make DIR an acqlib workspace (acqlib.toml, data/, manifests/, "
+                                                     "reports/); existing files are kept")
+    p.add_argument("dir", metavar="DIR", help="the directory to make a workspace (created if missing)")
+    p.set_defaults(func=cmd_init)
+    p = sub.add_parser("run", parents=[debug],
+                       help="build targets (stages or artifacts) and whatever they need; only stale stages run")
+    p.add_argument("targets", nargs="*", metavar="TARGET",
+                   help="stage or artifact names (default: everything); `acqlib dag` lists them")
     _common(p)
     p.add_argument("--force", action="append", default=[], metavar="STAGE", help="rerun this stage even if up to date")
-    p.add_argument("--scheduler", help="address of a running dask.distributed scheduler (default: local processes)")
-    p.add_argument("--workers", type=int, help="local worker processes (default: one per core; 1 = in-process)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="address of a running dask.distributed scheduler (default: local processes)")
+    p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: one per core; 1 = in-process)")
     p.set_defaults(func=cmd_run)
-    p = sub.add_parser("status", help="say for each stage whether it is up to date and, if not, why")
-    p.add_argument("targets", nargs="*")
+    p = sub.add_parser("status", parents=[debug], help="say for each stage whether it is up to date and, if not, why")
+    p.add_argument("targets", nargs="*", metavar="TARGET", help="stage or artifact names (default: everything)")
     _common(p)
     p.set_defaults(func=cmd_status)
-    p = sub.add_parser("dag", help="print the stage graph")
-    _common(p)
+    p = sub.add_parser("dag", parents=[debug], help="print the stage graph with each stage's parameters")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                   help="show the parameters as this override would set them")
     p.set_defaults(func=cmd_dag)
-    p = sub.add_parser("list", help="name the artifacts that exist")
-    _common(p)
+    p = sub.add_parser("list", parents=[debug], help="name the artifacts that exist")
+    p.add_argument("--workspace", metavar="DIR", help="the workspace (default: found upward from here)")
+    p.add_argument("--data", metavar="DIR", default=os.environ.get("ACQLIB_DATA"),
+                   help="artifact root (default: $ACQLIB_DATA, else <workspace>/data)")
     p.set_defaults(func=cmd_list)
-    p = sub.add_parser("synth", help="write a synthetic dataset in the published layout (or as MCAP)")
-    p.add_argument("dir")
-    p.add_argument("--size", choices=["default", "paper"], default="default")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--format", choices=["csv", "mcap"], default="csv")
+    p = sub.add_parser("synth", parents=[debug], help="write a synthetic dataset in the published layout (or as MCAP)")
+    p.add_argument("dir", metavar="DIR", help="where to write the recordings (created if missing)")
+    p.add_argument("--size", choices=["default", "paper"], default="default",
+                   help="default: 30 trials (3 participants x 5 foods x 2); paper: 524 trials like the study")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
+    p.add_argument("--format", choices=["csv", "mcap"], default="csv",
+                   help="csv: the published CSV/PNG/JPG layout; mcap: one ROS 2 MCAP file per trial")
     p.set_defaults(func=cmd_synth)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except UsageError as exc:
-        print(f"acqlib: {exc}", file=sys.stderr)
+    except (UsageError, workspace.WorkspaceError, CatalogError) as exc:
+        _fail(args, exc, f"acqlib: {exc}")
         return 2
+    except StageError as exc:
+        where = f" (manifest {exc.manifest})" if getattr(exc, "manifest", None) else ""
+        _fail(args, exc, f"acqlib: {exc}{where}; rerun with --debug for the traceback")
+        return 1
+    except KeyboardInterrupt:
+        print("acqlib: interrupted; finished stages are kept, `acqlib run` again finishes the job", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one line for the user, the traceback with --debug
+        _fail(args, exc, f"acqlib: {type(exc).__name__}: {exc}; rerun with --debug for the traceback")
+        return 1
+
+
+def _fail(args, exc: BaseException, line: str) -> None:
+    if getattr(args, "debug", False):
+        traceback.print_exception(exc.__cause__ or exc)
+    print(" ".join(line.split()), file=sys.stderr)  # one line, whatever the error text holds
 
 
 if __name__ == "__main__":

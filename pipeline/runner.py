@@ -19,26 +19,26 @@ import numpy as np
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
-from pipeline import graph, store
+from pipeline import graph, params as param_check, store, workspace
 from pipeline.execute import Executor
-from pipeline.stage import EXCLUSION_COLUMNS, Stage
-
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_MANUAL_EXCLUSIONS = PROJECT_ROOT / "manifests" / "manual_exclusions.csv"
+from pipeline.stage import EXCLUSION_COLUMNS, Stage, StageError
 
 
 @dataclass
 class RunConfig:
-    data: Path = Path("data")
+    """Where a run reads and writes. A path left None comes from the workspace (pipeline/workspace.py): given, else
+    found upward from the current directory; with none, only fully explicit paths work."""
+    data: Path | None = None                # default: <workspace>/data
     raw: Path | None = None                 # default: <data>/raw
-    reports: Path = Path("reports")
-    manifests: Path = Path("manifests") / "runs"
+    reports: Path | None = None             # default: <workspace>/reports
+    manifests: Path | None = None           # default: <workspace>/manifests/runs
     scheduler: str | None = None            # a dask.distributed address, or None for local processes
     workers: int | None = None
     overrides: dict = field(default_factory=dict)   # {stage: {param: value}}
     force: set = field(default_factory=set)
     schema_csv: Path | None = None          # regression entry point: schema points from a paper-format CSV
-    manual_exclusions: Path = DEFAULT_MANUAL_EXCLUSIONS
+    manual_exclusions: Path | None = None   # default: <workspace>/manifests/manual_exclusions.csv, else the paper's
+    workspace: Path | None = None
     masks: Path | None = None               # optional externally produced instance masks (label PNGs)
     # Fan-out granularity: keys (trials) per task, at most chunk_size, but few enough per task that there are at
     # least min_tasks tasks (a stage with few heavy keys, e.g. rollouts' foods, still spreads over the workers).
@@ -47,9 +47,27 @@ class RunConfig:
     min_tasks: int = 32
 
     def __post_init__(self):
+        if None in (self.data, self.reports, self.manifests):
+            root = workspace.require(self.workspace, "acqlib") if self.workspace is None else Path(self.workspace)
+            if not (root / workspace.MARKER).is_file():
+                raise workspace.WorkspaceError(f"{root} is not an acqlib workspace (no {workspace.MARKER}); "
+                                               f"make it one with `acqlib init {root}`")
+            self.workspace = root
+            self.data = self.data or root / "data"
+            self.reports = self.reports or root / "reports"
+            self.manifests = self.manifests or root / "manifests" / "runs"
+        elif self.workspace is None:
+            self.workspace = workspace.find()
+        if self.manual_exclusions is None:
+            if self.workspace is not None:
+                self.manual_exclusions = Path(self.workspace) / "manifests" / "manual_exclusions.csv"
+            else:  # fully explicit paths outside a workspace: the list shipped with the paper's data
+                from stages import reference
+                self.manual_exclusions = reference.path("manual_exclusions.csv")
         self.data = Path(self.data)
         self.raw = Path(self.raw) if self.raw else self.data / "raw"
         self.reports, self.manifests = Path(self.reports), Path(self.manifests)
+        self.manual_exclusions = Path(self.manual_exclusions)
 
 
 class UsageError(Exception):
@@ -67,6 +85,16 @@ def parse_override(text: str) -> tuple[str, str, object]:
     except json.JSONDecodeError:
         value = raw
     return stage, param, value
+
+
+def _suggest(name: str, valid) -> str:
+    """ "; did you mean X?" for a near miss, else the list of valid names."""
+    import difflib
+    valid = sorted(dict.fromkeys(valid))
+    close = difflib.get_close_matches(name, valid, n=3, cutoff=0.6)
+    if close:
+        return f"; did you mean {' or '.join(close)}?"
+    return f" (valid: {', '.join(valid) or 'none'})"
 
 
 def _canonical(obj) -> str:
@@ -110,8 +138,9 @@ class Sources:
         cfg = self.cfg
         if name == "manual_exclusions":
             cols = ["participant", "food", "trial", "reason"]
-            if not cfg.manual_exclusions.exists():
-                return pd.DataFrame(columns=cols)
+            if not cfg.manual_exclusions.is_file():  # never a silent empty list
+                raise UsageError(f"manual exclusion list {cfg.manual_exclusions} not found; restore it (`acqlib init "
+                                 f"DIR` writes the paper's) or pass --manual-exclusions FILE")
             # All strings: a blank cell must not turn a column into floats ("2.0" would no longer match trial 2).
             df = pd.read_csv(cfg.manual_exclusions, comment="#", dtype=str, keep_default_na=False)
             missing = [c for c in cols if c not in df.columns]
@@ -166,7 +195,7 @@ def _merge(results: list[dict]) -> dict:
 
 def _stage_chunk(item):
     """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract)."""
-    module, params, n_keys, tables, offsets = item
+    module, params, keys, tables, offsets = item
     run = importlib.import_module(module).run
     results = []
     # One BLAS thread in every stage call, whatever the scheduler: a threaded BLAS reduction (a long dot product)
@@ -174,13 +203,22 @@ def _stage_chunk(item):
     # OPENBLAS_NUM_THREADS=1 in the environment of the process that starts a cluster), so results would otherwise
     # differ between schedulers in the last bit.
     with threadpool_limits(1):
-        for i in range(n_keys):
+        for i, key in enumerate(keys):
             # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
             part = {name: df if offsets[name] is None else
                     df.iloc[offsets[name][i]:offsets[name][i + 1]].reset_index(drop=True)
                     for name, df in tables.items()}
-            results.append(run(part, params))
+            results.append(_call(module, str(key), lambda: run(part, params)))
     return _merge(results)
+
+
+def _call(module: str, key: str, work):
+    """work(), with any error turned into a StageError that names the stage and the key."""
+    try:
+        return work()
+    except Exception as exc:  # noqa: BLE001 - re-raised with context
+        stage = importlib.import_module(module).STAGE["name"]
+        raise StageError(stage, key, f"{type(exc).__name__}: {exc}") from exc
 
 
 def _ingest_chunk(item):
@@ -188,7 +226,8 @@ def _ingest_chunk(item):
     module, sources, params = item
     run = importlib.import_module(module).run
     with threadpool_limits(1):  # as in _stage_chunk
-        return _merge([run(raw.read(source, params), params) for source in sources])
+        return _merge([_call(module, source["path"], lambda s=source: run(raw.read(s, params), params))
+                       for source in sources])
 
 
 _NO_ROWS = np.array([], dtype=np.intp)
@@ -212,14 +251,18 @@ class Runner:
         self.producer = graph.producers(self.stages)
         for stage, params in cfg.overrides.items():
             if stage not in self.by_name:
-                raise UsageError(f"--set names unknown stage {stage!r} (stages: {', '.join(self.by_name)})")
-            unknown = set(params) - set(self.by_name[stage].params)
-            if unknown:
-                raise UsageError(f"stage {stage} has no parameter {sorted(unknown)[0]!r} "
-                                 f"(parameters: {', '.join(self.by_name[stage].params) or 'none'})")
+                raise UsageError(f"--set names unknown stage {stage!r}{_suggest(stage, self.by_name)}")
+            st = self.by_name[stage]
+            for name, value in params.items():
+                if name not in st.params:
+                    raise UsageError(f"stage {stage} has no parameter {name!r}{_suggest(name, st.params)}")
+                try:
+                    param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name))
+                except param_check.ParamError as exc:
+                    raise UsageError(str(exc)) from None
         for name in cfg.force:
             if name not in self.by_name:
-                raise UsageError(f"--force names unknown stage {name!r}")
+                raise UsageError(f"--force names unknown stage {name!r}{_suggest(name, self.by_name)}")
 
     # --- graph
 
@@ -242,7 +285,8 @@ class Runner:
                 elif t in self.producer:
                     wanted.add(self.producer[t].name)
                 else:
-                    raise UsageError(f"unknown target {t!r}: neither a stage nor an artifact")
+                    raise UsageError(f"unknown target {t!r}: neither a stage nor an artifact"
+                                     f"{_suggest(t, [*self.by_name, *self.producer])}")
         needed, todo = set(), list(wanted)
         while todo:
             name = todo.pop()
@@ -361,7 +405,7 @@ class Runner:
                                 label=f"{stage.name} ({n} trials, {len(items)} tasks)"), n, len(items)
         tables = self._load_inputs(stage)
         if not stage.per_trial:
-            return [stage.func(tables, params)], 1, 1
+            return [_call(stage.module, "", lambda: stage.func(tables, params))], 1, 1
         key = stage.partition_by
         driver = tables[stage.trials_from]
         keys = sorted(driver[key].dropna().unique().tolist()) if key in driver else []
@@ -387,7 +431,7 @@ class Runner:
                 else:
                     part[name] = df.take(rows)
                 part[name] = part[name].reset_index(drop=True)
-            items.append((stage.module, params, len(chunk), part, offsets))
+            items.append((stage.module, params, chunk, part, offsets))
         return executor.map(_stage_chunk, items, sizes=[len(c) for c in chunks],
                             label=f"{stage.name} ({len(keys)} {key}s, {len(items)} tasks)"), len(keys), len(items)
 
@@ -439,8 +483,39 @@ class Runner:
         return {"stage": "schema_csv", "ran": True, "inputs": {"schema_csv": str(self.cfg.schema_csv)},
                 "outputs": {"schema_points": {"hash": digest, "rows": len(df)}}}
 
+    def preflight(self, targets: list[str] | None) -> None:
+        """Refuse, before anything is written, a run whose inputs cannot be right: no recordings where the plan
+        ingests them, a missing manual exclusion list."""
+        planned = self.plan(targets)
+        inputs = {i for s in planned for i in s.inputs}
+        if "raw" in inputs:
+            from pipeline import raw
+            if not self.cfg.raw.is_dir():
+                raise UsageError(f"raw directory {self.cfg.raw} does not exist")
+            if not raw.discover(self.cfg.raw):
+                raise UsageError(f"no recordings found under {self.cfg.raw} (expected subject{{N}}_{{food}}/ "
+                                 f"folders of the published layout, or *.mcap recordings); nothing was changed")
+        if "manual_exclusions" in inputs:
+            self.sources.table("manual_exclusions")  # raises with the path when the list is missing or malformed
+
+    def exclusion_summary(self) -> dict | None:
+        """{"trials", "excluded", "by_rule"}: every trial found on disk is accepted or excluded (None before ingest)."""
+        order = [s.name for s in self.stages]
+        parts = [store.read_table(p) for name in order
+                 if (p := store.exclusions_path(self.cfg.data, name)).exists()]
+        trials_path = store.table_path(self.cfg.data, "trials")
+        if not trials_path.exists():
+            return None
+        accepted = set(store.read_table(trials_path)["trial_id"].astype(str))
+        exc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=EXCLUSION_COLUMNS)
+        exc = exc.drop_duplicates("trial_id")  # a trial's first exclusion is its root cause
+        by_rule = exc["rule"].value_counts()
+        return {"trials": len(accepted | set(exc["trial_id"].astype(str))), "excluded": int(len(exc)),
+                "by_rule": {str(k): int(v) for k, v in by_rule.items()}}
+
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
+        self.preflight(targets)
         cfg.data.mkdir(parents=True, exist_ok=True)
         with store.run_lock(cfg.data):  # one run at a time per artifact root
             return self._run(targets)
@@ -455,6 +530,7 @@ class Runner:
         if cfg.schema_csv:
             manifest["stages"].append(self._materialise_schema_csv())
         executor = Executor(cfg.scheduler, cfg.workers)
+        failure, completed = None, False
         try:
             for st in self.plan(targets):
                 # Inputs are hashed from disk here, after their producers ran: an upstream rerun that wrote
@@ -465,20 +541,38 @@ class Runner:
                     manifest["stages"].append({"stage": st.name, "ran": False})
                     continue
                 self.log(f"  {st.name}: running ({'; '.join(reasons)})")
-                record = self.run_stage(st, executor, reasons)
+                try:
+                    record = self.run_stage(st, executor, reasons)
+                except Exception as exc:  # recorded in the manifest, then re-raised with the stage and key
+                    failure = exc if isinstance(exc, StageError) else StageError(st.name, "", f"{type(exc).__name__}: {exc}")
+                    failure.__cause__ = exc.__cause__ or exc
+                    manifest["stages"].append({"stage": st.name, "ran": False, "failed": True, "reasons": reasons,
+                                               "key": failure.key, "error": failure.error})
+                    manifest["failed"] = {"stage": failure.stage, "key": failure.key, "error": failure.error}
+                    break
                 n_exc = record["excluded"]["trials"]
-                rows = ", ".join(f"{n} {o['rows']} rows" for n, o in record["outputs"].items())
+                rows = ", ".join([*(f"{n} {o['rows']} rows" for n, o in record["outputs"].items()),
+                                  *([f"{len(record['files'])} file(s)"] if record["files"] else [])])
                 self.log(f"  {st.name}: done in {record['wall_time_s']:.1f} s ({rows}"
                          f"{f'; {n_exc} trials excluded' if n_exc else ''})")
                 manifest["stages"].append(record)
+            completed = True
         finally:
             executor.close()
             if json.dumps(self.lock, sort_keys=True) != self._lock_text:  # a no-op run leaves the lock file alone
                 store.save_lock(cfg.data, self.lock)
             manifest["finished"] = datetime.now(timezone.utc).isoformat()
             manifest["executed"] = [s["stage"] for s in manifest["stages"] if s.get("ran")]
+            manifest["status"] = "failed" if failure else "ok" if completed else "interrupted"
+            try:
+                manifest["exclusion_summary"] = self.exclusion_summary()
+            except Exception:  # noqa: BLE001 - a summary must never hide the run's own outcome
+                manifest["exclusion_summary"] = None
             cfg.manifests.mkdir(parents=True, exist_ok=True)
             name = f"run-{started.strftime('%Y%m%dT%H%M%S%fZ')}-{os.getpid()}.json"
             store.write_atomic(cfg.manifests / name, json.dumps(manifest, indent=1, default=str).encode())
             manifest["path"] = str(cfg.manifests / name)
+        if failure is not None:
+            failure.manifest = manifest["path"]
+            raise failure
         return manifest

@@ -42,6 +42,19 @@ from typing import Callable
 EXCLUSION_COLUMNS = ["trial_id", "stage", "rule", "file", "value", "threshold", "reason"]
 
 
+class StageError(Exception):
+    """A stage raised: carries the stage, the key it was working on (a trial, a food; "" for whole-table stages) and
+    the original error as text, so the message and the run manifest say where it happened."""
+
+    def __init__(self, stage: str, key: str, error: str):
+        super().__init__(stage, key, error)
+        self.stage, self.key, self.error = stage, key, error
+
+    def __str__(self) -> str:
+        where = f" on {self.key}" if self.key else ""
+        return f"stage {self.stage} failed{where}: {self.error}"
+
+
 @dataclass(frozen=True)
 class Stage:
     name: str
@@ -54,6 +67,8 @@ class Stage:
     trials_from: str | None = None
     partition_by: str = "trial_id"
     files: tuple[str, ...] = ()
+    choices: dict = field(default_factory=dict)   # {param: allowed values}, checked before a run (pipeline.params)
+    ranges: dict = field(default_factory=dict)    # {param: [low, high]}
 
     @classmethod
     def from_module(cls, module_name: str) -> "Stage":
@@ -71,6 +86,8 @@ class Stage:
             trials_from=spec.get("trials_from") or (spec["inputs"][0] if fan_out else None),
             partition_by=spec.get("partition_by", "trial_id"),
             files=tuple(spec.get("files", ())),
+            choices=dict(spec.get("choices", {})),
+            ranges=dict(spec.get("ranges", {})),
         )
 
     def code_hash(self) -> str:

@@ -26,6 +26,8 @@ STAGE = {
         "random_state": 0,
     },
     "per_trial": False,
+    "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
+    "ranges": {"k": [1, None]},
 }
 
 MEDOID_COLUMNS = (["action_id"] + SCHEMA_COLUMNS
@@ -53,6 +55,8 @@ def run(tables, params):
     X = points.reindex(columns=CLUSTER_FEATURES).apply(pd.to_numeric, errors="coerce").to_numpy(float)
     rows = np.flatnonzero(np.isfinite(X).all(axis=1))
     if not 1 <= k < len(rows):
+        if p["k"] is not None:  # asked for explicitly: an empty library would silently replace a good one
+            raise ValueError(f"k = {k} needs more than {k} clusterable schema points; there are {len(rows)}")
         return _empty()
     Xs = StandardScaler().fit_transform(X[rows])
     with warnings.catch_warnings():

@@ -32,6 +32,7 @@ STAGE = {
         "knee_S": 1.0,
     },
     "per_trial": False,
+    "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
 }
 
 ELBOW_COLUMNS = ["k", "inertia", "method", "chosen", "chosen_by"]

@@ -7,10 +7,12 @@ Outputs
 - library/acquisition_library.yaml: ada_feeding's acquisition_library.yaml (AcquisitionSchema fields, quaternions
   scalar first [w, x, y, z]), baselines first.
 
-Profiles (the authors' robot adjustments): "paper" exports the medoids unchanged and leaves the thresholds the
-schema does not define as NaN (no threshold); "robot" applies the authors' adjustments before their robot runs
+Profiles: "robot" (the default, what a robot should load) applies the authors' adjustments before their robot runs
 (in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, optionally a fixed
-pre_offset). The adjustments touch the medoids only: the baselines already are robot actions.
+pre_offset), so every field is a finite number; the paper's medoid grasp torques (0.004-0.019 N*m) would trip on F/T
+sensor noise. "paper" exports the medoids unchanged and leaves the thresholds the schema does not define as .nan (no
+threshold). The adjustments touch the medoids only: the baselines already are robot actions. Every number in the YAML
+is written with YAML_DIGITS significant digits.
 """
 from __future__ import annotations
 
@@ -36,7 +38,7 @@ STAGE = {
     "outputs": ["actions"],
     "files": [CSV_PATH, YAML_PATH],
     "params": {
-        "profile": "paper",                    # "paper" | "robot"
+        "profile": "robot",                    # "robot" | "paper"
         "utensil": "fork",
         # The robot file's baseline approach force for VS and TV; the paper's text says 15 N.
         "baseline_vertical_pre_force": 20.0,
@@ -49,7 +51,9 @@ STAGE = {
         "robot_pre_offset": None,              # e.g. [0, 0, -0.03] as in their first robot library; None = keep
     },
     "per_trial": False,
+    "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
 }
+YAML_DIGITS = 7  # significant digits, the robot file's own precision (its quaternions: 0.7071068)
 
 EXTRA_THRESHOLDS = ["Pre_Grasp_Torque_Threshold", "Extraction_Force_Threshold", "Extraction_Torque_Threshold"]
 # cluster_size: how many demonstrations the medoid stands for (NaN for baselines); coverage_by_k drops small ones first.
@@ -142,7 +146,8 @@ def apply_profile(actions: pd.DataFrame, p) -> pd.DataFrame:
 
 
 def _num(x: float) -> float:
-    return float(x) if math.isfinite(float(x)) else float("nan")
+    x = float(x)
+    return float(f"{x:.{YAML_DIGITS}g}") + 0.0 if math.isfinite(x) else float("nan")  # + 0.0: no -0.0
 
 
 def yaml_action(r) -> dict:
@@ -151,7 +156,7 @@ def yaml_action(r) -> dict:
     file_quat = {b["action"]: b["pre_quat"] for b in BASELINES}.get(r["action"]) if r["kind"] == "baseline" else None
     return {
         "pre_pos": vec(INITIAL_TRANSLATION),
-        "pre_quat": list(file_quat) if file_quat else [float(v) for v in quat_wxyz(vec(INITIAL_ROTATION))[0]],
+        "pre_quat": list(file_quat) if file_quat else [_num(v) for v in quat_wxyz(vec(INITIAL_ROTATION))[0]],
         "pre_offset": vec(TARGET_OFFSET),
         "pre_force": _num(r["Pre_Grasp_Force_Threshold"]),
         "pre_torque": _num(r["Pre_Grasp_Torque_Threshold"]),
@@ -176,7 +181,13 @@ def yaml_text(actions: pd.DataFrame, medoids: pd.DataFrame, p) -> str:
         "# acqlib action library for ada_feeding (AcquisitionSchema fields)",
         f"# profile: {p['profile']}",
         f"# source: {k} k-medoids medoids (method {method}, k={k}) of the schema points, after 3 baseline skewers",
-        "# Quats: W, X, Y, Z (scalar first, matching Eigen)",
+        f"# medoid trials: {', '.join(str(s) for s in medoids.get('source_trial_id', [])) or '-'}",
+        "# units: pre_pos m (utensil start in the food frame), pre_quat unit quaternion W, X, Y, Z (scalar first, "
+        "matching Eigen; food frame), pre_offset m (target offset from the food origin),",
+        "#   pre_force / grasp_force / ext_force N, pre_torque / grasp_torque / ext_torque N*m (F/T thresholds that "
+        "end the phase), grasp_linear / ext_linear m/s (approach frame),",
+        "#   grasp_angular / ext_angular rad/s (utensil frame), grasp_duration / ext_duration s",
+        f"# numbers: {YAML_DIGITS} significant digits",
         f"# VS/TV pre_force: {float(p['baseline_vertical_pre_force']):g} N (ada_feeding robot file: 20 N; "
         f"paper text: 15 N); TA pre_force: {float(p['baseline_tilted_pre_force']):g} N",
     ]

@@ -5,6 +5,7 @@ import html
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.ticker import MaxNLocator
 import pandas as pd
 
 from stages.common.report import figure_png, img_tag, page, table_html
@@ -47,7 +48,7 @@ def paths_figure(medoids: pd.DataFrame, steps: int, axis_len: float) -> bytes:
     for i, (_, m) in enumerate(medoids.iterrows()):
         ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
         fp = forward_path(m, np.eye(4), steps=steps)
-        pos = fp["poses"][:, :3, 3]
+        pos = fp["poses"][:, :3, 3] * 1000.0  # mm: short, readable tick labels
         for ph, (label, colour) in enumerate(PHASES):
             # Each phase starts from the last pose of the previous one, so the drawn path is continuous.
             idx = np.flatnonzero(fp["phase"] == ph)
@@ -56,18 +57,21 @@ def paths_figure(medoids: pd.DataFrame, steps: int, axis_len: float) -> bytes:
         # Handle direction (utensil +Z, from the tip) at the start and at contact shows the orientation.
         for j in (0, steps):
             tip, z = pos[j], fp["poses"][j, :3, 2]
-            ax.plot(*np.stack([tip, tip + axis_len * z]).T, color="k", lw=1)
+            ax.plot(*np.stack([tip, tip + 1000.0 * axis_len * z]).T, color="k", lw=1)
         ax.scatter([0], [0], [0], color="orange", s=30)  # food origin
         # A cube around the path (and the food origin): equal scale on all axes so tilts read true.
         span = np.vstack([pos, np.zeros((1, 3))])
-        centre, half = (span.max(0) + span.min(0)) / 2, max(np.ptp(span, axis=0).max() / 2, 1e-3) * 1.05
+        centre, half = (span.max(0) + span.min(0)) / 2, max(np.ptp(span, axis=0).max() / 2, 1.0) * 1.05
         ax.set_xlim(centre[0] - half, centre[0] + half)
         ax.set_ylim(centre[1] - half, centre[1] + half)
         ax.set_zlim(centre[2] - half, centre[2] + half)
         ax.set_box_aspect((1, 1, 1))
         ax.set_title(f"A{int(m['action_id'])}  (n={int(m['size'])})", fontsize=9)
-        ax.set_xlabel("x"), ax.set_ylabel("y"), ax.set_zlabel("z")
-        ax.tick_params(labelsize=6)
+        for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+            axis.set_major_locator(MaxNLocator(3, integer=True))  # three whole-mm ticks per axis, never crowded
+        ax.set_xlabel("x (mm)", fontsize=7, labelpad=-2), ax.set_ylabel("y (mm)", fontsize=7, labelpad=-2)
+        ax.set_zlabel("z (mm)", fontsize=7, labelpad=-2)
+        ax.tick_params(labelsize=7, pad=0)
         if i == 0:
             ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()

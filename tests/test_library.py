@@ -41,7 +41,7 @@ def medoids():
 
 @pytest.fixture(scope="module")
 def paper(medoids):
-    return library.run({"medoids": medoids}, {})
+    return library.run({"medoids": medoids}, {"profile": "paper"})
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def test_yaml_quaternions_match_medoids(paper, medoids):
     acts = load_yaml(paper)[3:]
     for act, (_, m) in zip(acts, medoids.iterrows()):
         q = Rotation.from_euler("XYZ", m[INITIAL_ROTATION].to_numpy(float)).as_quat()[[3, 0, 1, 2]]
-        assert same_rotation(act["pre_quat"], q, atol=1e-12)
+        assert same_rotation(act["pre_quat"], q, atol=5e-7)
     # The doc's medoid 0 (paper cluster 0) -> its published quaternion.
     q_doc = library.quat_wxyz(MEDOID0_EULER)[0]
     assert same_rotation(q_doc, MEDOID0_QUAT, atol=5e-5)  # doc Euler is rounded to 4 digits
@@ -128,9 +128,10 @@ def test_yaml_round_trip_gives_medoid_values(paper, medoids):
     } for a in acts])
     cols = list(back.columns)
     exact = [c for c in cols if c not in INITIAL_ROTATION]
-    np.testing.assert_array_equal(back[exact].to_numpy(float), medoids[exact].to_numpy(float))
+    # written at 7 significant digits (library.YAML_DIGITS)
+    np.testing.assert_allclose(back[exact].to_numpy(float), medoids[exact].to_numpy(float), rtol=5e-7, atol=0)
     np.testing.assert_allclose(back[INITIAL_ROTATION].to_numpy(float), medoids[INITIAL_ROTATION].to_numpy(float),
-                               atol=1e-12)
+                               atol=1e-6)
     assert all(np.isnan([a["pre_torque"], a["ext_force"], a["ext_torque"]]).all() for a in acts)
 
 
@@ -182,7 +183,7 @@ def test_csv_matches_paper_format(paper):
 
 
 def test_deterministic_files(medoids, paper):
-    again = library.run({"medoids": medoids.copy()}, {})
+    again = library.run({"medoids": medoids.copy()}, {"profile": "paper"})
     assert again["files"] == paper["files"]
     pd.testing.assert_frame_equal(again["actions"], paper["actions"])
 
@@ -198,3 +199,19 @@ def test_empty_medoids_gives_baselines_only(medoids):
     out = library.run({"medoids": medoids.iloc[:0]}, {})
     assert list(out["actions"]["action"]) == ["VS", "TV", "TA"]
     assert len(load_yaml(out)) == 3
+
+
+def test_default_export_is_robot_ready(medoids):
+    """What README tells a user to load on the robot: the robot profile, every field a finite number at one
+    precision, and a header that gives units, profile and source."""
+    out = library.run({"medoids": medoids}, {})
+    text = out["files"][library.YAML_PATH].decode()
+    assert "# profile: robot" in text and "# units:" in text and "N*m" in text and "rad/s" in text
+    assert ".nan" not in text
+    for act in yaml.safe_load(text)["actions"]:
+        for field, value in act.items():
+            values = value if isinstance(value, list) else [value]
+            assert all(np.isfinite(v) for v in values), field
+            assert all(float(f"{v:.{library.YAML_DIGITS}g}") == v for v in values), field
+    grasp_torque = [a["grasp_torque"] for a in yaml.safe_load(text)["actions"][3:]]
+    assert min(grasp_torque) == 1.0  # not the paper medoids' 0.004-0.019 N*m, which trip on sensor noise
