@@ -142,7 +142,7 @@ def test_repository_copy_of_manual_exclusions_is_the_packaged_one():
 
 
 def test_nothing_refers_to_a_shared_folder_beside_the_checkout():
-    """A user's clone has no ../shared: code, tests, scripts, README and CI must not point there."""
+    """A user's clone has no shared folder beside it: code, tests, scripts, README and CI must not point there."""
     files = subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True).stdout.split()
     if not files:
         pytest.skip("not a git checkout")
