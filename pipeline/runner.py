@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 from threadpoolctl import threadpool_limits
 
-from pipeline import graph, params as param_check, store, workspace
+from pipeline import graph, params as param_check, provenance, store, workspace
 from pipeline.execute import Executor
 from pipeline.stage import EXCLUSION_COLUMNS, Stage, StageError
 
@@ -526,7 +526,8 @@ class Runner:
             leftover.unlink()  # half-written files of an interrupted run; the renamed ones are complete
         started = datetime.now(timezone.utc)
         manifest = {"started": started.isoformat(), "data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
-                    "targets": targets or [], "overrides": cfg.overrides, "forced": sorted(cfg.force), "stages": []}
+                    "targets": targets or [], "overrides": cfg.overrides, "forced": sorted(cfg.force),
+                    "environment": provenance.environment(), "stages": []}
         if cfg.schema_csv:
             manifest["stages"].append(self._materialise_schema_csv())
         executor = Executor(cfg.scheduler, cfg.workers)

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Callable
 
 EXCLUSION_COLUMNS = ["trial_id", "stage", "rule", "file", "value", "threshold", "reason"]
+ALWAYS_VERSIONED = ("numpy", "pandas", "pyarrow")
 
 
 class StageError(Exception):
@@ -69,6 +70,7 @@ class Stage:
     files: tuple[str, ...] = ()
     choices: dict = field(default_factory=dict)   # {param: allowed values}, checked before a run (pipeline.params)
     ranges: dict = field(default_factory=dict)    # {param: [low, high]}
+    versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
 
     @classmethod
     def from_module(cls, module_name: str) -> "Stage":
@@ -88,6 +90,7 @@ class Stage:
             files=tuple(spec.get("files", ())),
             choices=dict(spec.get("choices", {})),
             ranges=dict(spec.get("ranges", {})),
+            versions=tuple(spec.get("versions", ())),
         )
 
     def code_hash(self) -> str:
@@ -111,6 +114,11 @@ class Stage:
         for path in sorted(data_files):
             h.update(path.name.encode())
             h.update(path.read_bytes())
+        # Upgrading a library that decides the numbers reruns the stage: every stage writes its tables through
+        # numpy/pandas/pyarrow, and declares the rest (e.g. opencv for the image stages) in STAGE["versions"].
+        from pipeline.provenance import dist_version
+        for dist in sorted({*ALWAYS_VERSIONED, *self.versions}):
+            h.update(f"{dist}=={dist_version(dist)}".encode())
         return h.hexdigest()
 
 

@@ -28,6 +28,7 @@ STAGE = {
     "per_trial": False,
     "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
     "ranges": {"k": [1, None]},
+    "versions": ["scikit-learn", "scikit-learn-extra"],
 }
 
 MEDOID_COLUMNS = (["action_id"] + SCHEMA_COLUMNS

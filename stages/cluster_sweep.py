@@ -33,6 +33,7 @@ STAGE = {
     },
     "per_trial": False,
     "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
+    "versions": ["scipy", "scikit-learn", "scikit-learn-extra", "kneed"],
 }
 
 ELBOW_COLUMNS = ["k", "inertia", "method", "chosen", "chosen_by"]

@@ -39,6 +39,7 @@ STAGE = {
     },
     "per_trial": True,
     "trials_from": "accepted",
+    "versions": ["scipy"],
 }
 
 COLUMNS = ["trial_id"] + schema.PAPER_COLUMNS

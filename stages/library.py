@@ -52,6 +52,7 @@ STAGE = {
     },
     "per_trial": False,
     "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
+    "versions": ["scipy", "pyyaml"],
 }
 YAML_DIGITS = 7  # significant digits, the robot file's own precision (its quaternions: 0.7071068)
 

@@ -20,6 +20,7 @@ STAGE = {
     "files": [REPORT_PATH],
     "params": {"path_steps": 20, "fork_axis_length": 0.02},
     "per_trial": False,
+    "versions": ["matplotlib"],
 }
 
 PHASES = [("approach", "tab:blue"), ("grasp", "tab:red"), ("extraction", "tab:green")]

@@ -77,6 +77,7 @@ STAGE = {
     },
     "per_trial": True,
     "trials_from": "trials",
+    "versions": ["scipy", "opencv-python-headless"],
 }
 
 COLUMNS = [

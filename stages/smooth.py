@@ -34,6 +34,7 @@ STAGE = {
     },
     "per_trial": True,
     "trials_from": "trials",
+    "versions": ["scipy"],
 }
 
 COLUMNS = ["trial_id", "i", "t", "x", "y", "z", "rx", "ry", "rz", "qx", "qy", "qz", "qw",

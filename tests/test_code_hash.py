@@ -1,0 +1,83 @@
+"""The code hash that makes a stage stale: its module, the stages.* modules it imports (found by walking the AST, so
+an imported constant counts), their data files, and the versions of the libraries it declares."""
+from __future__ import annotations
+
+import importlib
+import sys
+import textwrap
+
+import pytest
+
+import stages
+from pipeline import provenance
+from pipeline.stage import Stage
+
+
+@pytest.fixture()
+def temp_stages(tmp_path, monkeypatch):
+    """Modules written under tmp_path become importable as stages.<name> (the real code path, no monkeypatched hash)."""
+    monkeypatch.setattr(stages, "__path__", [*stages.__path__, str(tmp_path)])
+    written = []
+
+    def write(name: str, source: str):
+        (tmp_path / f"{name}.py").write_text(textwrap.dedent(source))
+        written.append(f"stages.{name}")
+        for mod in written:
+            sys.modules.pop(mod, None)
+        importlib.invalidate_caches()
+    yield write
+    for mod in written:
+        sys.modules.pop(mod, None)
+
+
+STAGE_SOURCE = """
+    from stages.probe_shared import LIMIT
+
+    STAGE = {"name": "probe", "inputs": [], "outputs": [], "params": {}, "versions": ["kneed"]}
+
+    def run(tables, params):
+        return {"limit": LIMIT}
+"""
+
+
+def _hash(module="stages.probe_stage"):
+    return Stage.from_module(module).code_hash()
+
+
+def test_imported_constant_and_data_file_and_version_change_the_hash(temp_stages, tmp_path, monkeypatch):
+    temp_stages("probe_shared", "LIMIT = 1\n")
+    temp_stages("probe_stage", STAGE_SOURCE)
+    first = _hash()
+    assert _hash() == first  # stable
+    temp_stages("probe_shared", "LIMIT = 2\n")  # only the imported module's constant changes
+    second = _hash()
+    assert second != first
+    (tmp_path / "probe_table.csv").write_text("a,b\n1,2\n")  # a data file beside the modules
+    third = _hash()
+    assert third != second
+    real = provenance.dist_version
+    monkeypatch.setattr(provenance, "dist_version", lambda d: "0.0.0-other" if d == "kneed" else real(d))
+    assert _hash() != third  # a declared library's version
+    monkeypatch.setattr(provenance, "dist_version", lambda d: "0.0.0-other" if d == "pybullet" else real(d))
+    assert _hash() == third  # an undeclared one does not count
+
+
+def test_unrelated_module_does_not_change_the_hash(temp_stages):
+    temp_stages("probe_shared", "LIMIT = 1\n")
+    temp_stages("probe_other", "X = 1\n")
+    temp_stages("probe_stage", STAGE_SOURCE)
+    first = _hash()
+    temp_stages("probe_other", "X = 2\n")
+    assert _hash() == first
+
+
+def test_manifest_records_the_environment(tmp_path):
+    from pipeline.runner import RunConfig, Runner
+    from stages import reference
+    cfg = RunConfig(data=tmp_path / "d", raw=tmp_path / "none", reports=tmp_path / "r", manifests=tmp_path / "m",
+                    workers=1, schema_csv=reference.path("action_schema_data.csv"))
+    manifest = Runner(cfg, log=lambda *a: None).run(["elbow"])
+    env = manifest["environment"]
+    assert env["python"].startswith("3.") and env["acqlib"]
+    assert env["libraries"]["numpy"] and env["libraries"]["scikit-learn-extra"] and env["libraries"]["pybullet"]
+    assert env["git"] is None or set(env["git"]) == {"commit", "dirty"}
