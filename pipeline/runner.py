@@ -75,12 +75,31 @@ def _canonical(obj) -> str:
 
 # ---------------------------------------------------------------- sources: inputs that no stage produces
 
-def _hash_tree(root: Path, cache: store.HashCache) -> str:
+def _hash_tree(root: Path, cache: store.HashCache, files: list[str] | None = None) -> str:
+    """Hash of the relative paths and contents of `files` under root (default: every non-hidden file below it,
+    symlinked folders followed). A listed path that is missing or not a regular file hashes as what it is."""
     h = store.hashlib.sha256()
-    for path in sorted(p for p in root.rglob("*") if p.is_file() and not p.name.startswith(".")):
-        h.update(str(path.relative_to(root)).encode())
-        h.update(cache(path).encode())
+    if files is None:
+        files = sorted(str(p.relative_to(root)) for p in _walk(root))
+    for rel in files:
+        h.update(rel.encode())
+        h.update((cache(root / rel) or "missing").encode())
     return h.hexdigest()
+
+
+def _walk(root: Path):
+    """Every non-hidden regular file under root, following symlinked folders (each real folder once)."""
+    seen = set()
+    for folder, dirs, names in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        for n in sorted(names):
+            if not n.startswith(".") and os.path.isfile(os.path.join(folder, n)):
+                yield Path(folder) / n
 
 
 class Sources:
@@ -96,8 +115,10 @@ class Sources:
     def hash(self, name: str) -> str:
         if name not in self._hash:
             cfg = self.cfg
-            if name == "raw":
-                self._hash[name] = _hash_tree(cfg.raw, self.cache) if cfg.raw.is_dir() else "missing"
+            if name == "raw":  # exactly what discovery and the readers look at (pipeline.raw.input_files)
+                from pipeline import raw
+                self._hash[name] = (_hash_tree(cfg.raw, self.cache, raw.input_files(cfg.raw))
+                                    if cfg.raw.is_dir() else "missing")
             elif name == "manual_exclusions":
                 self._hash[name] = self.cache(cfg.manual_exclusions) or "missing"
             elif name == "instance_masks":
@@ -443,7 +464,16 @@ class Runner:
         cfg = self.cfg
         cfg.data.mkdir(parents=True, exist_ok=True)
         with store.run_lock(cfg.data):  # one run at a time per artifact root
+            # The lock file is (re)read only now that this run holds the root: a run that waited for another sees
+            # what that one built, instead of redoing it from the copy read before waiting.
+            self._reload_lock()
             return self._run(targets)
+
+    def _reload_lock(self):
+        self.lock = store.load_lock(self.cfg.data)
+        self._lock_text = json.dumps(self.lock, sort_keys=True)
+        self.cache = store.HashCache(self.lock)
+        self.sources = Sources(self.cfg, self.cache)
 
     def _run(self, targets: list[str] | None) -> dict:
         cfg = self.cfg

@@ -14,6 +14,7 @@ import hashlib
 import io
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -85,37 +86,83 @@ def read_table(path: Path) -> pd.DataFrame:
     return pq.read_table(path).to_pandas()
 
 
-def load_lock(root: Path) -> dict:
-    p = Path(root) / LOCK_NAME
+class Lock(dict):
+    """The lock file's content, with the snapshot it was read as (`base`): save_lock merges against it."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.base = json.loads(json.dumps(self))
+
+
+def _read_lock(p: Path) -> dict:
     if not p.exists():
         return {"stages": {}, "files": {}}
     try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError:  # a lock is always written atomically, but never trust it blindly
+        lock = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):  # a lock is always written atomically, but never trust it
         return {"stages": {}, "files": {}}
+    if not isinstance(lock, dict) or not isinstance(lock.get("stages", {}), dict) \
+            or not isinstance(lock.get("files", {}), dict):
+        return {"stages": {}, "files": {}}
+    lock.setdefault("stages", {})
+    lock.setdefault("files", {})
+    return lock
+
+
+def load_lock(root: Path) -> Lock:
+    return Lock(_read_lock(Path(root) / LOCK_NAME))
 
 
 def save_lock(root: Path, lock: dict) -> None:
-    write_atomic(Path(root) / LOCK_NAME, json.dumps(lock, indent=1, sort_keys=True).encode())
+    """Write the lock file as a merge: the stage entries (and cached file hashes) this process changed since it read
+    the lock replace those on disk; every other entry on disk is kept, so a run never forgets what another run
+    recorded. (Runs on one root are serialised by run_lock; the merge also covers a process that read the lock
+    before another run finished.)"""
+    p = Path(root) / LOCK_NAME
+    base = getattr(lock, "base", None)
+    disk = _read_lock(p) if base is not None else {"stages": {}, "files": {}}
+    merged = {k: v for k, v in disk.items()}
+    for section in ("stages", "files"):
+        mine, old = lock.get(section, {}), (base or {}).get(section, {})
+        out = dict(disk.get(section, {}))
+        out.update({k: v for k, v in mine.items() if base is None or old.get(k) != v or k not in out})
+        merged[section] = out
+    for k, v in lock.items():
+        if k not in ("stages", "files"):
+            merged[k] = v
+    write_atomic(p, json.dumps(merged, indent=1, sort_keys=True).encode())
+    if base is not None:  # what is on disk now is the new base; keep what others wrote in memory too
+        for section in ("stages", "files"):
+            lock.setdefault(section, {}).update({k: v for k, v in merged[section].items()
+                                                 if k not in lock[section]})
+        lock.base = json.loads(json.dumps(merged))
 
 
 class HashCache:
-    """Content hashes of files, remembered by (size, mtime) so an unchanged file is not read again."""
+    """Content hashes of files, remembered by (size, mtime, ctime, inode, device) as git's index does: an edit that
+    keeps the size and restores the mtime still changes the ctime (which no user call can set back), and a file
+    replaced by another has a new inode. A path that is not a regular file is never opened (a FIFO would block):
+    its hash names what it is."""
 
     def __init__(self, lock: dict):
         self.entries = lock.setdefault("files", {})
 
     def __call__(self, path: Path) -> str | None:
         path = Path(path)
-        if not path.exists():
+        try:
+            st = path.stat()
+        except OSError:
             return None
-        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            return f"not-a-regular-file:{stat.S_IFMT(st.st_mode):o}"
         key = str(path.resolve())
+        stamp = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "inode": st.st_ino,
+                 "device": st.st_dev}
         hit = self.entries.get(key)
-        if hit and hit["size"] == st.st_size and hit["mtime_ns"] == st.st_mtime_ns:
+        if hit and all(hit.get(k) == v for k, v in stamp.items()):
             return hit["sha256"]
         digest = file_hash(path)
-        self.entries[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+        self.entries[key] = {**stamp, "sha256": digest}
         return digest
 
 

@@ -1,9 +1,38 @@
 """Ingest: one trial's raw tables (from pipeline.raw, either layout) -> validated Parquet-ready tables.
 
 Readers only parse; this stage decides. A trial with any fatal problem is excluded with the file, the rule and the value;
-otherwise its poses are turned into the robot's fork-tip convention and every table gets the trial key.
+otherwise its poses are turned into the robot's fork-tip convention and every table gets the trial key. Every
+exclusion names a file on disk: the reader's file for reader problems, else the trial's data file (the
+wrenches_poses CSV or the .mcap), its static-transforms CSV, camera_intrinsics.csv or the image, whichever held the
+offending value.
+
+Rules, in order (the first that fires is the trial's one exclusion row):
+  duplicate_trial       a second recording of a kept (participant, food, trial); value: the kept copy's file
+  (reader rules)        unrecognised_layout, not_regular_file, missing_file, bad_header (naming the column), ...
+                        (pipeline/raw/csv_layout.py, mcap_layout.py)
+  nan_value, non_finite a NaN / an infinite sample in poses or wrenches
+  repeated_timestamp    two consecutive samples with the same time but different values (which one is right is not
+                        knowable). Consecutive samples repeated exactly (same time, same values: a row written twice)
+                        are dropped instead, and the trial's `warnings` says how many ("repeated_samples: ...").
+  non_monotonic_time    time going backwards
+  too_short             fewer than min_pose_samples fork-tip poses (the smoothing window) / no wrench
+  time_out_of_range     poses and wrenches spanning more than max_trial_duration_s
+  force_out_of_range, torque_out_of_range   |F| or |tau| of a wrench sample beyond the F/T sensor's range
+  outside_capture_volume  a fork-tip pose or a static transform outside the motion-capture volume
+  fork_speed_out_of_range  the fork tip moving faster than max_fork_speed_m_s between consecutive poses
+                        (time steps shorter than 10 ms count as 10 ms, so timing jitter cannot make a speed)
+  bad_quaternion, missing_static_frame, missing_camera, missing_image, unreadable_image
+
+Physical ranges (parameters; defaults chosen so that no clean trial comes near them): the F/T range is
+|F| <= 1000 N and |tau| <= 10 N*m per sample (the largest grasp-phase |F| in the paper's data is ~179 N, twice its
+largest Grasp_Force_Threshold; its largest |tau| ~0.17 N*m; the synthetic sets peak at 134 N and 0.08 N*m); the capture
+volume is +-5 m on every axis of the motion-capture world (fork tips and static frames there lie within 0.6 m of the
+origin); the fork's speed is at most 10 m/s (the paper's fastest mean extraction speed is 0.76 m/s, the synthetic
+sets' fastest sample-to-sample speed 1.0 m/s).
 """
 from __future__ import annotations
+
+from pathlib import PurePath
 
 import numpy as np
 import pandas as pd
@@ -21,6 +50,13 @@ STAGE = {
         "required_static_frames": ["camera_color_optical_frame", "MouthBody"],
         "static_parent": "world",
         "topics": {},  # MCAP topic mapping overrides (defaults: pipeline/raw/topics.toml)
+        # physical ranges: a sample outside them excludes the trial (see the module docstring for the defaults)
+        "max_force_n": 1000.0,            # |F| per wrench sample (F/T sensor range)
+        "max_torque_nm": 10.0,            # |tau| per wrench sample
+        "capture_volume_m": [[-5.0, 5.0], [-5.0, 5.0], [-5.0, 5.0]],   # [min, max] of world x, y, z
+        "max_fork_speed_m_s": 10.0,       # between consecutive fork-tip poses
+        "max_trial_duration_s": 3600.0,   # span of the pose and wrench times
+        "min_pose_samples": 16,           # fewer poses than the smoothing window cannot be segmented
     },
     "per_trial": True,
 }
@@ -28,7 +64,7 @@ STAGE = {
 POSE_COLUMNS = ["trial_id", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry", "rz"]
 WRENCH_COLUMNS = ["trial_id", "t", "fx", "fy", "fz", "tx", "ty", "tz"]
 OUTPUT_COLUMNS = {  # what each table holds, also when every trial was excluded
-    "trials": ["trial_id", "participant", "food", "food_raw", "trial", "source", "path", "n_poses", "n_wrenches",
+    "trials": ["trial_id", "participant", "food", "food_raw", "trial", "source", "path", "file", "n_poses", "n_wrenches",
                "n_rgb", "n_depth", "t_start", "t_end", "duration", "warnings"],
     "poses": POSE_COLUMNS,
     "wrenches": WRENCH_COLUMNS,
@@ -39,8 +75,24 @@ OUTPUT_COLUMNS = {  # what each table holds, also when every trial was excluded
 }
 
 
-def _exclusion(trial_id, path, rule, file="", value="", reason=""):
-    return {"exclusions": pd.DataFrame([exclusion(trial_id, rule, reason or rule.replace("_", " "), file or path, value)])}
+def _exclusion(trial_id, file, rule, value="", reason="", threshold=""):
+    return {"exclusions": pd.DataFrame([exclusion(trial_id, rule, reason or rule.replace("_", " "), file, value,
+                                                  threshold)])}
+
+
+def _num(x) -> str:
+    """A number as a person reads it (not np.float64(...))."""
+    return f"{float(x):.6g}"
+
+
+def _files(info) -> dict:
+    """The file each table came from: the MCAP for everything, or the CSV layout's own files."""
+    main = str(info.get("file", "") or info["path"])
+    if info["source"] != "csv":
+        return {"series": main, "static": main, "camera": main}
+    static = main[: -len("_wrenches_poses.csv")] + "_static_transforms.csv" if main.endswith(
+        "_wrenches_poses.csv") else main
+    return {"series": main, "static": static, "camera": str(PurePath(main).parent.parent / "camera_intrinsics.csv")}
 
 
 def _check_series(t: np.ndarray, name: str):
@@ -50,7 +102,55 @@ def _check_series(t: np.ndarray, name: str):
     d = np.diff(t)
     if (d < 0).any():
         i = int(np.argmax(d < 0))
-        return "non_monotonic_time", f"{name} sample {i + 1}: {t[i + 1]!r} after {t[i]!r}"
+        return "non_monotonic_time", f"{name} sample {i + 1}: {_num(t[i + 1])} after {_num(t[i])}"
+    return None
+
+
+def _drop_repeats(values: np.ndarray, columns, name: str):
+    """(values without exact consecutive repeats, note, problem): a row equal to the one before it is dropped (a
+    row written twice); equal times with different values are a problem (rule, value)."""
+    if len(values) < 2:
+        return values, "", None
+    same_t = values[1:, 0] == values[:-1, 0]
+    if not same_t.any():
+        return values, "", None
+    same_row = (values[1:] == values[:-1]).all(axis=1)
+    clash = same_t & ~same_row
+    if clash.any():
+        i = int(np.argmax(clash)) + 1
+        j = int(np.argmax(values[i] != values[i - 1]))
+        return values, "", ("repeated_timestamp", f"{name} samples {i - 1} and {i} at t = {float(values[i, 0])!r} differ "
+                            f"in {columns[j]}: {_num(values[i - 1, j])} vs {_num(values[i, j])}")
+    keep = np.concatenate([[True], ~same_row])
+    return values[keep], f"repeated_samples: {int((~keep).sum())} {name} rows repeated exactly, dropped", None
+
+
+def _out_of_range(series: dict, static_values: np.ndarray, p: dict):
+    """The first sample outside the physical ranges: (rule, which file key, value, threshold) or None."""
+    w, ps = series["wrenches"], series["poses"]
+    for rule, cols, bound in (("force_out_of_range", ("fx", "fy", "fz"), p["max_force_n"]),
+                              ("torque_out_of_range", ("tx", "ty", "tz"), p["max_torque_nm"])):
+        mag = np.sqrt(sum(w[c] ** 2 for c in cols))
+        if (mag > bound).any():
+            i = int(np.argmax(mag > bound))
+            return rule, "series", f"wrench sample {i} at t = {float(w['t'][i])!r}: |{cols[0][0].upper()}| = {_num(mag[i])}", \
+                f"{bound:g}"
+    lo, hi = np.asarray(p["capture_volume_m"], dtype=float).T
+    for what, key, xyz in (("pose", "series", np.column_stack([ps["x"], ps["y"], ps["z"]])),
+                           ("static transform", "static", static_values[:, :3])):
+        out = ((xyz < lo) | (xyz > hi)).any(axis=1)
+        if out.any():
+            i = int(np.argmax(out))
+            return "outside_capture_volume", key, f"{what} {i}: ({', '.join(_num(v) for v in xyz[i])}) m", \
+                f"x, y, z in {p['capture_volume_m']}"
+    if len(ps["t"]) > 1:
+        step = np.sqrt(np.diff(ps["x"]) ** 2 + np.diff(ps["y"]) ** 2 + np.diff(ps["z"]) ** 2)
+        speed = step / np.maximum(np.diff(ps["t"]), 0.01)
+        if (speed > p["max_fork_speed_m_s"]).any():
+            i = int(np.argmax(speed > p["max_fork_speed_m_s"]))
+            return "fork_speed_out_of_range", "series", \
+                f"poses {i} -> {i + 1}: {_num(speed[i])} m/s ({_num(step[i])} m in {_num(np.diff(ps['t'])[i])} s)", \
+                f"{p['max_fork_speed_m_s']:g} m/s"
     return None
 
 
@@ -59,48 +159,72 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     # these small tables, not the arithmetic, is what a trial costs here.
     info = tables["raw_trial"].iloc[0]
     tid, path = info["trial_id"], info["path"]
+    files = _files(info)
     if info.get("duplicate_of", ""):
-        return _exclusion(tid, path, "duplicate_trial", value=info["duplicate_of"],
-                          reason=f"same trial already read from {info['duplicate_of']}")
+        return _exclusion(tid, files["series"], "duplicate_trial", value=info["duplicate_of"],
+                          reason=f"{files['series']} is the same (participant, food, trial) as "
+                                 f"{info['duplicate_of']}, which is the copy read")
     problems = tables["raw_problems"]
     fatal = problems[problems["fatal"].astype(bool)] if len(problems) else problems
     if len(fatal):
         p = fatal.iloc[0]
-        return _exclusion(tid, path, p["rule"], file=p["file"], value=p["value"],
+        return _exclusion(tid, p["file"] or files["series"], p["rule"], value=p["value"],
                           reason="; ".join(f"{r.rule}: {r.value}" for r in fatal.itertuples()))
 
-    series = {}  # name -> {column: float array}
+    series, notes = {}, []  # name -> {column: float array}
     for name in ("poses", "wrenches"):
         df = tables[f"raw_{name}"]
         values = df.to_numpy(dtype=float)
         if len(values) and not np.isfinite(values).all():
             r, c = np.argwhere(~np.isfinite(values))[0]
-            return _exclusion(tid, path, "nan_value", value=f"{name} sample {r}, column {df.columns[c]}")
+            rule = "nan_value" if np.isnan(values[r, c]) else "non_finite"
+            return _exclusion(tid, files["series"], rule,
+                              value=f"{name} sample {r}, column {df.columns[c]}: {float(values[r, c])!r}")
+        values, note, clash = _drop_repeats(values, list(df.columns), name)
+        if clash:
+            return _exclusion(tid, files["series"], clash[0], value=clash[1])
+        if note:
+            notes.append(note)
         series[name] = dict(zip(df.columns, values.T))
         bad = _check_series(series[name]["t"], name)
         if bad:
-            return _exclusion(tid, path, bad[0], value=bad[1])
+            return _exclusion(tid, files["series"], bad[0], value=bad[1])
     poses, wrenches = series["poses"], series["wrenches"]
+    if len(poses["t"]) < params["min_pose_samples"]:
+        return _exclusion(tid, files["series"], "too_short", value=f"{len(poses['t'])} poses",
+                          threshold=str(params["min_pose_samples"]),
+                          reason=f"{len(poses['t'])} fork-tip poses, fewer than the {params['min_pose_samples']} "
+                                 "the smoothing window needs")
+    t_all = np.concatenate([poses["t"], wrenches["t"]])
+    if t_all.max() - t_all.min() > params["max_trial_duration_s"]:
+        return _exclusion(tid, files["series"], "time_out_of_range",
+                          value=f"times {float(t_all.min())!r} .. {float(t_all.max())!r}",
+                          threshold=f"{params['max_trial_duration_s']:g} s")
 
     static = tables["raw_static"]
     static_values = np.column_stack([static[c].to_numpy(dtype=float) for c in ("x", "y", "z", "qx", "qy", "qz", "qw")])
     pose_q = np.column_stack([poses[c] for c in ("qx", "qy", "qz", "qw")])
-    for name, q in (("poses", pose_q), ("static transforms", static_values[:, 3:])):
+    for name, key, q in (("poses", "series", pose_q), ("static transforms", "static", static_values[:, 3:])):
         if len(q) and (np.linalg.norm(q, axis=1) < 1e-9).any():
             i = int(np.argmax(np.linalg.norm(q, axis=1) < 1e-9))
-            return _exclusion(tid, path, "bad_quaternion", value=f"{name} row {i}: zero-norm quaternion")
+            return _exclusion(tid, files[key], "bad_quaternion", value=f"{name} row {i}: zero-norm quaternion")
 
     have = set(static["child"].to_numpy()[static["parent"].to_numpy() == params["static_parent"]])
     missing = [f for f in params["required_static_frames"] if f not in have]
     if missing:
-        return _exclusion(tid, path, "missing_static_frame", value=",".join(missing))
+        return _exclusion(tid, files["static"], "missing_static_frame", value=",".join(missing))
     if not np.isfinite(static_values).all():
-        return _exclusion(tid, path, "nan_value", value="static transforms")
+        r, c = np.argwhere(~np.isfinite(static_values))[0]
+        return _exclusion(tid, files["static"], "nan_value" if np.isnan(static_values[r, c]) else "non_finite",
+                          value=f"static transform {r} ({static['child'].iloc[r]}): {float(static_values[r, c])!r}")
+    bad = _out_of_range(series, static_values, params)
+    if bad:
+        return _exclusion(tid, files[bad[1]], bad[0], value=bad[2], threshold=bad[3])
 
     camera = tables["raw_camera"]
     cam = {c: camera[c].to_numpy(dtype=float) for c in ("width", "height", "fx", "fy", "cx", "cy")}
     if len(camera) != 1 or not all(((cam[c] > 0) & np.isfinite(cam[c])).all() for c in ("fx", "fy", "width", "height")):
-        return _exclusion(tid, path, "missing_camera", value=f"{len(camera)} intrinsics rows")
+        return _exclusion(tid, files["camera"], "missing_camera", value=f"{len(camera)} intrinsics rows")
 
     images = tables["raw_images"]
     img = {c: images[c].to_numpy() for c in ("kind", "stamp", "t", "ref", "encoded", "width", "height", "error")}
@@ -108,10 +232,18 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     for kind in ("rgb", "depth"):
         rows = np.flatnonzero(img["kind"] == kind)
         if len(rows) == 0:
-            return _exclusion(tid, path, "missing_image", value=kind)
+            return _exclusion(tid, files["series"] if info["source"] != "csv" else
+                              str(files["series"])[: -len("_wrenches_poses.csv")], "missing_image", value=kind)
         i = rows[np.argmin(img["stamp"][rows])]  # the first of equal stamps, as a stable sort would give
         if img["error"][i] or img["encoded"][i] is None:
-            return _exclusion(tid, path, "unreadable_image", file=img["ref"][i], value=img["error"][i] or "no data")
+            # the image file itself (CSV layout), or the MCAP with the image's topic@log_time in the value
+            ref = str(img["ref"][i])
+            if info["source"] == "csv":
+                file = str(PurePath(files["camera"]).parent / ref)
+                value = img["error"][i] or "no data"
+            else:
+                file, value = files["series"], f"{ref}: {img['error'][i] or 'no data'}"
+            return _exclusion(tid, file, "unreadable_image", value=value)
         first[kind] = i
 
     # Robot fork-tip convention: R_robot = R_file * Rz(+90 deg); keep XYZ Euler too (the reference filters those).
@@ -128,10 +260,11 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     trial_row = pd.DataFrame({
         "trial_id": [tid], "participant": [int(info["participant"])], "food": [normalise_food(info["food_raw"])],
         "food_raw": [info["food_raw"]], "trial": [int(info["trial"])], "source": [info["source"]], "path": [path],
+        "file": [files["series"]],
         "n_poses": [len(pose_out)], "n_wrenches": [len(wrench_out)],
         "n_rgb": [int((img["kind"] == "rgb").sum())], "n_depth": [int((img["kind"] == "depth").sum())],
         "t_start": [t_start], "t_end": [t_end], "duration": [t_end - t_start],
-        "warnings": ["; ".join(f"{r.rule}: {r.value}" for r in problems.itertuples()) if len(problems) else ""],
+        "warnings": ["; ".join([f"{r.rule}: {r.value}" for r in problems.itertuples()] + notes)],
     })
     static_out = pd.DataFrame({"trial_id": tid, "parent": static["parent"].to_numpy(),
                                "child": static["child"].to_numpy(),

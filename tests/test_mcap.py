@@ -24,8 +24,9 @@ REQUIRED_STATIC = ["camera_color_optical_frame", "MouthBody"]
 
 def make_trial(n_pose=100, n_wrench=400, n_img=4, seed=0, stamp_unit=1e-9) -> SynthTrial:
     rng = np.random.default_rng(seed)
-    poses = pd.DataFrame({"t": T0 + np.arange(n_pose) / 50.0, "x": rng.normal(size=n_pose),
-                          "y": rng.normal(size=n_pose), "z": rng.normal(size=n_pose),
+    # a random walk of a few mm per sample: a fork tip, not a teleporting point (ingest checks the speed)
+    walk = np.cumsum(rng.normal(scale=0.004, size=(3, n_pose)), axis=1)
+    poses = pd.DataFrame({"t": T0 + np.arange(n_pose) / 50.0, "x": walk[0], "y": walk[1], "z": walk[2],
                           "roll": rng.uniform(-3, 3, n_pose), "pitch": rng.uniform(-1.5, 1.5, n_pose),
                           "yaw": rng.uniform(-3, 3, n_pose)})
     wrenches = pd.DataFrame({"t": T0 + 0.003 + np.arange(n_wrench) / 200.0,
@@ -234,18 +235,19 @@ def test_metadata_identifies_trial_even_if_renamed_and_name_is_fallback(tmp_path
     trial = make_trial()
     path = write_trial(tmp_path / "a", trial, CAM)
     (tmp_path / "raw" / "misc").mkdir(parents=True)
-    shutil.copy(path, tmp_path / "raw" / "misc" / "recording.mcap")
+    shutil.copy(path, tmp_path / "raw" / "recording.mcap")   # top level: identified by its metadata
     (tmp_path / "raw" / "subject5_carrot").mkdir()
     rewrite(path, tmp_path / "raw" / "subject5_carrot" / "2.mcap", drop_metadata=True)
     (tmp_path / "raw" / "ground_truth").mkdir()
     shutil.copy(path, tmp_path / "raw" / "ground_truth" / "x.mcap")
-    rewrite(path, tmp_path / "raw" / "misc" / "unnamed.mcap", drop_metadata=True)
+    shutil.copy(path, tmp_path / "raw" / "misc" / "other.mcap")  # not a documented place: never looked at
+    rewrite(path, tmp_path / "raw" / "unnamed.mcap", drop_metadata=True)
     found = {s["path"]: s for s in mcap_layout.discover(tmp_path / "raw")}
-    assert set(found) == {"misc/recording.mcap", "subject5_carrot/2.mcap", "misc/unnamed.mcap"}
+    assert set(found) == {"recording.mcap", "subject5_carrot/2.mcap", "unnamed.mcap"}
     # neither metadata nor a parsable name: still listed (by its path), and read() says why it is unusable
-    assert found["misc/unnamed.mcap"]["trial_id"] == "misc/unnamed.mcap"
-    assert fatal_rules(mcap_layout.read(found["misc/unnamed.mcap"], {})) == {"mcap_no_metadata"}
-    assert found["misc/recording.mcap"]["trial_id"] == "subject3_broccoli/7"
+    assert found["unnamed.mcap"]["trial_id"] == "unnamed.mcap"
+    assert fatal_rules(mcap_layout.read(found["unnamed.mcap"], {})) == {"mcap_no_metadata"}
+    assert found["recording.mcap"]["trial_id"] == "subject3_broccoli/7"
     assert found["subject5_carrot/2.mcap"]["trial_id"] == "subject5_carrot/2"
     assert found["subject5_carrot/2.mcap"]["root"] == str((tmp_path / "raw").resolve())
     out = mcap_layout.read(found["subject5_carrot/2.mcap"], {})

@@ -112,8 +112,8 @@ def assert_ingested_equal(oc, om):
     assert (tc["source"] == "csv").all() and (tm["source"] == "mcap").all()
     assert (tc["path"] + ".mcap").tolist() == tm["path"].tolist()
     floats = ["t_start", "t_end", "duration"]
-    pd.testing.assert_frame_equal(tc.drop(columns=floats + ["source", "path"]),
-                                  tm.drop(columns=floats + ["source", "path"]))
+    pd.testing.assert_frame_equal(tc.drop(columns=floats + ["source", "path", "file"]),
+                                  tm.drop(columns=floats + ["source", "path", "file"]))
     np.testing.assert_allclose(tc[floats], tm[floats], rtol=0, atol=2e-6)
     pd.testing.assert_frame_equal(oc["camera"], om["camera"])
     a, b = oc["images"], om["images"]

@@ -1,13 +1,37 @@
 """Reading raw recordings (the I/O edge of the ingest stage).
 
-`discover(raw_dir)` lists every trial found on disk, in both layouts:
-- the published CSV/PNG/JPG layout (subject{N}_{food}/{trial}_wrenches_poses.csv, ...), see csv_layout.py;
-- ROS 2 MCAP recordings (any *.mcap under raw_dir), see mcap_layout.py.
+`discover(raw_dir)` lists every trial found on disk, in the documented places only (never a recursive walk):
+- the published CSV/PNG/JPG layout, see csv_layout.py:
+      RAW/camera_intrinsics.csv
+      RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {trial}_static_transforms.csv, {trial}/{stamp}_rgb.jpg|_depth.png
+- ROS 2 MCAP recordings (see mcap_layout.py), one trial per file: RAW/*.mcap and RAW/subject{N}_{food}/*.mcap.
+Nothing deeper is looked at, so `--raw /tmp` never reads other programs' files in their own folders.
+
+How names are read (decided here, documented in the README):
+- `subject{N}_{food}`: N is a decimal integer (leading zeros allowed: subject01 is participant 1); "subject" is matched
+  in any case (Subject6_rice is participant 6); the food is everything after the first underscore, underscores
+  included (subject7_sweet_potato is food "sweet_potato"). trial_id is always "subject{N}_{food}/{trial}" with N and
+  trial as plain integers, the food as spelled on disk.
+- Anything under the raw root that looks like part of a recording but does not fit the layout is listed as a source
+  of kind "unrecognised" and excluded by ingest with rule `unrecognised_layout` and its path: a top-level folder whose
+  name starts with "subject" but does not parse (subjectX_chicken, subject3), a non-integer entry in a subject folder
+  (1x, abc, notes.txt), a trial file at the top level. Hidden entries (".*") and other top-level folders
+  (ground_truth/, other programs' folders) are not looked into.
+- Two recordings of the same (participant, food after normalisation, trial) - the same trial as CSV and as MCAP,
+  subject01_chicken beside subject1_chicken - are one trial: the first in (source, spelling, path) order (CSV before MCAP, the
+  canonical spelling subject{N}_{food}/{trial} before others) is read, every further copy is excluded by ingest with rule `duplicate_trial`, naming both files. The copy's trial_id is
+  its own path, so it stays distinct from the trial that was kept.
+- Entries that are not regular files (FIFO, socket, device, a folder named like a CSV) are never opened: the reader
+  reports `not_regular_file` for them (fatal for a trial's CSV, MCAP or first image).
+
+`input_files(raw_dir)` lists exactly what discovery and the readers look at (the raw input's hash covers this list).
 
 `read(source)` reads one trial into *raw tables*, a dict of DataFrames with the columns below. Readers only parse and
 report what they could not parse; the ingest stage (stages/ingest.py) decides what excludes a trial.
 
-    raw_trial     1 row:  trial_id, participant, food_raw, trial, source ("csv" | "mcap"), path
+    raw_trial     1 row:  trial_id, participant, food_raw, trial, source ("csv" | "mcap" | "unrecognised"), path,
+                          file (the trial's main data file: the wrenches_poses CSV or the .mcap, raw root joined),
+                          duplicate_of (the kept copy's file, or "")
     raw_poses     t, x, y, z, qx, qy, qz, qw      fork tip in the DATASET fork-tip convention, world frame;
                                                   t in UNIX seconds (float64); NaN where a cell was not numeric
     raw_wrenches  t, fx, fy, fz, tx, ty, tz       N, N*m
@@ -24,28 +48,170 @@ trial_id is "subject{participant}_{food_raw}/{trial}" for both layouts.
 """
 from __future__ import annotations
 
+import os
+import re
+import stat
+from pathlib import Path
+
+import pandas as pd
+
 RAW_TABLES = ["raw_trial", "raw_poses", "raw_wrenches", "raw_static", "raw_camera", "raw_images", "raw_problems"]
 
-from pathlib import Path  # noqa: E402
+SUBJECT_DIR = re.compile(r"^subject(\d+)_(.+)$", re.IGNORECASE | re.ASCII)
+SUBJECT_LIKE = re.compile(r"^subject", re.IGNORECASE)
+TRIAL_DIR = re.compile(r"^\d+$", re.ASCII)
+TRIAL_FILE = re.compile(r"^(\d+)_(wrenches_poses|static_transforms)\.csv$", re.ASCII)
+IMAGE_FILE = re.compile(r"^(\d+)_(rgb\.jpg|depth\.png)$", re.ASCII)
+INTRINSICS = "camera_intrinsics.csv"
+MCAP_SUFFIX = ".mcap"
+
+
+def parse_subject(name: str) -> tuple[int, str] | None:
+    """(participant, food as spelled) of a subject folder name, or None when it is not one."""
+    m = SUBJECT_DIR.match(name)
+    if not m or not m.group(2).strip("_"):
+        return None
+    return int(m.group(1)), m.group(2)
+
+
+def is_regular(path) -> bool:
+    """A regular file (after following symlinks); never opens it (a FIFO would block)."""
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return False
+
+
+def not_regular_kind(path) -> str:
+    """What a path that is not a regular file is (the value of a not_regular_file problem)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return "missing or a broken link"
+    for test, name in ((stat.S_ISFIFO, "FIFO"), (stat.S_ISSOCK, "socket"), (stat.S_ISCHR, "character device"),
+                       (stat.S_ISBLK, "block device"), (stat.S_ISDIR, "directory")):
+        if test(mode):
+            return f"{name}, not a regular file"
+    return "not a regular file"
+
+
+def _entries(folder: Path) -> list[os.DirEntry]:
+    try:
+        with os.scandir(folder) as it:
+            return sorted((e for e in it if not e.name.startswith(".")), key=lambda e: e.name)
+    except OSError:
+        return []
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()  # follows symlinks, as the readers do
+    except OSError:
+        return False
+
+
+def scan(raw_dir) -> dict:
+    """The layout on disk, without opening any file: {"csv": [source], "mcap": [rel], "unrecognised": [(rel, why)],
+    "files": [rel]} - files are every path a reader may open (relative to raw_dir, posix)."""
+    raw_dir = Path(raw_dir)
+    csv, mcap, unrecognised, files = [], [], [], []
+    top = _entries(raw_dir)
+    for e in top:
+        if e.name == INTRINSICS:
+            files.append(e.name)
+        elif e.name.endswith(MCAP_SUFFIX) and not _is_dir(e):
+            mcap.append(e.name)
+        elif TRIAL_FILE.match(e.name) or IMAGE_FILE.match(e.name):
+            unrecognised.append((e.name, "a trial file outside any subject{N}_{food} folder"))
+    for sub in top:
+        if not _is_dir(sub) or not SUBJECT_LIKE.match(sub.name):
+            continue
+        ident = parse_subject(sub.name)
+        if ident is None:
+            unrecognised.append((sub.name, "folder named like a subject but not subject{N}_{food} (N an integer)"))
+            continue
+        trials: dict[str, None] = {}
+        for e in _entries(Path(sub.path)):
+            rel = f"{sub.name}/{e.name}"
+            if TRIAL_DIR.match(e.name) and _is_dir(e):
+                trials[e.name] = None
+            elif (fm := TRIAL_FILE.match(e.name)):
+                trials[fm.group(1)] = None
+            elif e.name.endswith(MCAP_SUFFIX) and not _is_dir(e):
+                mcap.append(rel)
+            else:
+                unrecognised.append((rel, "not a trial folder {trial}/, {trial}_wrenches_poses.csv, "
+                                          "{trial}_static_transforms.csv or *.mcap"))
+        for trial in sorted(trials, key=lambda s: (int(s), s)):
+            participant, food = ident
+            rel = f"{sub.name}/{trial}"
+            wp = f"{rel}_wrenches_poses.csv"
+            csv.append({"trial_id": f"subject{participant}_{food}/{int(trial)}", "participant": participant,
+                        "food_raw": food, "trial": int(trial), "source": "csv", "path": rel,
+                        "root": str(raw_dir), "file": str(raw_dir / wp)})
+            files += [wp, f"{rel}_static_transforms.csv"]
+            files += [f"{rel}/{i.name}" for i in _entries(raw_dir / rel) if IMAGE_FILE.match(i.name)]
+    files += mcap
+    return {"csv": csv, "mcap": mcap, "unrecognised": unrecognised, "files": sorted(set(files))}
+
+
+def input_files(raw_dir) -> list[str]:
+    """Every path under raw_dir (relative, posix) that discovery or a reader looks at, sorted; the names of
+    unrecognised entries are included too (they become exclusion rows). Hash these to know when ingest is stale."""
+    layout = scan(raw_dir)
+    return sorted(set(layout["files"]) | {rel for rel, _ in layout["unrecognised"]})
 
 
 def discover(raw_dir) -> list[dict]:
-    """Every trial on disk, CSV layout and MCAP files, sorted by trial_id then source."""
-    from pipeline.raw import csv_layout, mcap_layout
-    found = csv_layout.discover(Path(raw_dir)) + mcap_layout.discover(Path(raw_dir))
-    found = sorted(found, key=lambda s: (s["trial_id"], s["source"], s["path"]))
-    # The same trial recorded twice (e.g. as CSV and as MCAP) is ingested once; the other copy is excluded by ingest.
-    first = {}
-    for s in found:
-        s["duplicate_of"] = first.setdefault(s["trial_id"], s["path"]) if s["trial_id"] in first else ""
-    return found
+    """Every trial on disk (and every unrecognised entry), sorted by trial_id then source and path."""
+    from pipeline.raw import mcap_layout
+    from stages.common.schema import normalise_food
+    raw_dir = Path(raw_dir)
+    layout = scan(raw_dir)
+    found = list(layout["csv"]) + mcap_layout.sources(raw_dir, layout["mcap"])
+    # The same trial recorded twice (CSV and MCAP, or two spellings of one folder) is read once: the first in
+    # (source, path) order; every other copy is excluded by ingest, naming both files.
+    kept: dict[tuple, str] = {}
+    canonical = lambda s: s["path"] in (s["trial_id"], s["trial_id"] + MCAP_SUFFIX)  # noqa: E731
+    for s in sorted(found, key=lambda s: (s["source"], not canonical(s), s["path"])):
+        s["duplicate_of"] = ""
+        if s["trial"] < 0:
+            continue  # unidentified MCAP: excluded on its own
+        key = (s["participant"], normalise_food(s["food_raw"]), s["trial"])
+        if key in kept:
+            s["duplicate_of"] = kept[key]
+            s["trial_id"] = s["path"]  # distinct from the kept trial's id, so both are accounted for
+        else:
+            kept[key] = s["file"]
+    for rel, why in layout["unrecognised"]:
+        found.append({"trial_id": rel, "participant": -1, "food_raw": "", "trial": -1, "source": "unrecognised",
+                      "path": rel, "root": str(raw_dir), "file": str(raw_dir / rel), "duplicate_of": "",
+                      "why": why})
+    return sorted(found, key=lambda s: (s["trial_id"], s["source"], s["path"]))
+
+
+TRIAL_KEYS = ("trial_id", "participant", "food_raw", "trial", "source", "path", "file", "duplicate_of")
+
+
+def _empty_tables(source: dict, problems: list[dict]) -> dict[str, pd.DataFrame]:
+    from pipeline.raw.mcap_layout import COLS
+    tables = {name: pd.DataFrame(columns=cols) for name, cols in COLS.items()}
+    tables["raw_problems"] = pd.DataFrame(problems, columns=COLS["raw_problems"])
+    return tables
 
 
 def read(source: dict, params: dict | None = None):
-    if source["source"] == "mcap":
-        from pipeline.raw import mcap_layout as layout
+    if source["source"] == "unrecognised":
+        tables = _empty_tables(source, [{"file": source["file"], "rule": "unrecognised_layout",
+                                         "value": source.get("why", ""), "fatal": True}])
+    elif source.get("duplicate_of"):  # not read at all: ingest excludes it before looking at any table
+        tables = _empty_tables(source, [])
     else:
-        from pipeline.raw import csv_layout as layout
-    tables = layout.read(source, params or {})
-    tables["raw_trial"] = tables["raw_trial"].assign(duplicate_of=source.get("duplicate_of", ""))
-    return tables
+        if source["source"] == "mcap":
+            from pipeline.raw import mcap_layout as layout
+        else:
+            from pipeline.raw import csv_layout as layout
+        tables = layout.read(source, params or {})
+    info = {k: source.get(k, "") for k in TRIAL_KEYS}
+    tables["raw_trial"] = pd.DataFrame([info])
+    return {name: tables[name] for name in RAW_TABLES}

@@ -6,46 +6,51 @@ RAW/camera_intrinsics.csv, RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {tr
 from __future__ import annotations
 
 import functools
-import re
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
 
+from pipeline.raw import IMAGE_FILE, TRIAL_FILE, is_regular, not_regular_kind, scan  # noqa: F401
 from stages.common import frames
 
 WRENCH_POSE_HEADER = "Time (sec)"
 STATIC_HEADER = "Parent Frame"
 INTRINSICS_HEADER = "Frame ID"
+# Every header cell as the dataset's export script writes it (scripts/generate_dataset_final/main.py of the paper's
+# code): columns are taken by position, so every cell is checked by name (case and spacing aside), and a file whose
+# columns are swapped or renamed is excluded naming the column.
+HEADERS = {
+    WRENCH_POSE_HEADER: ["Time (sec)", "Force X (N)", "Force Y (N)", "Force Z (N)", "Torque X (Nm)", "Torque Y (Nm)",
+                         "Torque Z (Nm)", "Forktip Pose X (m)", "Forktip Pose Y (m)", "Forktip Pose Z (m)",
+                         "Forktip Pose Roll (rad)", "Forktip Pose Pitch (rad)", "Forktip Pose Yaw (rad)"],
+    STATIC_HEADER: ["Parent Frame", "Child Frame", "Transform X (m)", "Transform Y (m)", "Transform Z (m)",
+                    "Transform Roll (rad)", "Transform Pitch (rad)", "Transform Yaw (rad)"],
+    INTRINSICS_HEADER: ["Frame ID", "Width", "Height", "Distortion Model", "Fx", "Fy", "Cx", "Cy"],
+}
+
+
+def _norm_cell(cell) -> str:
+    return " ".join(str(cell).split()).lower()
+
+
+def header_mismatch(cells, header: str) -> str | None:
+    """The first header cell that differs from the documented layout ("column 5: 'Force X (N)', expected ..."), or
+    None when every cell matches."""
+    want = HEADERS[header]
+    for j, (got, exp) in enumerate(zip(cells, want)):
+        if _norm_cell(got) != _norm_cell(exp):
+            return f"column {j + 1}: {str(got).strip()!r}, expected {exp!r}"
+    return None
 WRENCH_COLS = ["fx", "fy", "fz", "tx", "ty", "tz"]
 POSE_COLS = ["x", "y", "z", "roll", "pitch", "yaw"]
-SUBJECT_DIR = re.compile(r"^subject(\d+)_([^_]+)$")
-TRIAL_FILE = re.compile(r"^(\d+)_(wrenches_poses|static_transforms)\.csv$")
-IMAGE_FILE = re.compile(r"^(\d+)_(rgb\.jpg|depth\.png)$")
 
 
 def discover(raw_dir: Path) -> list[dict]:
-    """Every trial of the CSV layout: any integer trial folder or per-trial CSV in a subject{N}_{food} folder."""
-    raw_dir = Path(raw_dir)
-    found = []
-    for sub in sorted(p for p in raw_dir.iterdir() if p.is_dir()):
-        m = SUBJECT_DIR.match(sub.name)
-        if not m:
-            continue
-        trials = set()
-        for entry in sub.iterdir():
-            if entry.is_dir() and entry.name.isdigit():
-                trials.add(int(entry.name))
-            elif (fm := TRIAL_FILE.match(entry.name)):
-                trials.add(int(fm.group(1)))
-        for trial in sorted(trials):
-            found.append({
-                "trial_id": f"subject{int(m.group(1))}_{m.group(2)}/{trial}",
-                "participant": int(m.group(1)), "food_raw": m.group(2), "trial": trial,
-                "source": "csv", "path": f"{sub.name}/{trial}", "root": str(raw_dir),
-            })
-    return found
+    """Every trial of the CSV layout (see pipeline.raw.scan): an integer trial folder or per-trial CSV in a
+    subject{N}_{food} folder."""
+    return scan(Path(raw_dir))["csv"]
 
 
 class _Problems(list):
@@ -58,6 +63,9 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
     be used at all. Row r of the array is line r + 2 of the file."""
     if not path.exists():
         problems.add(path, "missing_file")
+        return None
+    if not is_regular(path):  # never opened: a FIFO would block forever
+        problems.add(path, "not_regular_file", not_regular_kind(path))
         return None
     if path.stat().st_size == 0:
         problems.add(path, "empty_file")
@@ -72,6 +80,10 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
         return None
     if df.shape[1] != ncols:
         problems.add(path, "wrong_column_count", df.shape[1])
+        return None
+    bad = header_mismatch(df.iloc[0].tolist(), header)
+    if bad:
+        problems.add(path, "bad_header", bad)
         return None
     return df.to_numpy(dtype=object)[1:]
 
@@ -97,10 +109,12 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
     number, ...): the careful path (_read_text_csv, _numeric) then finds and reports it. Both paths parse numbers with
     pandas' own float parser, so a clean file gives the same numbers either way."""
     try:
+        if not is_regular(path):
+            return None
         with open(path, encoding="utf-8") as f:
             first = f.readline()
         names = first.rstrip("\r\n").split(",")
-        if '"' in first or len(names) != ncols or names[0].strip() != header:
+        if '"' in first or len(names) != ncols or header_mismatch(names, header):
             return None
         if text_cols:  # per-column options cost a little more, so only when needed
             dtype = {j: object if j in text_cols else float for j in range(ncols)}
@@ -165,9 +179,11 @@ def _static(path: Path, problems: _Problems) -> pd.DataFrame:
 def _camera(path: Path, problems: _Problems) -> pd.DataFrame:
     """The intrinsics, parsed once per process for each content of the file (one file serves every trial)."""
     try:
+        if not is_regular(path):
+            raise OSError("not a regular file")
         content = path.read_bytes()
     except OSError:
-        return _read_camera(path, problems)  # reports the missing file
+        return _read_camera(path, problems)  # reports the missing or irregular file
     frame, found = _camera_of(str(path), content)
     problems.extend(dict(p) for p in found)
     return frame.copy()
@@ -224,6 +240,8 @@ def encode_png(img: np.ndarray) -> bytes:
 
 def _read_bytes(path: Path) -> bytes:
     try:
+        if not is_regular(path):  # never opened: a FIFO would block forever
+            return b""
         return path.read_bytes()
     except OSError:
         return b""
@@ -252,7 +270,10 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
         # re-encoding would cost more than the whole decode (a 640x480 JPEG decodes in ~1.3 ms, its PNG in ~4.6 ms).
         data = _read_bytes(img_dir / names[i])
         img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        if img is None:
+        if not is_regular(img_dir / names[i]):
+            error[i] = not_regular_kind(img_dir / names[i])
+            problems.add(img_dir / names[i], "not_regular_file", error[i])
+        elif img is None:
             error[i] = "cannot decode"
         elif kind == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
             error[i] = f"depth is {img.dtype} with {img.ndim} dims, expected uint16 2-D"

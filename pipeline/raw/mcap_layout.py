@@ -1,4 +1,5 @@
-"""Reader for ROS 2 MCAP recordings: any *.mcap under the raw dir (except ground_truth/), one trial per file.
+"""Reader for ROS 2 MCAP recordings: RAW/*.mcap and RAW/subject{N}_{food}/*.mcap (pipeline.raw.scan finds them), one
+trial per file.
 
 Topics come from pipeline/raw/topics.toml, overridable by params["topics"]. Participant, food and trial come from the
 metadata record "acqlib_trial" (keys participant, food, trial), else from the file name subject{N}_{food}/{trial}.mcap.
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -55,7 +57,7 @@ TYPES = {  # role -> accepted schema types (short form)
     "depth": {"sensor_msgs/Image"},
     "camera_info": {"sensor_msgs/CameraInfo"},
 }
-FILE_NAME = re.compile(r"(?:^|/)subject(\d+)_([^_/]+)/(\d+)\.mcap$")
+FILE_NAME = re.compile(r"(?:^|/)subject(\d+)_([^/]+)/(\d+)\.mcap$", re.IGNORECASE | re.ASCII)
 COLS = {
     "raw_poses": ["t", "x", "y", "z", "qx", "qy", "qz", "qw"],
     "raw_wrenches": ["t", "fx", "fy", "fz", "tx", "ty", "tz"],
@@ -100,8 +102,10 @@ def _metadata(path: Path) -> dict | None:
 
 
 def _identity(path: Path, rel: str) -> dict:
-    """participant, food_raw, trial: from the metadata record, else the file name, else trial -1 (unidentified)."""
-    meta = _metadata(path)
+    """participant, food_raw, trial: from the metadata record, else the file name, else trial -1 (unidentified).
+    A path that is not a regular file is never opened (a FIFO would block): its name alone identifies it."""
+    from pipeline.raw import is_regular
+    meta = _metadata(path) if is_regular(path) else None
     try:
         if meta is not None:
             return {"participant": int(meta["participant"]), "food_raw": str(meta["food"]),
@@ -114,19 +118,25 @@ def _identity(path: Path, rel: str) -> dict:
     return {"participant": -1, "food_raw": Path(rel).parent.name or "unknown", "trial": -1}
 
 
-def discover(raw_dir) -> list[dict]:
+def sources(raw_dir, rels: list[str]) -> list[dict]:
+    """One source per MCAP file (paths relative to raw_dir, as pipeline.raw.scan lists them)."""
     raw_dir = Path(raw_dir).resolve()
     found = []
-    for path in sorted(raw_dir.rglob("*.mcap")):
-        rel = path.relative_to(raw_dir).as_posix()
-        if rel.split("/")[0] == "ground_truth" or not path.is_file():
-            continue
+    for rel in rels:
+        path = raw_dir / rel
         ident = _identity(path, rel)
         tid = f"subject{ident['participant']}_{ident['food_raw']}/{ident['trial']}"
         if ident["trial"] < 0:
             tid = rel  # unidentifiable: keep the file's own name so it still shows up (and is excluded)
-        found.append({"trial_id": tid, **ident, "source": "mcap", "path": rel, "root": str(raw_dir)})
+        found.append({"trial_id": tid, **ident, "source": "mcap", "path": rel, "root": str(raw_dir),
+                      "file": str(path)})
     return found
+
+
+def discover(raw_dir) -> list[dict]:
+    """The MCAP trials of raw_dir (the documented places only, see pipeline.raw.scan)."""
+    from pipeline.raw import scan
+    return sources(raw_dir, scan(raw_dir)["mcap"])
 
 
 # -------------------------------------------------------------------------------------------------------------- read
@@ -387,6 +397,10 @@ def _scan_linear(f, col: _Collector) -> tuple[str, dict | None]:
     return f"read {col.count} messages to the end", meta
 
 
+class _NotRegular(Exception):
+    pass
+
+
 def _empty(source: dict) -> dict[str, pd.DataFrame]:
     return {name: pd.DataFrame(columns=cols) for name, cols in COLS.items()}
 
@@ -400,7 +414,10 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     problems = _Problems()
     col = _Collector(tp, file, problems)
     tables = None
+    from pipeline.raw import is_regular, not_regular_kind
     try:
+        if not is_regular(path):  # a FIFO would block open() forever
+            raise _NotRegular(path)
         with open(path, "rb") as f:
             reader = make_reader(f, validate_crcs=True)   # raises (-> mcap_unreadable) without the MCAP magic
             reader.get_header()
@@ -416,6 +433,9 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
                 if err:
                     problems.add(file, "mcap_chunk_crc", f"after {col.count} messages: {err}", fatal=True)
         tables = col.tables()
+    except _NotRegular:
+        problems.add(file, "not_regular_file", not_regular_kind(path), fatal=True)
+        tables = _empty(source)
     except Exception as exc:  # noqa: BLE001 - not an MCAP at all (bad magic, empty file, unreadable)
         problems.add(file, "mcap_unreadable", f"{type(exc).__name__}: {exc}", fatal=True)
         tables = _empty(source)
