@@ -2,21 +2,24 @@
 path (x, y, z, rx, ry, rz against time) with the four times marked and the path the fitted schema point predicts
 when it is re-run forward (stages.common.schema.forward_path) - the check the paper's authors made per trial.
 
-Files: reports/extraction/index.html (self-contained) and reports/extraction/{subject}_{food}_{trial}.png per
-sampled trial. The sample is `sample` trials of schema_points drawn with `seed` (an int), or an explicit list of
+Files: reports/extraction/index.html (self-contained: every figure is embedded, and links to its PNG) and
+reports/extraction/{subject}_{food}_{trial}.png per sampled trial (the trial id made file-name safe and bounded by
+stages.common.report.safe_name; every name that reaches HTML is escaped). The sample is `sample` trials of schema_points drawn with `seed` (an int), or an explicit list of
 trial ids. The exclusion summary uses an "exclusions" table when the runner supplies one (the join of every stage's
 exclusion rows); without it the report still counts how many trials reached each step.
 """
 from __future__ import annotations
 
+import hashlib
 import html
 
 import matplotlib.pyplot as plt
+from matplotlib.lines import Line2D
 import numpy as np
 import pandas as pd
 
 from stages.common import frames, schema
-from stages.common.report import figure_png, img_tag, page, table_html
+from stages.common.report import figure_png, img_tag, page, safe_name, table_html
 
 INDEX = "reports/extraction/index.html"
 
@@ -71,10 +74,35 @@ def trial_figure(tid: str, poses: pd.DataFrame, t0: float, row, params: dict) ->
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("s since trial start")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(f"{tid}: start / contact / extraction / end = "
-                 + " / ".join(f"{float(row[k]):.2f}" for k, _, _ in TIMES) + " s")
+    # One legend for the whole figure: the three paths and the four segment times (dotted lines).
+    handles = [Line2D([], [], c="tab:blue", alpha=0.4, lw=1, label="recorded"),
+               Line2D([], [], c="k", lw=1.2, label="smoothed"),
+               Line2D([], [], c="tab:red", ls="--", lw=1.5, label="schema point, re-run")]
+    handles += [Line2D([], [], c=colour, ls=":", lw=1.5, label=f"{name} ({float(row[key]):.2f} s)")
+                for key, name, colour in TIMES]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=9, frameon=False,
+               bbox_to_anchor=(0.5, -0.02))
+    fig.suptitle(f"{printable(tid)}: recorded and re-run fork-tip path")
+    fig.subplots_adjust(bottom=0.12)
     return figure_png(fig)
+
+
+def printable(text, limit: int = 120) -> str:
+    """A name from disk or metadata as figure text: control characters (NUL, ...) shown as '?', bounded length."""
+    text = "".join(c if c.isprintable() else "?" for c in str(text))
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def file_names(ids: list[str]) -> dict[str, str]:
+    """trial id -> PNG file name: safe_name of the id, made unique with a short hash when two ids collide."""
+    out, used = {}, set()
+    for tid in ids:
+        name = safe_name(str(tid).replace("/", "_"))
+        if name in used:
+            name = safe_name(f"{name}-{hashlib.sha256(str(tid).encode()).hexdigest()[:8]}")
+        used.add(name)
+        out[tid] = f"{name}.png"
+    return out
 
 
 def pick(ids: list[str], sample, seed: int) -> list[str]:
@@ -111,13 +139,15 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
     chosen = pick(points.index.tolist(), params["sample"], params["seed"])
     poses = tables["smoothed_poses"]
     figs = []
+    names = file_names(chosen)
     for tid in chosen:  # a handful of figures, not a loop over samples
         png = trial_figure(tid, poses[poses["trial_id"] == tid].sort_values("i"), float(trials.loc[tid, "t_start"]),
                            points.loc[tid], params)
-        name = tid.replace("/", "_")
-        files[f"reports/extraction/{name}.png"] = png
+        files[f"reports/extraction/{names[tid]}"] = png
         note = seg.loc[tid, "warnings"] if tid in seg.index else ""
-        figs.append(f"<h3>{html.escape(tid)}</h3><p>{html.escape(str(note))}</p>{img_tag(png, tid)}")
+        href = html.escape(names[tid], quote=True)
+        figs.append(f"<h3>{html.escape(printable(tid))}</h3><p>{html.escape(str(note))}</p>"
+                    f'<p><a href="{href}">{href}</a> (full size)</p><a href="{href}">{img_tag(png, printable(tid))}</a>')
     if len(chosen):
         cols = ["trial_id", "start", "contact", "extraction", "end", "start_rule", "contact_rule", "warnings"]
         sections.append(("Segments of the sampled trials", table_html(seg.loc[[t for t in chosen if t in seg.index],
