@@ -37,7 +37,7 @@ import numpy as np
 import pandas as pd
 
 from stages.common import vision
-from stages.common.exclusions import exclusion
+from stages.common.exclusions import exclusion, image_file, trial_file
 from stages.common.tables import by_trial, frame
 from stages.common.vision import first_image
 
@@ -149,34 +149,38 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
     """(surfaces row or None, item rows, exclusions) for one trial."""
     rgb_stamp, rgb = first_image(images, "rgb")
     depth_stamp, depth = first_image(images, "depth")
+    trial = trials.iloc[0] if len(trials) else None
+    files = (image_file(trial, "rgb", rgb_stamp), image_file(trial, "depth", depth_stamp))  # what a row names
     if rgb is None or rgb.ndim != 3:
-        return None, [], [exclusion(tid, "no_image", "no decodable first RGB image", file="rgb")]
+        return None, [], [exclusion(tid, "no_image", "no decodable first RGB image", file=files[0])]
     if depth is None or depth.ndim != 2 or depth.dtype != np.uint16:
-        return None, [], [exclusion(tid, "no_image", "no decodable first uint16 depth image", file="depth")]
+        return None, [], [exclusion(tid, "no_image", "no decodable first uint16 depth image", file=files[1])]
     if depth.shape != rgb.shape[:2]:
-        return None, [], [exclusion(tid, "image_size", "depth and colour images differ in size",
+        return None, [], [exclusion(tid, "image_size", "depth and colour images differ in size", file=files[1],
                                     value=f"{depth.shape} vs {rgb.shape[:2]}")]
     excl = []
-    surface, plate, plane, ex = _surface(tid, rgb, depth, (f"{rgb_stamp}_rgb", f"{depth_stamp}_depth"), p)
+    surface, plate, plane, ex = _surface(tid, rgb, depth, files, p)
     if ex is not None:
         excl.append(ex)
     if camera.empty:
-        return surface, [], excl + [exclusion(tid, "no_camera", "no camera intrinsics")]
+        return surface, [], excl + [exclusion(tid, "no_camera", "no camera intrinsics", file=trial_file(trial))]
     food = " ".join(str(trials.iloc[0].get(c, "")) for c in ("food", "food_raw")) if len(trials) else ""
     items, source = _items(tid, rgb, food, masks, p)
     method = f"{source}+{p['orientation']}"
     if not items:
         if plate is None:
             return surface, [], excl + [exclusion(tid, "no_food_no_plate",
-                                                  "no food item and no plate circle in the first image")]
+                                                  "no food item and no plate circle in the first image",
+                                                  file=files[0])]
         items, method = [((plate[0], plate[1]), (plate[2], plate[2]), 0.0, None)], "plate"
     if plane is None:
         plane = vision.fit_table_plane(depth, None, p)
     if plane is None and p["depth"] == "plane":
-        return surface, [], excl + [exclusion(tid, "no_table", "no valid depth to fit the table plane")]
+        return surface, [], excl + [exclusion(tid, "no_table", "no valid depth to fit the table plane",
+                                              file=files[1])]
     rows = _item_rows(tid, items, method, depth, plane, camera.iloc[0], p)
     if not rows:
-        excl.append(exclusion(tid, "no_food_depth", "no food item with a valid depth"))
+        excl.append(exclusion(tid, "no_food_depth", "no food item with a valid depth", file=files[1]))
     return surface, rows, excl
 
 
@@ -190,11 +194,12 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         try:
             s, r, ex = first_frame_of_trial(tid, t["images"], t["camera"], t["trials"], t["instance_masks"], p)
         except (cv2.error, ValueError, KeyError, np.linalg.LinAlgError) as e:  # a corrupt image must not stop the run
-            s, r, ex = None, [], [exclusion(tid, "vision_error", f"{type(e).__name__}: {e}")]
+            trial = t["trials"].iloc[0] if len(t["trials"]) else None
+            s, r, ex = None, [], [exclusion(tid, "vision_error", f"{type(e).__name__}: {e}", file=trial_file(trial))]
         if s is not None:
             surfaces.append(s)
         items += r
-        excl += ex
+        excl += ex[:1]  # one row per trial: the first cause (a failed table fit would otherwise be reported twice)
     out = {"surfaces": frame(surfaces, SURFACE_COLUMNS), "food_items": frame(items, ITEM_COLUMNS)}
     if out["surfaces"].empty:
         out["surfaces"] = out["surfaces"].astype({"plate_u": int, "plate_v": int, "plate_r": int, "plate_found": bool})

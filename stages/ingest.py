@@ -130,10 +130,13 @@ def _out_of_range(series: dict, static_values: np.ndarray, p: dict):
     w, ps = series["wrenches"], series["poses"]
     for rule, cols, bound in (("force_out_of_range", ("fx", "fy", "fz"), p["max_force_n"]),
                               ("torque_out_of_range", ("tx", "ty", "tz"), p["max_torque_nm"])):
-        mag = np.sqrt(sum(w[c] ** 2 for c in cols))
+        with np.errstate(over="ignore"):  # 1e308 squared is inf, which is out of range all the same
+            mag = np.sqrt(sum(w[c] ** 2 for c in cols))
         if (mag > bound).any():
             i = int(np.argmax(mag > bound))
-            return rule, "series", f"wrench sample {i} at t = {float(w['t'][i])!r}: |{cols[0][0].upper()}| = {_num(mag[i])}", \
+            parts = ", ".join(_num(w[c][i]) for c in cols)
+            return rule, "series", (f"wrench sample {i} at t = {float(w['t'][i])!r}: "
+                                    f"|{cols[0][0].upper()}| = {_num(mag[i])} ({', '.join(cols)} = {parts})"), \
                 f"{bound:g}"
     lo, hi = np.asarray(p["capture_volume_m"], dtype=float).T
     for what, key, xyz in (("pose", "series", np.column_stack([ps["x"], ps["y"], ps["z"]])),

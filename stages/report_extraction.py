@@ -146,12 +146,13 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
         files[f"reports/extraction/{names[tid]}"] = png
         note = seg.loc[tid, "warnings"] if tid in seg.index else ""
         href = html.escape(names[tid], quote=True)
-        figs.append(f"<h3>{html.escape(printable(tid))}</h3><p>{html.escape(str(note))}</p>"
+        figs.append(f"<h3>{html.escape(printable(tid))}</h3><p>{html.escape(printable(note, 2000))}</p>"
                     f'<p><a href="{href}">{href}</a> (full size)</p><a href="{href}">{img_tag(png, printable(tid))}</a>')
     if len(chosen):
         cols = ["trial_id", "start", "contact", "extraction", "end", "start_rule", "contact_rule", "warnings"]
-        sections.append(("Segments of the sampled trials", table_html(seg.loc[[t for t in chosen if t in seg.index],
-                                                                              cols])))
+        shown = seg.loc[[t for t in chosen if t in seg.index], cols].copy()
+        shown["trial_id"] = shown["trial_id"].map(printable)  # to_html escapes markup but keeps control characters
+        sections.append(("Segments of the sampled trials", table_html(shown)))
     sections.append(("Recorded and re-run fork-tip paths", "\n".join(figs) or "<p>no schema points</p>"))
     files[INDEX] = page("acqlib extraction", sections)
     return {"files": files}

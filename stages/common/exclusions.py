@@ -31,10 +31,22 @@ def exclusion(trial_id, rule: str, reason: str, file="", value="", threshold="")
 
 
 def trial_file(trial) -> str:
-    """The file to name for a `trials` (or `accepted`) row: its data file, else its path."""
+    """The file to name for a `trials` (or `accepted`) row: its data file, else its path ("" for None)."""
+    if trial is None:
+        return ""
     return str(trial.get("file", "") or trial.get("path", ""))
 
 
 def trial_exclusion(trial, rule: str, value, threshold, reason: str) -> pd.DataFrame:
     """A one-row exclusions table for a `trials` row (its data file names the file)."""
     return pd.DataFrame([exclusion(trial["trial_id"], rule, reason, trial_file(trial), value, threshold)])
+
+
+def image_file(trial, kind: str, stamp) -> str:
+    """The file of a trial's image (kind "rgb" | "depth", its stamp): {trial}/{stamp}_rgb.jpg or _depth.png next to the
+    trial's CSVs, or the trial's .mcap (which holds its images). `trial` is a `trials` row (or None)."""
+    main = trial_file(trial)
+    suffix = "_wrenches_poses.csv"
+    if main.endswith(suffix):
+        return f"{main[:-len(suffix)]}/{stamp}_{'rgb.jpg' if kind == 'rgb' else 'depth.png'}"
+    return main
