@@ -14,8 +14,6 @@ import functools
 import os
 import shutil
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -24,7 +22,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO, copy_trials
+from conftest import copy_trials
 from pipeline import catalog, cli, raw, store
 from pipeline.runner import RunConfig, Runner
 
@@ -429,22 +427,23 @@ def test_lock_file_is_written_as_a_merge(tmp_path):
                                                    "cluster": {"code": "4"}}
 
 
-def test_two_acqlib_runs_at_once_forget_nothing(synth_raw, tmp_path):
+def test_two_runs_at_once_forget_nothing(synth_raw, tmp_path):
+    """A full run and a run of one stage started together on one root (two threads: the run lock is a flock on the
+    root, which two open files conflict on as two processes do): afterwards nothing is "never run", nothing ran twice."""
     copy_trials(synth_raw, tmp_path / "raw", n=2)
-    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-
-    def start(target):
-        return subprocess.Popen([sys.executable, "-c", "import sys; from pipeline.cli import main; sys.exit(main())",
-                                 "run", target, "--raw", str(tmp_path / "raw"),
-                                 "--data", str(tmp_path / "data"), "--reports", str(tmp_path / "reports"),
-                                 "--manifests", str(tmp_path / "man"), "--workers", "1"], env=env, cwd=tmp_path,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    runs = [start("schema_points"), start("smooth")]
-    for p in runs:
-        out, _ = p.communicate(timeout=300)
-        assert p.returncode == 0, out
-    runner = Runner(_cfg(tmp_path / "raw", tmp_path), log=lambda *a: None)
-    assert all(not reasons for _, reasons in runner.status(["schema_points"])), runner.status(["schema_points"])
-    executed = [m for p in (tmp_path / "man").glob("*.json")
-                for m in __import__("json").loads(p.read_text())["executed"]]
-    assert sorted(executed).count("smooth") == 1 and executed.count("ingest") == 1, executed
+    cfg = _cfg(tmp_path / "raw", tmp_path)
+    runners = [Runner(cfg, log=lambda *a: None), Runner(cfg, log=lambda *a: None)]   # both read the lock first
+    out: dict = {}
+    threads = [threading.Thread(target=lambda r=r, t=t: out.__setitem__(t, r.run([t])))
+               for r, t in zip(runners, ["schema_points", "smooth"])]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(300)
+    assert set(out) == {"schema_points", "smooth"}
+    status = Runner(cfg, log=lambda *a: None).status(["schema_points"])
+    assert all(not reasons for _, reasons in status), status
+    executed = out["schema_points"]["executed"] + out["smooth"]["executed"]
+    assert executed.count("ingest") == 1 and executed.count("smooth") == 1, executed
+    lock = store.load_lock(cfg.data)
+    assert {s for s, _ in status} <= set(lock["stages"])
