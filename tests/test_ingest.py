@@ -189,3 +189,49 @@ def test_infinite_intrinsics_are_an_exclusion(synth_raw, tmp_path):
     cam.write_text(f"{header}\n{','.join(cells)}\n")
     out = ingest.run(raw.read(raw.discover(tmp_path / "raw")[0]), dict(ingest.STAGE["params"]))
     assert out["exclusions"]["rule"].tolist() == ["missing_camera"] and "trials" not in out
+
+
+def test_discovery_looks_only_at_the_documented_places(synth_raw, tmp_path):
+    """Issue 10: never an unbounded walk (`--raw /tmp` must not read other programs' MCAP files)."""
+    from pipeline import raw
+    from pipeline.raw import input_files
+    rawdir = tmp_path / "raw"
+    ids = copy_trials(synth_raw, rawdir, n=2)
+    for rel in ("other_program/session/rec.mcap", "cache/x.mcap", "ground_truth/y.mcap", ".hidden/z.mcap"):
+        (rawdir / rel).parent.mkdir(parents=True, exist_ok=True)
+        (rawdir / rel).write_bytes(b"not ours")
+    sub = ids[0].split("/")[0]
+    (rawdir / sub / "1234567890").mkdir()            # 10 digits: not a trial number any column holds
+    (rawdir / "subject1234567890_rice").mkdir()
+    (rawdir / "3_wrenches_poses.csv").write_text("Time (sec)\n")   # a trial file outside any subject folder
+    found = {s["trial_id"]: s for s in raw.discover(rawdir)}
+    assert {t for t, s in found.items() if s["source"] == "csv"} == set(ids)
+    assert {t for t, s in found.items() if s["source"] == "unrecognised"} == {
+        f"{sub}/1234567890", "subject1234567890_rice", "3_wrenches_poses.csv"}
+    assert not [s for s in found.values() if s["source"] == "mcap"]
+    listed = input_files(rawdir)
+    assert not [f for f in listed if f.endswith(".mcap")]
+    assert "camera_intrinsics.csv" in listed and f"{ids[0]}_static_transforms.csv" in listed
+
+
+def test_a_fifo_is_never_opened(synth_raw, tmp_path):
+    import os
+    import threading
+    rawdir = tmp_path / "raw"
+    ids = copy_trials(synth_raw, rawdir, n=1)
+    sub, trial = ids[0].split("/")
+    (rawdir / sub / trial / "1_rgb.jpg").unlink(missing_ok=True)
+    os.mkfifo(rawdir / sub / trial / "1_rgb.jpg")       # the earliest colour image, as a FIFO
+    (rawdir / "camera_intrinsics.csv").unlink()
+    os.mkfifo(rawdir / "camera_intrinsics.csv")
+    os.mkfifo(rawdir / sub / "2.mcap")
+    out = {}
+    t = threading.Thread(target=lambda: out.update(ingest(rawdir, tmp_path)[0]), daemon=True)
+    t.start()
+    t.join(120)
+    assert not t.is_alive(), "ingest blocked on a FIFO"
+    exc = catalog.load("exclusions", tmp_path / "data").set_index("trial_id")
+    assert exc.loc[ids[0], "rule"] == "not_regular_file"
+    assert exc.loc[ids[0], "file"] == str(rawdir / "camera_intrinsics.csv")
+    mc = exc.loc[f"{sub}/2"]
+    assert (mc["rule"], mc["file"]) == ("not_regular_file", str((rawdir / sub / "2.mcap").resolve()))

@@ -8,7 +8,7 @@
 Nothing deeper is looked at, so `--raw /tmp` never reads other programs' files in their own folders.
 
 How names are read (decided here, documented in the README):
-- `subject{N}_{food}`: N is a decimal integer (leading zeros allowed: subject01 is participant 1); "subject" is matched
+- `subject{N}_{food}`: N is a decimal integer of at most 9 digits (leading zeros allowed: subject01 is participant 1); "subject" is matched
   in any case (Subject6_rice is participant 6); the food is everything after the first underscore, underscores
   included (subject7_sweet_potato is food "sweet_potato"). trial_id is always "subject{N}_{food}/{trial}" with N and
   trial as plain integers, the food as spelled on disk.
@@ -57,10 +57,11 @@ import pandas as pd
 
 RAW_TABLES = ["raw_trial", "raw_poses", "raw_wrenches", "raw_static", "raw_camera", "raw_images", "raw_problems"]
 
-SUBJECT_DIR = re.compile(r"^subject(\d+)_(.+)$", re.IGNORECASE | re.ASCII)
+# Participant and trial numbers have at most 9 digits, so they fit every integer column (a longer one is unrecognised).
+SUBJECT_DIR = re.compile(r"^subject(\d{1,9})_(.+)$", re.IGNORECASE | re.ASCII)
 SUBJECT_LIKE = re.compile(r"^subject", re.IGNORECASE)
-TRIAL_DIR = re.compile(r"^\d+$", re.ASCII)
-TRIAL_FILE = re.compile(r"^(\d+)_(wrenches_poses|static_transforms)\.csv$", re.ASCII)
+TRIAL_DIR = re.compile(r"^\d{1,9}$", re.ASCII)
+TRIAL_FILE = re.compile(r"^(\d{1,9})_(wrenches_poses|static_transforms)\.csv$", re.ASCII)
 IMAGE_FILE = re.compile(r"^(\d+)_(rgb\.jpg|depth\.png)$", re.ASCII)
 INTRINSICS = "camera_intrinsics.csv"
 MCAP_SUFFIX = ".mcap"

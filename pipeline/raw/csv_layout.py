@@ -253,8 +253,11 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
         problems.add(img_dir, "missing_image_dir")
         return pd.DataFrame(columns=cols)
     found = []  # (kind, stamp, file name)
-    for f in img_dir.iterdir():
+    for f in sorted(img_dir.iterdir()):
         if (m := IMAGE_FILE.match(f.name)):
+            if int(m.group(1)) >= 2 ** 63:  # a stamp no int64 column holds: not one of this trial's images
+                problems.add(f, "image_stamp_out_of_range", m.group(1), fatal=False)
+                continue
             found.append(("rgb" if m.group(2).startswith("rgb") else "depth", int(m.group(1)), f.name))
     if not found:
         return pd.DataFrame(columns=cols)

@@ -57,7 +57,7 @@ TYPES = {  # role -> accepted schema types (short form)
     "depth": {"sensor_msgs/Image"},
     "camera_info": {"sensor_msgs/CameraInfo"},
 }
-FILE_NAME = re.compile(r"(?:^|/)subject(\d+)_([^/]+)/(\d+)\.mcap$", re.IGNORECASE | re.ASCII)
+FILE_NAME = re.compile(r"(?:^|/)subject(\d{1,9})_([^/]+)/(\d{1,9})\.mcap$", re.IGNORECASE | re.ASCII)
 COLS = {
     "raw_poses": ["t", "x", "y", "z", "qx", "qy", "qz", "qw"],
     "raw_wrenches": ["t", "fx", "fy", "fz", "tx", "ty", "tz"],
@@ -108,9 +108,11 @@ def _identity(path: Path, rel: str) -> dict:
     meta = _metadata(path) if is_regular(path) else None
     try:
         if meta is not None:
-            return {"participant": int(meta["participant"]), "food_raw": str(meta["food"]),
-                    "trial": int(meta["trial"])}
-    except (KeyError, ValueError):
+            ident = {"participant": int(meta["participant"]), "food_raw": str(meta["food"]),
+                     "trial": int(meta["trial"])}
+            if 0 <= ident["participant"] < 10 ** 9 and 0 <= ident["trial"] < 10 ** 9:  # fits integer columns
+                return ident
+    except (KeyError, ValueError, TypeError):
         pass
     m = FILE_NAME.search(rel)
     if m:
