@@ -138,5 +138,6 @@ def test_degenerate_trials_are_excluded(kind):
     ex = out["exclusions"]
     assert (ex["trial_id"] == "subject1_banana/1").all()
     assert ex["rule"].iloc[0] == ("no_plate" if kind in ("no_plate", "blank") else "no_image")
-    # without the blue plate the colour segmentation finds no food either; a bad image stops at the first rule
-    assert ex["rule"].tolist()[1:] == (["no_food_no_plate"] if kind in ("no_plate", "blank") else [])
+    # one row per trial per root cause (issue 14): without the blue plate the colour segmentation finds no food
+    # either, which is the same cause, so only the first rule is reported
+    assert len(ex) == 1

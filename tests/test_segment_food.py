@@ -122,7 +122,7 @@ def test_fallbacks_and_degenerate_inputs():
         assert t["surfaces"].empty
         out = food(t, {})
         assert out["food_frames"].empty
-        assert out["exclusions"]["rule"].tolist() == ["no_plate", "no_food_no_plate"]
+        assert out["exclusions"]["rule"].tolist() == ["no_plate"]  # one row per trial per root cause
     # corrupt image bytes and missing transforms: exclusions
     t = _with_surfaces(handmade_trial()[0])
     t["images"].loc[0, "encoded"] = b"\x89PNG garbage"
