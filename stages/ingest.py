@@ -13,7 +13,9 @@ Rules, in order (the first that fires is the trial's one exclusion row):
   nan_value, non_finite a NaN / an infinite sample in poses or wrenches
   repeated_timestamp    two consecutive samples with the same time but different values (which one is right is not
                         knowable). Consecutive samples repeated exactly (same time, same values: a row written twice)
-                        are dropped instead, and the trial's `warnings` says how many ("repeated_samples: ...").
+                        are dropped instead, and the trial's `warnings` says how many ("repeated_samples: ...");
+                        param repeated_samples = "exclude" makes them an exclusion (rule repeated_samples), "keep"
+                        keeps every sample as recorded (as the paper's script read them), with the note.
   non_monotonic_time    time going backwards
   too_short             fewer than min_pose_samples fork-tip poses (the smoothing window) / no wrench
   time_out_of_range     poses and wrenches spanning more than max_trial_duration_s
@@ -57,6 +59,9 @@ STAGE = {
         "max_fork_speed_m_s": 10.0,       # between consecutive fork-tip poses
         "max_trial_duration_s": 3600.0,   # span of the pose and wrench times
         "min_pose_samples": 16,           # fewer poses than the smoothing window cannot be segmented
+        # consecutive samples repeated exactly: "drop" (with a note in trials.warnings), "exclude" the trial
+        # (rule repeated_samples), or "keep" them as recorded (what the paper's script did; noted too)
+        "repeated_samples": "drop",
     },
     "per_trial": True,
 }
@@ -106,23 +111,31 @@ def _check_series(t: np.ndarray, name: str):
     return None
 
 
-def _drop_repeats(values: np.ndarray, columns, name: str):
+def _drop_repeats(values: np.ndarray, columns, name: str, mode: str = "drop"):
     """(values without exact consecutive repeats, note, problem): a row equal to the one before it is dropped (a
-    row written twice); equal times with different values are a problem (rule, value)."""
+    row written twice; mode "drop"), or excludes the trial ("exclude"), or is kept ("keep"); equal times with
+    different values are a problem (rule, value) unless mode is "keep"."""
     if len(values) < 2:
         return values, "", None
     same_t = values[1:, 0] == values[:-1, 0]
     if not same_t.any():
         return values, "", None
     same_row = (values[1:] == values[:-1]).all(axis=1)
+    n = int(same_row.sum())
+    if mode == "keep":
+        return values, f"repeated_samples: {int(same_t.sum())} {name} rows share the time before them, kept", None
     clash = same_t & ~same_row
     if clash.any():
         i = int(np.argmax(clash)) + 1
         j = int(np.argmax(values[i] != values[i - 1]))
-        return values, "", ("repeated_timestamp", f"{name} samples {i - 1} and {i} at t = {float(values[i, 0])!r} differ "
-                            f"in {columns[j]}: {_num(values[i - 1, j])} vs {_num(values[i, j])}")
+        return values, "", ("repeated_timestamp", f"{name} samples {i - 1} and {i} at t = {float(values[i, 0])!r} "
+                            f"differ in {columns[j]}: {_num(values[i - 1, j])} vs {_num(values[i, j])}")
+    if mode == "exclude":
+        i = int(np.argmax(same_row)) + 1
+        return values, "", ("repeated_samples", f"{n} {name} rows repeated exactly, first: sample {i} at "
+                            f"t = {float(values[i, 0])!r}")
     keep = np.concatenate([[True], ~same_row])
-    return values[keep], f"repeated_samples: {int((~keep).sum())} {name} rows repeated exactly, dropped", None
+    return values[keep], f"repeated_samples: {n} {name} rows repeated exactly, dropped", None
 
 
 def _out_of_range(series: dict, static_values: np.ndarray, p: dict):
@@ -183,7 +196,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
             rule = "nan_value" if np.isnan(values[r, c]) else "non_finite"
             return _exclusion(tid, files["series"], rule,
                               value=f"{name} sample {r}, column {df.columns[c]}: {float(values[r, c])!r}")
-        values, note, clash = _drop_repeats(values, list(df.columns), name)
+        values, note, clash = _drop_repeats(values, list(df.columns), name, params["repeated_samples"])
         if clash:
             return _exclusion(tid, files["series"], clash[0], value=clash[1])
         if note:

@@ -235,3 +235,20 @@ def test_a_fifo_is_never_opened(synth_raw, tmp_path):
     assert exc.loc[ids[0], "file"] == str(rawdir / "camera_intrinsics.csv")
     mc = exc.loc[f"{sub}/2"]
     assert (mc["rule"], mc["file"]) == ("not_regular_file", str((rawdir / sub / "2.mcap").resolve()))
+
+
+@pytest.mark.parametrize("mode", ["drop", "exclude", "keep"])
+def test_rows_written_twice_follow_the_repeated_samples_param(synth_raw, tmp_path, mode):
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=1)
+    sub, trial = ids[0].split("/")
+    wp = tmp_path / "raw" / sub / f"{trial}_wrenches_poses.csv"
+    clean = pd.read_csv(wp)
+    _corrupt_csv(wp, lambda ls: ls[:1] + [x for line in ls[1:] for x in (line, line)])
+    _, data = ingest(tmp_path / "raw", tmp_path, overrides={"ingest": {"repeated_samples": mode}})
+    exc, trials = catalog.load("exclusions", data), catalog.load("trials", data)
+    if mode == "exclude":
+        assert exc["rule"].tolist() == ["repeated_samples"] and trials.empty
+        return
+    assert exc.empty and "repeated_samples" in trials["warnings"].iloc[0]
+    n = int(clean.iloc[:, 7].notna().sum())
+    assert trials["n_poses"].iloc[0] == (n if mode == "drop" else 2 * n)
