@@ -4,7 +4,7 @@ A parameter's type is its default's: a bool takes true/false, an int an integer,
 string, a list a list of the same length whose items have the default items' types, a dict a dict; a default of None
 takes any value. A number whose default is >= 0 must be >= 0 (rates, durations, thresholds, counts). A stage may
 narrow this in its STAGE dict with "choices" ({param: [allowed values]}) and "ranges" ({param: [low, high]}, either
-end None for open, both inclusive).
+end None for open, both inclusive), or widen it with "kinds" ({param: JSON kinds it takes, from KINDS}).
 """
 from __future__ import annotations
 
@@ -55,10 +55,20 @@ def _fits(default, value) -> bool:
     return True
 
 
-def check(stage: str, name: str, default, value, choices=None, bounds=None) -> None:
+KINDS = {"bool": lambda v: isinstance(v, bool),
+         "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+         "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+         "string": lambda v: isinstance(v, str), "list": lambda v: isinstance(v, list),
+         "object": lambda v: isinstance(v, dict), "null": lambda v: v is None}
+
+
+def check(stage: str, name: str, default, value, choices=None, bounds=None, kinds=None) -> None:
     """Raise ParamError naming stage.param and what was expected, if `value` is not a valid override."""
     label = f"{stage}.{name}"
-    if not _fits(default, value):
+    if kinds is not None:
+        if not any(KINDS[k](value) for k in kinds):
+            raise ParamError(f"--set {label}: expected {' or '.join(kinds)}, got {value!r}")
+    elif not _fits(default, value):
         got = f"{value!r}" if not isinstance(value, str) else f"the string {value!r}"
         raise ParamError(f"--set {label}: expected {_kind(default)} (default {default!r}), got {got}")
     if bounds is not None and value is not None and (not isinstance(value, (int, float)) or isinstance(value, bool)):

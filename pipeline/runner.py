@@ -278,7 +278,8 @@ class Runner:
                 if name not in st.params:
                     raise UsageError(f"stage {stage} has no parameter {name!r}{_suggest(name, st.params)}")
                 try:
-                    param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name))
+                    param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name),
+                                      st.kinds.get(name))
                 except param_check.ParamError as exc:
                     raise UsageError(str(exc)) from None
         for name in cfg.force:
@@ -484,6 +485,11 @@ class Runner:
             for rel, data in sorted((r.get("files") or {}).items()):
                 digest, _ = store.write_if_changed(self.file_path(rel), data)
                 record["files"][rel] = digest
+        # Files this stage wrote last time but not now (e.g. the PNGs of trials no longer sampled) would linger
+        # unlinked; remove them, but only when they are still exactly what the stage wrote.
+        for rel, digest in (self.lock["stages"].get(stage.name) or {}).get("files", {}).items():
+            if rel not in record["files"] and self.cache(self.file_path(rel)) == digest:
+                self.file_path(rel).unlink()
         record["wall_time_s"] = round(time.perf_counter() - t0, 3)
         self.lock["stages"][stage.name] = {
             "code": record["code"], "params": json.loads(_canonical(record["params"])), "inputs": record["inputs"],
@@ -513,7 +519,7 @@ class Runner:
             from pipeline import raw
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
-            if not raw.discover(self.cfg.raw):
+            if not any(s["source"] != "unrecognised" for s in raw.discover(self.cfg.raw)):
                 raise UsageError(f"no recordings found under {self.cfg.raw} (expected subject{{N}}_{{food}}/ "
                                  f"folders of the published layout, or *.mcap recordings); nothing was changed")
         if "manual_exclusions" in inputs:

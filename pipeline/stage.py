@@ -70,6 +70,7 @@ class Stage:
     files: tuple[str, ...] = ()
     choices: dict = field(default_factory=dict)   # {param: allowed values}, checked before a run (pipeline.params)
     ranges: dict = field(default_factory=dict)    # {param: [low, high]}
+    kinds: dict = field(default_factory=dict)     # {param: JSON kinds}, where the default's type is too narrow
     versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
 
     @classmethod
@@ -91,6 +92,7 @@ class Stage:
             choices=dict(spec.get("choices", {})),
             ranges=dict(spec.get("ranges", {})),
             versions=tuple(spec.get("versions", ())),
+            kinds=dict(spec.get("kinds", {})),
         )
 
     def code_hash(self) -> str:

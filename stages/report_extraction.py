@@ -29,6 +29,7 @@ STAGE = {
     "outputs": [],
     "files": [INDEX],
     "params": {"sample": 6, "seed": 0, "path_steps": 20, "continuity_threshold": 0.75},
+    "kinds": {"sample": ["int", "list"]},  # how many trials, or which
     "per_trial": False,
 }
 

@@ -162,3 +162,14 @@ def test_schema_csv_entry_point_builds_the_library_without_recordings(tmp_path):
     assert len(lib["actions"]) == 3 + 11
     medoids = pd.read_parquet(tmp_path / "data" / "medoids.parquet")
     assert sorted(medoids["source_row"]) == [38, 42, 191, 204, 233, 261, 270, 288, 299, 304, 332]
+
+
+def test_files_a_stage_no_longer_writes_are_removed(raw4, tmp_path):
+    """A rerun that samples fewer trials leaves no unlinked PNGs of the old sample behind."""
+    make(tmp_path, raw4, overrides={"report_extraction": {"sample": 4}}).run(["report_extraction"])
+    before = sorted((tmp_path / "reports" / "extraction").glob("*.png"))
+    make(tmp_path, raw4, overrides={"report_extraction": {"sample": 1}}).run(["report_extraction"])
+    after = sorted((tmp_path / "reports" / "extraction").glob("*.png"))
+    assert 0 < len(after) < len(before)
+    index = (tmp_path / "reports" / "extraction" / "index.html").read_text()
+    assert all(p.name in index for p in after)
