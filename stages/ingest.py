@@ -64,6 +64,8 @@ STAGE = {
         "repeated_samples": "drop",
     },
     "per_trial": True,
+    "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
+    "versions": ["opencv-python-headless", "mcap", "mcap-ros2-support"],  # image checks, MCAP decoding
 }
 
 POSE_COLUMNS = ["trial_id", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry", "rz"]
