@@ -42,10 +42,17 @@ def _existing_root(root) -> Path:
     return r
 
 
-def _stage_order() -> list[str]:
-    # The graph's stage names from its module list, without importing any stage (that would import pybullet & co).
-    from pipeline.graph import STAGE_MODULES
-    return [m.rsplit(".", 1)[1] for m in STAGE_MODULES]
+def _stages_in(r: Path) -> list[str]:
+    """Stage names in the graph's order, as the runner records it in the lock file, without importing any stage
+    (that would import pybullet & co); a file left by a stage no longer in the graph is not listed there."""
+    lock = store.load_lock(r)
+    if lock.get("order"):
+        return list(lock["order"])
+    import importlib.util
+    import pkgutil
+    from pipeline.graph import STAGE_PACKAGE
+    spec = importlib.util.find_spec(STAGE_PACKAGE)  # a top-level package: found, not imported
+    return sorted(i.name for i in pkgutil.iter_modules(spec.submodule_search_locations or []) if not i.ispkg)
 
 
 def list(root=None) -> list[str]:  # noqa: A001 - the name users asked for
@@ -65,7 +72,7 @@ def path(name: str, root=None) -> Path:
 def load(name: str, root=None) -> pd.DataFrame:
     r = _existing_root(root)
     if name == "exclusions":
-        order = {s: i for i, s in enumerate(_stage_order())}
+        order = {s: i for i, s in enumerate(_stages_in(r))}
         # only the stages in the graph: a file left by a stage an older version had would count its trials twice
         parts = sorted((p for p in (r / "exclusions").glob("*.parquet") if p.stem in order), key=lambda p: order[p.stem])
         if not parts:

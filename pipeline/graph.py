@@ -1,50 +1,68 @@
-"""The stage graph: every stage module, in an order where each stage comes after the stages it reads from."""
+"""The stage graph, derived: every module of the stage package (default `stages`) that declares a STAGE is a stage,
+ordered so that each comes after the stages whose outputs it reads. Adding a stage means adding one module.
+
+The engine names the stage package only as a string: pipeline/ imports nothing from it (import-linter checks that).
+"""
 from __future__ import annotations
 
-from pipeline.stage import Stage
+import heapq
+import importlib
+import pkgutil
 
-STAGE_MODULES = [
-    # recordings -> tables
-    "stages.ingest",
-    # extraction (paper Sec. 4.2.1, Appendix B)
-    "stages.smooth",
-    "stages.first_frame",
-    "stages.segment_time",
-    "stages.exclude",
-    "stages.segment_food",
-    "stages.fit_schema",
-    "stages.report_extraction",
-    "stages.report_food",
-    # action library (Sec. 4.2.2-4.2.3)
-    "stages.cluster_sweep",
-    "stages.cluster",
-    "stages.library",
-    "stages.report_library",
-    # simulated validation (Experiment 1)
-    "stages.food_models",
-    "stages.rollouts",
-    "stages.coverage",
-    "stages.report_validation",
-]
+from pipeline.stage import Stage, StageDeclarationError
 
+STAGE_PACKAGE = "stages"
 # Inputs no stage produces: the runner supplies them (see runner.Sources).
 SOURCES = {"raw", "manual_exclusions", "instance_masks"}
 # "exclusions" as an input means the exclusion rows of every stage upstream of the reader.
 DERIVED = {"exclusions"}
 
 
-def load_stages() -> list[Stage]:
-    stages = [Stage.from_module(m) for m in STAGE_MODULES]
-    producers: dict[str, str] = {}
+def stage_modules(package: str = STAGE_PACKAGE) -> list[str]:
+    """Names of the package's top-level modules that declare a STAGE (subpackages hold shared code, not stages)."""
+    pkg = importlib.import_module(package)
+    names = [f"{package}.{info.name}" for info in pkgutil.iter_modules(pkg.__path__) if not info.ispkg]
+    return sorted(m for m in names if hasattr(importlib.import_module(m), "STAGE"))
+
+
+def order(stages: list[Stage]) -> list[Stage]:
+    """Topological order by declared inputs and outputs; among stages ready at the same time, by name, so the order
+    depends only on the declarations."""
+    producer: dict[str, str] = {}
     for st in stages:
         for out in st.outputs:
-            if out in producers:
-                raise ValueError(f"artifact {out!r} is produced by both {producers[out]} and {st.name}")
-            producers[out] = st.name
+            if out in producer:
+                raise StageDeclarationError(f"artifact {out!r} is produced by both {producer[out]} and {st.name}")
+            producer[out] = st.name
+    by_name = {st.name: st for st in stages}
+    if len(by_name) != len(stages):
+        raise StageDeclarationError("two stage modules declare the same stage name")
+    needs = {}
+    for st in stages:
         for inp in st.inputs:
-            if inp not in producers and inp not in SOURCES | DERIVED:
-                raise ValueError(f"stage {st.name} reads {inp!r}, which no earlier stage produces")
-    return stages
+            if inp not in producer and inp not in SOURCES | DERIVED:
+                raise StageDeclarationError(f"stage {st.name} reads {inp!r}, which no stage produces")
+        needs[st.name] = {producer[i] for i in st.inputs if i in producer}
+    users = {name: [s for s, n in needs.items() if name in n] for name in by_name}
+    waiting = {name: len(n) for name, n in needs.items()}
+    ready = [name for name, n in waiting.items() if n == 0]
+    heapq.heapify(ready)
+    out = []
+    while ready:
+        name = heapq.heappop(ready)
+        out.append(by_name[name])
+        for user in users[name]:
+            waiting[user] -= 1
+            if waiting[user] == 0:
+                heapq.heappush(ready, user)
+    if len(out) != len(stages):
+        stuck = sorted(set(by_name) - {s.name for s in out})
+        raise StageDeclarationError(f"the stages {', '.join(stuck)} read each other's outputs in a cycle")
+    return out
+
+
+def load_stages(package: str = STAGE_PACKAGE) -> list[Stage]:
+    return order([Stage.from_module(m) for m in stage_modules(package)])
 
 
 def producers(stages: list[Stage]) -> dict[str, Stage]:

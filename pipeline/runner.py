@@ -7,7 +7,6 @@ outputs leaves the files (and so its descendants) alone.
 """
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import time
@@ -15,11 +14,9 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
-from threadpoolctl import threadpool_limits
 
-from pipeline import graph, params as param_check, provenance, store, workspace
+from pipeline import fanout, graph, params as param_check, provenance, store, workspace
 from pipeline.execute import Executor
 from pipeline.stage import EXCLUSION_COLUMNS, Stage, StageError
 
@@ -181,79 +178,6 @@ class Sources:
         raise KeyError(name)
 
 
-def _declared_columns(stage: Stage, name: str) -> list[str]:
-    """An output's columns as its module declares them: OUTPUT_COLUMNS[name], or COLUMNS for a single output."""
-    mod = importlib.import_module(stage.module)
-    declared = getattr(mod, "OUTPUT_COLUMNS", {})
-    if name in declared:
-        return list(declared[name])
-    return list(getattr(mod, "COLUMNS", [])) if len(stage.outputs) == 1 else []
-
-
-# ---------------------------------------------------------------- tasks run in workers (module-level: picklable)
-
-def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
-    """Row-wise concatenation in order; empty frames are dropped (their dtypes must not widen the others')."""
-    frames = [f for f in frames if f is not None]
-    nonempty = [f for f in frames if len(f)]
-    if nonempty:
-        return pd.concat(nonempty, ignore_index=True)
-    return frames[0].iloc[0:0].reset_index(drop=True) if frames else pd.DataFrame()
-
-
-def _merge(results: list[dict]) -> dict:
-    """A chunk's per-key results as one result: each table concatenated in key order, "files" merged.
-
-    A table no key returned stays absent, so the parent's concatenation of chunk results equals the concatenation of
-    the per-key results it replaces."""
-    out = {name: _concat([r.get(name) for r in results])
-           for name in dict.fromkeys(n for r in results for n in r if n != "files")}
-    files = {rel: data for r in results for rel, data in sorted((r.get("files") or {}).items())}
-    if files:
-        out["files"] = files
-    return out
-
-
-def _stage_chunk(item):
-    """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract)."""
-    module, params, keys, tables, offsets = item
-    run = importlib.import_module(module).run
-    results = []
-    # One BLAS thread in every stage call, whatever the scheduler: a threaded BLAS reduction (a long dot product)
-    # sums in an order set by its thread count, and dask workers run with 1 thread (distributed even sets
-    # OPENBLAS_NUM_THREADS=1 in the environment of the process that starts a cluster), so results would otherwise
-    # differ between schedulers in the last bit.
-    with threadpool_limits(1):
-        for i, key in enumerate(keys):
-            # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
-            part = {name: df if offsets[name] is None else
-                    df.iloc[offsets[name][i]:offsets[name][i + 1]].reset_index(drop=True)
-                    for name, df in tables.items()}
-            results.append(_call(module, str(key), lambda: run(part, params)))
-    return _merge(results)
-
-
-def _call(module: str, key: str, work):
-    """work(), with any error turned into a StageError that names the stage and the key."""
-    try:
-        return work()
-    except Exception as exc:  # noqa: BLE001 - re-raised with context
-        stage = importlib.import_module(module).STAGE["name"]
-        raise StageError(stage, key, f"{type(exc).__name__}: {exc}") from exc
-
-
-def _ingest_chunk(item):
-    from pipeline import raw
-    module, sources, params = item
-    run = importlib.import_module(module).run
-    with threadpool_limits(1):  # as in _stage_chunk
-        return _merge([_call(module, source["path"], lambda s=source: run(raw.read(s, params), params))
-                       for source in sources])
-
-
-_NO_ROWS = np.array([], dtype=np.intp)
-
-
 # ---------------------------------------------------------------- the runner
 
 class Runner:
@@ -261,6 +185,7 @@ class Runner:
         self.cfg = cfg
         self.log = log
         self.stages = graph.load_stages()
+        self.order = [s.name for s in self.stages]  # recorded in the lock, so the catalog need not import stages
         self.by_name = {s.name: s for s in self.stages}
         self.lock = store.load_lock(cfg.data)
         self._lock_text = json.dumps(self.lock, sort_keys=True)
@@ -404,7 +329,7 @@ class Runner:
             elif name == "exclusions":
                 parts = [store.read_table(p) for s in self.upstream(stage)
                          if (p := store.exclusions_path(self.cfg.data, s.name)).exists()]
-                tables[name] = _concat(parts).reindex(columns=EXCLUSION_COLUMNS)
+                tables[name] = fanout.concat(parts).reindex(columns=EXCLUSION_COLUMNS)
             else:
                 tables[name] = store.read_table(store.table_path(self.cfg.data, name))
         return tables
@@ -421,40 +346,18 @@ class Runner:
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
             chunks = self._chunks(raw.discover(self.cfg.raw))
-            items = [(stage.module, chunk, params) for chunk in chunks]
+            items = [(stage.module, stage.name, chunk, params) for chunk in chunks]
             n = sum(map(len, chunks))
-            return executor.map(_ingest_chunk, items, sizes=[len(c) for c in chunks],
+            return executor.map(fanout.run_sources, items, sizes=[len(c) for c in chunks],
                                 label=f"{stage.name} ({n} trials, {len(items)} tasks)"), n, len(items)
         tables = self._load_inputs(stage)
         if not stage.per_trial:
-            return [_call(stage.module, "", lambda: stage.func(tables, params))], 1, 1
-        key = stage.partition_by
-        driver = tables[stage.trials_from]
-        keys = sorted(driver[key].dropna().unique().tolist()) if key in driver else []
-        chunks = self._chunks(keys)
-        groups = {name: (df.groupby(key, sort=False).indices if key in df.columns else None)
-                  for name, df in tables.items()}
-        items = []
-        for chunk in chunks:
-            part, offsets = {}, {}
-            for name, df in tables.items():
-                idx = groups[name]
-                if idx is None:  # a table without the key goes whole to every call
-                    part[name], offsets[name] = df, None
-                    continue
-                rows = [idx.get(k, _NO_ROWS) for k in chunk]
-                offsets[name] = np.cumsum([0] + [len(r) for r in rows])
-                rows = np.concatenate(rows)
-                # One slice per chunk and table, not one per key: the parent's per-key slicing was the overhead.
-                # Tables the runner wrote are already in key order, so this is mostly a contiguous view.
-                if len(rows) == 0 or (np.diff(rows) == 1).all():
-                    start = int(rows[0]) if len(rows) else 0
-                    part[name] = df.iloc[start:start + len(rows)]
-                else:
-                    part[name] = df.take(rows)
-                part[name] = part[name].reset_index(drop=True)
-            items.append((stage.module, params, chunk, part, offsets))
-        return executor.map(_stage_chunk, items, sizes=[len(c) for c in chunks],
+            return [fanout.call(stage.name, "", lambda: stage.func(tables, params))], 1, 1
+        key = stage.fan_out_by
+        keys = fanout.keys_of(tables, key, stage.fan_out_from)
+        items = [(stage.module, stage.name, params, chunk, part, offsets)
+                 for chunk, part, offsets in fanout.chunk_items(tables, key, self._chunks(keys))]
+        return executor.map(fanout.run_chunk, items, sizes=[len(it[3]) for it in items],
                             label=f"{stage.name} ({len(keys)} {key}s, {len(items)} tasks)"), len(keys), len(items)
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
@@ -463,18 +366,16 @@ class Runner:
         record = {"stage": stage.name, "ran": True, "reasons": reasons, "keys": n_keys, "tasks": n_tasks,
                   "scheduler": executor.description, "params": self.params(stage), "code": stage.code_hash(),
                   "inputs": {n: self.input_hash(n, stage) for n in stage.inputs}, "outputs": {}, "files": {}}
-        if not stage.per_trial:  # a per-trial stage returns no tables for a trial it excluded
-            missing = [o for o in stage.outputs if o not in results[0]]
-            if missing:
-                raise RuntimeError(f"stage {stage.name} returned no table for {missing}")
+        for r in results:  # undeclared tables or files are errors, never dropped silently
+            stage.check_result(r, whole=not stage.per_trial)
         for name in stage.outputs:
-            df = _concat([r.get(name) for r in results])
+            df = fanout.concat([r.get(name) for r in results])
             if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
-                df = pd.DataFrame(columns=_declared_columns(stage, name))
+                df = pd.DataFrame(columns=stage.columns.get(name, []))
             digest, _ = store.write_if_changed(store.table_path(self.cfg.data, name), store.parquet_bytes(df))
             record["outputs"][name] = {"hash": digest, "rows": len(df),
                                        "path": str(store.table_path(self.cfg.data, name))}
-        exc = _concat([r.get("exclusions") for r in results])
+        exc = fanout.concat([r.get("exclusions") for r in results])
         exc = exc.reindex(columns=EXCLUSION_COLUMNS)
         exc["stage"] = stage.name
         exc = exc.fillna("").astype(str)
@@ -560,6 +461,7 @@ class Runner:
         cfg = self.cfg
         for leftover in [*cfg.data.rglob(".*.tmp"), *(cfg.reports.rglob(".*.tmp") if cfg.reports.is_dir() else [])]:
             leftover.unlink()  # half-written files of an interrupted run; the renamed ones are complete
+        self.lock["order"] = self.order
         started = datetime.now(timezone.utc)
         manifest = {"started": started.isoformat(), "data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
                     "targets": targets or [], "overrides": cfg.overrides, "forced": sorted(cfg.force),

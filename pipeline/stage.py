@@ -30,6 +30,7 @@ per chunk, but `run` is still called once per trial.) A trial a per-trial stage 
 from __future__ import annotations
 
 import ast
+import fnmatch
 import hashlib
 import importlib
 import pkgutil
@@ -56,6 +57,34 @@ class StageError(Exception):
         return f"stage {self.stage} failed{where}: {self.error}"
 
 
+class StageDeclarationError(ValueError):
+    """A STAGE declaration that is inconsistent; the message says what was expected and what came."""
+
+
+# Every key a STAGE dict may have; anything else is a mistake (a typo, or a feature the runner does not have).
+DECLARATION_KEYS = {
+    "name": "unique stage name",
+    "inputs": "artifact names it reads",
+    "outputs": "artifact names it writes (one Parquet table each)",
+    "params": "every tunable value, with its default",
+    "per_trial": "fan out over trial_id (the same as partition_by 'trial_id')",
+    "partition_by": "fan out over this key column",
+    "trials_from": "the input whose key values drive the fan-out",
+    "files": "non-table files it writes (relative paths; glob patterns such as reports/x/*.png)",
+    "columns": "{output: columns} of each output table (its schema when no row is written)",
+    "shared": "names of shared parameters (stages/shared.py SHARED) the stage reads in its params",
+    "choices": "{param: allowed values}",
+    "ranges": "{param: [low, high]}",
+    "kinds": "{param: JSON kinds it takes}",
+    "versions": "distributions whose version decides the outputs",
+}
+RESULT_KEYS = ("exclusions", "files")
+
+
+def _fail(module: str, what: str) -> None:
+    raise StageDeclarationError(f"{module}: {what}")
+
+
 @dataclass(frozen=True)
 class Stage:
     name: str
@@ -64,36 +93,114 @@ class Stage:
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     params: dict = field(default_factory=dict)
-    per_trial: bool = False
-    trials_from: str | None = None
-    partition_by: str = "trial_id"
+    fan_out_by: str | None = None      # the key column it runs once per (trial_id, food, ...), None = whole tables
+    fan_out_from: str | None = None    # the input whose distinct key values are the keys
     files: tuple[str, ...] = ()
+    columns: dict = field(default_factory=dict)   # {output: [columns]}
+    shared: tuple[str, ...] = ()
     choices: dict = field(default_factory=dict)   # {param: allowed values}, checked before a run (pipeline.params)
     ranges: dict = field(default_factory=dict)    # {param: [low, high]}
     kinds: dict = field(default_factory=dict)     # {param: JSON kinds}, where the default's type is too narrow
     versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
 
+    @property
+    def per_trial(self) -> bool:  # "fans out by some key"
+        return self.fan_out_by is not None
+
+    @property
+    def partition_by(self) -> str | None:
+        return self.fan_out_by
+
+    @property
+    def trials_from(self) -> str | None:
+        return self.fan_out_from
+
     @classmethod
     def from_module(cls, module_name: str) -> "Stage":
         mod = importlib.import_module(module_name)
-        spec = mod.STAGE
-        fan_out = bool(spec.get("per_trial", False) or spec.get("partition_by"))
-        return cls(
-            name=spec["name"],
-            module=module_name,
-            func=mod.run,
-            inputs=tuple(spec["inputs"]),
-            outputs=tuple(spec["outputs"]),
-            params=dict(spec.get("params", {})),
-            per_trial=fan_out,
-            trials_from=spec.get("trials_from") or (spec["inputs"][0] if fan_out else None),
-            partition_by=spec.get("partition_by", "trial_id"),
-            files=tuple(spec.get("files", ())),
-            choices=dict(spec.get("choices", {})),
-            ranges=dict(spec.get("ranges", {})),
-            versions=tuple(spec.get("versions", ())),
-            kinds=dict(spec.get("kinds", {})),
-        )
+        spec = getattr(mod, "STAGE", None)
+        if not isinstance(spec, dict):
+            _fail(module_name, f"expected a module-level STAGE dict, got {type(spec).__name__}")
+        unknown = sorted(set(spec) - set(DECLARATION_KEYS))
+        if unknown:
+            _fail(module_name, f"unknown STAGE key {unknown[0]!r}; expected one of {', '.join(DECLARATION_KEYS)}")
+        for key in ("name", "inputs", "outputs"):
+            if key not in spec:
+                _fail(module_name, f"STAGE lacks {key!r} ({DECLARATION_KEYS[key]})")
+        if not callable(getattr(mod, "run", None)):
+            _fail(module_name, "expected a function run(tables, params)")
+        name = spec["name"]
+        inputs, outputs = list(spec["inputs"]), list(spec["outputs"])
+        if not isinstance(name, str) or not name.isidentifier():
+            _fail(module_name, f"STAGE name must be an identifier, got {name!r}")
+        for what, names in (("inputs", inputs), ("outputs", outputs)):
+            if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+                _fail(module_name, f"STAGE {what} must be distinct names, got {names!r}")
+        if set(inputs) & set(outputs):
+            _fail(module_name, f"STAGE reads and writes {sorted(set(inputs) & set(outputs))}")
+        params = dict(spec.get("params", {}))
+        for what in ("choices", "ranges", "kinds"):
+            extra = sorted(set(spec.get(what, {})) - set(params))
+            if extra:
+                _fail(module_name, f"STAGE {what} names {extra[0]!r}, which is not a parameter")
+        for param, allowed in spec.get("choices", {}).items():
+            if params[param] not in allowed:
+                _fail(module_name, f"default {params[param]!r} of {param!r} is not among its choices {allowed!r}")
+        key = spec.get("partition_by") or ("trial_id" if spec.get("per_trial") else None)
+        driver = spec.get("trials_from") or (inputs[0] if key and inputs else None)
+        if key and driver not in inputs:
+            _fail(module_name, f"fans out by {key!r} from {driver!r}, which is not one of its inputs {inputs}")
+        if not key and "trials_from" in spec:
+            _fail(module_name, "STAGE has trials_from but does not fan out (per_trial or partition_by)")
+        columns = {**_legacy_columns(mod, outputs), **dict(spec.get("columns", {}))}
+        extra = sorted(set(columns) - set(outputs))
+        if extra:
+            _fail(module_name, f"STAGE columns names {extra[0]!r}, which is not an output")
+        return cls(name=name, module=module_name, func=mod.run, inputs=tuple(inputs), outputs=tuple(outputs),
+                   params=params, fan_out_by=key, fan_out_from=driver, files=tuple(spec.get("files", ())),
+                   columns={k: list(v) for k, v in columns.items()}, shared=tuple(spec.get("shared", ())),
+                   choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
+                   kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())))
+
+    # --- calling a stage on tables (the runner, tests and benchmarks all go through these)
+
+    def check_result(self, result, whole: bool) -> None:
+        """A run() result must be a dict of the declared outputs (all of them for a whole-table stage; a fanned-out
+        stage may return none for a key it excluded), "exclusions" and declared "files"."""
+        if not isinstance(result, dict):
+            raise StageError(self.name, "", f"run() returned {type(result).__name__}, expected a dict of tables")
+        extra = sorted(set(result) - set(self.outputs) - set(RESULT_KEYS))
+        if extra:
+            raise StageError(self.name, "", f"run() returned {extra[0]!r}, which is not a declared output "
+                                            f"(outputs: {', '.join(self.outputs) or 'none'})")
+        missing = [o for o in self.outputs if o not in result]
+        if whole and missing:
+            raise StageError(self.name, "", f"run() returned no table for {missing}")
+        for rel in result.get("files") or {}:
+            if not any(fnmatch.fnmatchcase(rel, pattern) for pattern in self.files):
+                raise StageError(self.name, "", f"run() wrote {rel!r}, which matches no declared file "
+                                                f"({', '.join(self.files) or 'none declared'})")
+
+    def full_params(self, params: dict | None = None) -> dict:
+        return {**self.params, **(params or {})}
+
+    def call(self, tables: dict, params: dict | None = None) -> dict:
+        """run() once on whole tables, with the defaults under `params`; the result checked."""
+        from pipeline import fanout
+        result = fanout.call(self.name, "", lambda: self.func(tables, self.full_params(params)))
+        self.check_result(result, whole=not self.per_trial)
+        return result
+
+    def call_each(self, tables: dict, params: dict | None = None, keys: list | None = None) -> dict:
+        """run() once per fan-out key on that key's rows (as the runner does it), results joined in key order."""
+        from pipeline import fanout
+        if not self.per_trial:
+            return self.call(tables, params)
+        keys = fanout.keys_of(tables, self.fan_out_by, self.fan_out_from) if keys is None else list(keys)
+        [(chunk, part, offsets)] = fanout.chunk_items(tables, self.fan_out_by, [keys])
+        result = fanout.run_chunk((self.module, self.name, self.full_params(params), chunk, part, offsets))
+        self.check_result(result, whole=False)
+        return result
 
     def code_hash(self) -> str:
         """Hash of the stage's code: its module, every project module it uses (transitively), the data files next to
@@ -122,6 +229,14 @@ class Stage:
         for dist in sorted({*ALWAYS_VERSIONED, *self.versions}):
             h.update(f"{dist}=={dist_version(dist)}".encode())
         return h.hexdigest()
+
+
+def _legacy_columns(mod, outputs: list[str]) -> dict:
+    """Output columns a module declares beside STAGE: OUTPUT_COLUMNS = {output: [...]}, or COLUMNS for one output."""
+    declared = dict(getattr(mod, "OUTPUT_COLUMNS", {}))
+    if len(outputs) == 1 and hasattr(mod, "COLUMNS") and outputs[0] not in declared:
+        declared[outputs[0]] = list(mod.COLUMNS)
+    return declared
 
 
 def _source(module: types.ModuleType) -> str:

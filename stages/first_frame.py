@@ -43,8 +43,7 @@ from stages.common.vision import first_image
 
 STAGE = {
     "name": "first_frame",
-    "inputs": ["images", "camera", "trials", "instance_masks"],
-    "optional_inputs": ["instance_masks"],  # an empty table when no external masks exist
+    "inputs": ["images", "camera", "trials", "instance_masks"],  # instance_masks: empty without --masks
     "outputs": ["surfaces", "food_items"],
     "params": {
         **vision.VISION_DEFAULTS,

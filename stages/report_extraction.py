@@ -27,7 +27,7 @@ STAGE = {
     "name": "report_extraction",
     "inputs": ["trials", "smoothed_poses", "segments", "accepted", "schema_points", "exclusions"],
     "outputs": [],
-    "files": [INDEX],
+    "files": [INDEX, "reports/extraction/*.png"],  # the page and one figure per sampled trial
     "params": {"sample": 6, "seed": 0, "path_steps": 20, "continuity_threshold": 0.75},
     "kinds": {"sample": ["int", "list"]},  # how many trials, or which
     "per_trial": False,

@@ -1,0 +1,108 @@
+"""Fan-out of a stage over a key (a trial, a food, a rollout): slicing the input tables by key, calling the stage once
+per key, and joining the per-key results in key order. The runner sends chunks of keys to workers with these; tests
+and benchmarks call a stage per key through Stage.call_each, which uses the same code in-process.
+"""
+from __future__ import annotations
+
+import importlib
+
+import numpy as np
+import pandas as pd
+from threadpoolctl import threadpool_limits
+
+from pipeline.stage import StageError
+
+_NO_ROWS = np.array([], dtype=np.intp)
+
+
+def concat(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """Row-wise concatenation in order; empty frames are dropped (their dtypes must not widen the others')."""
+    frames = [f for f in frames if f is not None]
+    nonempty = [f for f in frames if len(f)]
+    if nonempty:
+        return pd.concat(nonempty, ignore_index=True)
+    return frames[0].iloc[0:0].reset_index(drop=True) if frames else pd.DataFrame()
+
+
+def merge(results: list[dict]) -> dict:
+    """Per-key results as one result: each table concatenated in key order, "files" merged.
+
+    A table no key returned stays absent, so concatenating chunk results equals concatenating the per-key results
+    they replace."""
+    out = {name: concat([r.get(name) for r in results])
+           for name in dict.fromkeys(n for r in results for n in r if n != "files")}
+    files = {rel: data for r in results for rel, data in sorted((r.get("files") or {}).items())}
+    if files:
+        out["files"] = files
+    return out
+
+
+def keys_of(tables: dict, key: str, driver: str) -> list:
+    """The fan-out keys: the sorted distinct values of `key` in the driver table."""
+    df = tables[driver]
+    return sorted(df[key].dropna().unique().tolist()) if key in df else []
+
+
+def chunk_items(tables: dict, key: str, chunks: list[list]) -> list[tuple[list, dict, dict]]:
+    """(keys, tables, offsets) per chunk: every table holding the key cut to the chunk's rows, in key order (one
+    slice per chunk and table, not one per key), with the offsets of each key's rows; other tables go whole."""
+    groups = {name: (df.groupby(key, sort=False).indices if key in df.columns else None)
+              for name, df in tables.items()}
+    items = []
+    for chunk in chunks:
+        part, offsets = {}, {}
+        for name, df in tables.items():
+            idx = groups[name]
+            if idx is None:
+                part[name], offsets[name] = df, None
+                continue
+            rows = [idx.get(k, _NO_ROWS) for k in chunk]
+            offsets[name] = np.cumsum([0] + [len(r) for r in rows])
+            rows = np.concatenate(rows)
+            # Tables the runner wrote are already in key order, so this is mostly a contiguous view.
+            if len(rows) == 0 or (np.diff(rows) == 1).all():
+                start = int(rows[0]) if len(rows) else 0
+                part[name] = df.iloc[start:start + len(rows)]
+            else:
+                part[name] = df.take(rows)
+            part[name] = part[name].reset_index(drop=True)
+        items.append((chunk, part, offsets))
+    return items
+
+
+def call(stage_name: str, key: str, work):
+    """work(), with any error turned into a StageError that names the stage and the key."""
+    try:
+        return work()
+    except StageError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised with context
+        raise StageError(stage_name, key, f"{type(exc).__name__}: {exc}") from exc
+
+
+def run_chunk(item):
+    """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract)."""
+    module, name, params, keys, tables, offsets = item
+    run = importlib.import_module(module).run
+    results = []
+    # One BLAS thread in every stage call, whatever the scheduler: a threaded BLAS reduction (a long dot product)
+    # sums in an order set by its thread count, and dask workers run with 1 thread (distributed even sets
+    # OPENBLAS_NUM_THREADS=1 in the environment of the process that starts a cluster), so results would otherwise
+    # differ between schedulers in the last bit.
+    with threadpool_limits(1):
+        for i, key in enumerate(keys):
+            # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
+            part = {t: df if offsets[t] is None else df.iloc[offsets[t][i]:offsets[t][i + 1]].reset_index(drop=True)
+                    for t, df in tables.items()}
+            results.append(call(name, str(key), lambda: run(part, params)))
+    return merge(results)
+
+
+def run_sources(item):
+    """One ingest task: read each raw source (a trial on disk) and run the stage on its raw tables."""
+    from pipeline import raw
+    module, name, sources, params = item
+    run = importlib.import_module(module).run
+    with threadpool_limits(1):  # as in run_chunk
+        return merge([call(name, source["path"], lambda s=source: run(raw.read(s, params), params))
+                      for source in sources])
