@@ -21,6 +21,7 @@ import pandas as pd
 
 from pipeline import catalog
 from pipeline.runner import RunConfig, Runner
+from pipeline.stage import Stage
 from bench_ingest import dataset  # noqa: E402 - benchmarks/ is the script's own directory
 from stages import exclude, fit_schema, segment_time, smooth
 
@@ -47,7 +48,8 @@ def non_image_cost(data: Path) -> dict:
     tables = {n: catalog.load(n, root=data) for n in names}
     tables["manual_exclusions"] = pd.DataFrame(columns=["participant", "food", "trial", "reason"])
     groups = {n: (df.groupby("trial_id").indices if "trial_id" in df else None) for n, df in tables.items()}
-    p = {m: dict(m.STAGE["params"]) for m in (smooth, segment_time, exclude, fit_schema)}
+    # each stage's full parameters (its own and the shared values), as the runner passes them
+    p = {m: Stage.from_module(m.__name__).full_params() for m in (smooth, segment_time, exclude, fit_schema)}
     costs = []
     for tid in sorted(tables["trials"]["trial_id"]):
         t = _slice(tables, tid, groups)

@@ -163,7 +163,7 @@ def acqlib_per_trial(raw: Path, data: Path, sets: list[str]) -> pd.DataFrame:
     mod = importlib.import_module(ingest.module)
     for src in rawmod.discover(raw):
         w0, c0 = time.perf_counter(), time.process_time()
-        res = mod.run(rawmod.read(src, ingest.params), ingest.params)
+        res = mod.run(rawmod.read(src, runner.params(ingest)), runner.params(ingest))
         tid = res["trials"]["trial_id"].iloc[0] if len(res.get("trials", [])) else str(src)
         times[tid] = {"ingest_wall_s": time.perf_counter() - w0, "ingest_cpu_s": time.process_time() - c0}
     groups = {n: (df.groupby("trial_id", sort=False).indices if "trial_id" in df.columns else None)

@@ -47,7 +47,7 @@ def _stages_in(r: Path) -> list[str]:
     (that would import pybullet & co); a file left by a stage no longer in the graph is not listed there."""
     lock = store.load_lock(r)
     if lock.get("order"):
-        return list(lock["order"])
+        return [*lock["order"]]  # (list is this module's own function)
     import importlib.util
     import pkgutil
     from pipeline.graph import STAGE_PACKAGE

@@ -65,5 +65,10 @@ def load_stages(package: str = STAGE_PACKAGE) -> list[Stage]:
     return order([Stage.from_module(m) for m in stage_modules(package)])
 
 
+def shared_declarations(package: str = STAGE_PACKAGE) -> dict:
+    """{name: {"default", "doc", ...}}: the values several stages share, declared once by the stage package."""
+    return dict(getattr(importlib.import_module(package), "SHARED", {}))
+
+
 def producers(stages: list[Stage]) -> dict[str, Stage]:
     return {out: st for st in stages for out in st.outputs}

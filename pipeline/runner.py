@@ -67,6 +67,9 @@ class RunConfig:
         self.manual_exclusions = Path(self.manual_exclusions)
 
 
+SHARED = "shared"  # `--set shared.NAME=VALUE` sets a shared value for every stage that reads it
+
+
 class UsageError(Exception):
     """A mistake in how the runner was called (unknown stage, parameter or target)."""
 
@@ -195,11 +198,25 @@ class Runner:
             self.stages = [s for s in self.stages if "schema_points" not in s.outputs]
             self.by_name = {s.name: s for s in self.stages}
         self.producer = graph.producers(self.stages)
+        self.shared = graph.shared_declarations()
+        for name, value in cfg.overrides.get(SHARED, {}).items():
+            if name not in self.shared:
+                raise UsageError(f"no shared value {name!r}{_suggest(name, self.shared)}")
+            d = self.shared[name]
+            try:
+                param_check.check(SHARED, name, d["default"], value, d.get("choices"), d.get("ranges"), d.get("kinds"))
+            except param_check.ParamError as exc:
+                raise UsageError(str(exc)) from None
         for stage, params in cfg.overrides.items():
+            if stage == SHARED:
+                continue
             if stage not in self.by_name:
                 raise UsageError(f"--set names unknown stage {stage!r}{_suggest(stage, self.by_name)}")
             st = self.by_name[stage]
             for name, value in params.items():
+                if name in st.shared:
+                    raise UsageError(f"{stage}.{name} is a shared value, the same for every stage that uses it: "
+                                     f"--set shared.{name}={json.dumps(value)}")
                 if name not in st.params:
                     raise UsageError(f"stage {stage} has no parameter {name!r}{_suggest(name, st.params)}")
                 try:
@@ -214,7 +231,10 @@ class Runner:
     # --- graph
 
     def params(self, stage: Stage) -> dict:
-        return {**stage.params, **self.cfg.overrides.get(stage.name, {})}
+        """Its parameters as this run uses them: defaults, the shared values it reads, then --set overrides."""
+        shared = self.cfg.overrides.get(SHARED, {})
+        return {**stage.full_params(), **{s: shared[s] for s in stage.shared if s in shared},
+                **self.cfg.overrides.get(stage.name, {})}
 
     def plan(self, targets: list[str] | None) -> list[Stage]:
         """The stages needed for the targets (stage or artifact names), in graph order."""

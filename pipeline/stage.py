@@ -98,6 +98,7 @@ class Stage:
     files: tuple[str, ...] = ()
     columns: dict = field(default_factory=dict)   # {output: [columns]}
     shared: tuple[str, ...] = ()
+    shared_defaults: dict = field(default_factory=dict)   # {name: declaration} of the shared values it reads
     choices: dict = field(default_factory=dict)   # {param: allowed values}, checked before a run (pipeline.params)
     ranges: dict = field(default_factory=dict)    # {param: [low, high]}
     kinds: dict = field(default_factory=dict)     # {param: JSON kinds}, where the default's type is too narrow
@@ -152,13 +153,22 @@ class Stage:
             _fail(module_name, f"fans out by {key!r} from {driver!r}, which is not one of its inputs {inputs}")
         if not key and "trials_from" in spec:
             _fail(module_name, "STAGE has trials_from but does not fan out (per_trial or partition_by)")
+        shared = list(spec.get("shared", ()))
+        declared = getattr(importlib.import_module(module_name.rpartition(".")[0] or module_name), "SHARED", {})
+        for s in shared:
+            if s not in declared:
+                _fail(module_name, f"STAGE shared names {s!r}, which the package's SHARED does not declare "
+                                   f"(declared: {', '.join(declared) or 'none'})")
+            if s in params:
+                _fail(module_name, f"{s!r} is both a parameter and a shared value; declare it once, in SHARED")
         columns = {**_legacy_columns(mod, outputs), **dict(spec.get("columns", {}))}
         extra = sorted(set(columns) - set(outputs))
         if extra:
             _fail(module_name, f"STAGE columns names {extra[0]!r}, which is not an output")
         return cls(name=name, module=module_name, func=mod.run, inputs=tuple(inputs), outputs=tuple(outputs),
                    params=params, fan_out_by=key, fan_out_from=driver, files=tuple(spec.get("files", ())),
-                   columns={k: list(v) for k, v in columns.items()}, shared=tuple(spec.get("shared", ())),
+                   columns={k: list(v) for k, v in columns.items()}, shared=tuple(shared),
+                   shared_defaults={s: dict(declared[s]) for s in shared},
                    choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
                    kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())))
 
@@ -182,7 +192,8 @@ class Stage:
                                                 f"({', '.join(self.files) or 'none declared'})")
 
     def full_params(self, params: dict | None = None) -> dict:
-        return {**self.params, **(params or {})}
+        """Its defaults, the shared values' defaults, then `params` on top."""
+        return {**self.params, **{s: d["default"] for s, d in self.shared_defaults.items()}, **(params or {})}
 
     def call(self, tables: dict, params: dict | None = None) -> dict:
         """run() once on whole tables, with the defaults under `params`; the result checked."""

@@ -1,0 +1,25 @@
+"""The pipeline's stages: one module per stage, each with a STAGE declaration and a pure run(tables, params).
+
+SHARED declares, once, the values several stages use. A stage names the ones it reads in STAGE["shared"] and finds
+them in its params under the same name; `--set shared.NAME=VALUE` changes them for every such stage, and
+`acqlib dag` shows which stages use each.
+"""
+
+SHARED = {
+    "expected_hz": {"default": 50.0, "ranges": [1.0, None],
+                    "doc": "nominal fork-pose rate (Hz); the released script's windows count samples at this rate"},
+    "world_frame": {"default": "world", "doc": "the motion-capture world frame static transforms hang from"},
+    "camera_frame": {"default": "camera_color_optical_frame", "doc": "the RGB-D camera's optical frame"},
+    "mouth_frame": {"default": "MouthBody", "doc": "the participant's mouth (the end of a trial)"},
+    "kmedoids_method": {"default": "alternate", "choices": ["alternate", "pam"],
+                        "doc": "scikit-learn-extra KMedoids method, the same for the sweep and the chosen k"},
+    "kmedoids_init": {"default": "heuristic", "choices": ["heuristic", "random", "k-medoids++", "build"],
+                      "doc": "KMedoids initialisation"},
+    "kmedoids_max_iter": {"default": 300, "ranges": [1, None], "doc": "KMedoids iterations"},
+    "kmedoids_random_state": {"default": 0, "doc": "KMedoids seed (used by the random inits)"},
+    # The authors' adjustments before running the medoids on their robot (the library's robot profile).
+    "robot_min_rotation_deg": {"default": 3.0, "doc": "in-food rotations |w_i| * grasp_duration <= this are zeroed"},
+    "robot_grasp_torque": {"default": 1.0, "doc": "grasp torque threshold of every medoid (N*m)"},
+    "robot_torque": {"default": 4.0, "doc": "approach and extraction torque thresholds of every medoid (N*m)"},
+    "robot_ext_force": {"default": 50.0, "doc": "extraction force threshold of every medoid (N)"},
+}

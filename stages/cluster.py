@@ -20,13 +20,9 @@ STAGE = {
     "outputs": ["medoids", "assignments"],
     "params": {
         "k": None,  # None = the elbow's chosen k
-        "method": "alternate",
-        "init": "heuristic",
-        "max_iter": 300,
-        "random_state": 0,
     },
     "per_trial": False,
-    "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
+    "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state"],
     "ranges": {"k": [1, None]},
     "versions": ["scikit-learn", "scikit-learn-extra"],
 }
@@ -41,7 +37,7 @@ def _empty():
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     points = tables["schema_points"].reset_index(drop=True)
     elbow = tables["elbow"]
     k = p["k"]
@@ -62,8 +58,8 @@ def run(tables, params):
     Xs = StandardScaler().fit_transform(X[rows])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
-        km = KMedoids(n_clusters=k, metric="euclidean", method=p["method"], init=p["init"],
-                      max_iter=int(p["max_iter"]), random_state=int(p["random_state"])).fit(Xs)
+        km = KMedoids(n_clusters=k, metric="euclidean", method=p["kmedoids_method"], init=p["kmedoids_init"],
+                      max_iter=int(p["kmedoids_max_iter"]), random_state=int(p["kmedoids_random_state"])).fit(Xs)
 
     # Stable action ids: rank of each medoid's row in schema_points.
     order = np.argsort(rows[km.medoid_indices_], kind="stable")
@@ -91,7 +87,7 @@ def run(tables, params):
     medoids["inertia"] = inertia            # within-cluster sum of distances (standardised units)
     medoids["total_inertia"] = float(distance.sum())
     medoids["k"] = k
-    medoids["method"] = p["method"]
+    medoids["method"] = p["kmedoids_method"]
 
     assignments = pd.DataFrame({"trial_id": trial_ids[rows], "action_id": action.astype(int), "distance": distance})
     return {"medoids": medoids[MEDOID_COLUMNS], "assignments": assignments}

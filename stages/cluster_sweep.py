@@ -24,15 +24,11 @@ STAGE = {
     "params": {
         "k_min": 4,
         "k_max": 60,
-        "method": "alternate",
-        "init": "heuristic",
-        "max_iter": 300,
-        "random_state": 0,  # only used by the random / k-medoids++ inits
         "compare_pam": False,
         "knee_S": 1.0,
     },
     "per_trial": False,
-    "choices": {"method": ["alternate", "pam"], "init": ["heuristic", "random", "k-medoids++", "build"]},
+    "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state"],
     "versions": ["scipy", "scikit-learn", "scikit-learn-extra", "kneed"],
 }
 
@@ -57,7 +53,7 @@ def sweep(Xs: np.ndarray, ks, method: str, init: str, max_iter: int, random_stat
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     points = tables["schema_points"]
     finite, X = feature_matrix(points)
     ids = points["trial_id"].astype(str).to_numpy() if "trial_id" in points else np.arange(len(points)).astype(str)
@@ -77,21 +73,22 @@ def run(tables, params):
                 "exclusions": exclusions}
     Xs = StandardScaler().fit_transform(X)
 
-    methods = [p["method"]] + (["pam"] if p["compare_pam"] and p["method"] != "pam" else [])
+    methods = [p["kmedoids_method"]] + (["pam"] if p["compare_pam"] and p["kmedoids_method"] != "pam" else [])
     frames = []
     for m in methods:
-        frames.append(pd.DataFrame({"k": ks, "inertia": sweep(Xs, ks, m, p["init"], p["max_iter"], p["random_state"]),
+        inertia = sweep(Xs, ks, m, p["kmedoids_init"], p["kmedoids_max_iter"], p["kmedoids_random_state"])
+        frames.append(pd.DataFrame({"k": ks, "inertia": inertia,
                                     "method": m}))
     elbow = pd.concat(frames, ignore_index=True)
 
-    main = elbow[elbow["method"] == p["method"]]
+    main = elbow[elbow["method"] == p["kmedoids_method"]]
     knee = None
     if len(main) >= 3:
         knee = KneeLocator(main["k"].to_numpy(), main["inertia"].to_numpy(), curve="convex", direction="decreasing",
                            interp_method="interp1d", S=float(p["knee_S"])).knee
     # Without a detectable knee (flat or too short a curve) fall back to the smallest k, and say so.
     chosen_k, chosen_by = (int(knee), "kneedle") if knee is not None else (int(main["k"].iloc[0]), "fallback_k_min")
-    elbow["chosen"] = (elbow["method"] == p["method"]) & (elbow["k"] == chosen_k)
+    elbow["chosen"] = (elbow["method"] == p["kmedoids_method"]) & (elbow["k"] == chosen_k)
     elbow["chosen_by"] = np.where(elbow["chosen"], chosen_by, "")
     elbow["k"] = elbow["k"].astype(int)
     return {"elbow": elbow[ELBOW_COLUMNS], "exclusions": exclusions}

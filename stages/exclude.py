@@ -3,10 +3,9 @@
 Rules, in the reference's order (the first that fires is the trial's one exclusion row):
 1. manual           the trial is on the manual list (table input `manual_exclusions`: participant, food, trial,
                     reason; foods compared after normalisation), with its written reason;
-2. missing_static_frame   world -> camera_color_optical_frame or world -> MouthBody is missing or not finite
-                    ("stationary object poses not read");
-3. (not segmented)  a trial without a `segments` row was already excluded upstream with its own row: skipped here;
-4. tracking_rate    mean fork-tip pose rate over [action start, action end] <= 0.5 * 50 Hz;
+   (a missing or non-finite camera or mouth transform is ingest's exclusion, missing_static_frame / non_finite;)
+2. (not segmented)  a trial without a `segments` row was already excluded upstream with its own row: skipped here;
+3. tracking_rate    mean fork-tip pose rate over [action start, action end] <= 0.5 * 50 Hz;
    tracking_gap     largest interval between consecutive poses ending inside that window >= 25 / 50 s.
 The tracking rule uses the recorded (raw) pose times exactly as the reference: count of poses with
 start <= t <= end divided by (end - start), and the differences t[k] - t[k-1] for every in-window pose k >= 1
@@ -19,23 +18,21 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from stages.common.tables import frame, matrix
+from stages.common.tables import frame
 from stages.common.schema import normalise_food
 from stages.common.exclusions import trial_exclusion
 
 STAGE = {
     "name": "exclude",
-    "inputs": ["trials", "poses", "static_transforms", "segments", "manual_exclusions"],
+    "inputs": ["trials", "poses", "segments", "manual_exclusions"],
     "outputs": ["accepted"],
     "params": {
-        "expected_hz": 50.0,
         "min_rate_fraction": 0.5,    # exclude when the mean rate <= 0.5 * expected_hz
         "max_gap_samples": 25,       # exclude when a gap >= 25 / expected_hz s (0.5 s)
-        "required_static_frames": ["camera_color_optical_frame", "MouthBody"],
-        "static_parent": "world",
     },
     "per_trial": True,
     "trials_from": "trials",
+    "shared": ["expected_hz"],
 }
 
 COLUMNS = ["trial_id", "participant", "food", "trial", "path", "action_pose_rate", "max_pose_gap"]
@@ -74,15 +71,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     if reason is not None:
         return {"accepted": _none(), "exclusions": trial_exclusion(trial, "manual", "listed", "", reason)}
 
-    static = tables["static_transforms"]
-    finite = np.isfinite(matrix(static, ["x", "y", "z", "qx", "qy", "qz", "qw"])).all(axis=1)
-    have = set(static["child"].to_numpy()[(static["parent"].to_numpy() == params["static_parent"]) & finite])
-    missing = [f for f in params["required_static_frames"] if f not in have]
-    if missing:
-        return {"accepted": _none(), "exclusions": trial_exclusion(
-            trial, "missing_static_frame", ",".join(missing), "present",
-            "stationary object poses (camera, mouth) not recorded")}
-
+    # Missing or non-finite camera / mouth transforms are ingest's exclusion (missing_static_frame, non_finite).
     seg = tables["segments"]
     if seg.empty:
         return {"accepted": _none()}  # excluded upstream, which wrote its row

@@ -49,8 +49,6 @@ STAGE = {
     "inputs": ["raw"],
     "outputs": ["trials", "poses", "wrenches", "static_transforms", "camera", "images", "image_index"],
     "params": {
-        "required_static_frames": ["camera_color_optical_frame", "MouthBody"],
-        "static_parent": "world",
         "topics": {},  # MCAP topic mapping overrides (defaults: pipeline/raw/topics.toml)
         # physical ranges: a sample outside them excludes the trial (see the module docstring for the defaults)
         "max_force_n": 1000.0,            # |F| per wrench sample (F/T sensor range)
@@ -65,6 +63,8 @@ STAGE = {
     },
     "per_trial": True,
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
+    # a trial needs world -> camera and world -> mouth (the stationary objects' poses)
+    "shared": ["world_frame", "camera_frame", "mouth_frame"],
     "versions": ["opencv-python-headless", "mcap", "mcap-ros2-support"],  # image checks, MCAP decoding
 }
 
@@ -227,8 +227,8 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
             i = int(np.argmax(np.linalg.norm(q, axis=1) < 1e-9))
             return _exclusion(tid, files[key], "bad_quaternion", value=f"{name} row {i}: zero-norm quaternion")
 
-    have = set(static["child"].to_numpy()[static["parent"].to_numpy() == params["static_parent"]])
-    missing = [f for f in params["required_static_frames"] if f not in have]
+    have = set(static["child"].to_numpy()[static["parent"].to_numpy() == params["world_frame"]])
+    missing = [f for f in (params["camera_frame"], params["mouth_frame"]) if f not in have]
     if missing:
         return _exclusion(tid, files["static"], "missing_static_frame", value=",".join(missing))
     if not np.isfinite(static_values).all():

@@ -44,14 +44,11 @@ STAGE = {
         "baseline_vertical_pre_force": 20.0,
         "baseline_tilted_pre_force": 15.0,     # TA, the same in the robot file and the paper
         # Robot-profile adjustments (the authors' changes before running the medoids on the robot).
-        "robot_min_rotation_deg": 3.0,         # in-food rotations |w_i| * grasp_duration <= this are zeroed
-        "robot_grasp_torque": 1.0,
-        "robot_torque": 4.0,                   # approach and extraction torque thresholds
-        "robot_ext_force": 50.0,
         "robot_pre_offset": None,              # e.g. [0, 0, -0.03] as in their first robot library; None = keep
     },
     "per_trial": False,
     "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
+    "shared": ["robot_min_rotation_deg", "robot_grasp_torque", "robot_torque", "robot_ext_force"],
     "versions": ["scipy", "pyyaml"],
 }
 YAML_DIGITS = 7  # significant digits, the robot file's own precision (its quaternions: 0.7071068)
@@ -222,7 +219,7 @@ def csv_text(actions: pd.DataFrame) -> str:
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     if p["profile"] not in ("paper", "robot"):
         raise ValueError(f"unknown library profile {p['profile']!r} (use 'paper' or 'robot')")
     medoids = tables["medoids"]

@@ -87,7 +87,7 @@ def sizes_figure(medoids: pd.DataFrame) -> bytes:
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     elbow, medoids = tables["elbow"], tables["medoids"].sort_values("action_id")
     assignments, points = tables["assignments"], tables["schema_points"]
     sections = []

@@ -23,12 +23,10 @@ STAGE = {
     "name": "segment_food",
     "inputs": ["food_items", "static_transforms", "segments", "smoothed_poses"],
     "outputs": ["food_frames"],
-    "params": {
-        "camera_frame": "camera_color_optical_frame",
-        "world_frame": "world",
-    },
+    "params": {},
     "per_trial": True,
     "trials_from": "food_items",
+    "shared": ["camera_frame", "world_frame"],
 }
 
 COLUMNS = ["trial_id", "item", "is_target", "u", "v", "angle", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry",
@@ -73,7 +71,7 @@ def _tip_at_contact(seg: pd.DataFrame, poses: pd.DataFrame):
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     items = tables["food_items"]
     names = ("static_transforms", "segments", "smoothed_poses")
     split = {n: by_trial(tables[n]) for n in names}

@@ -60,7 +60,6 @@ STAGE = {
     "inputs": ["smoothed_poses", "surfaces", "camera", "static_transforms", "trials"],
     "outputs": ["segments"],
     "params": {
-        "expected_hz": 50.0,
         "window_hz": 3.0,                    # distance filter: int(50 / 3) = 16 samples, like the poses
         "stationary_duration": 0.5,          # s, a start window must be longer than this
         "min_window_samples": 2,             # ... and span more than this many samples (j - i > 2)
@@ -71,12 +70,10 @@ STAGE = {
         "time_from_liftoff": 2.0,            # s before the end, extraction candidates
         "extraction_epsilon": 0.01,          # m above the minimum, extraction
         "schema_window": 0.5,                # s before contact, for the initial-transform direction pose
-        "parent_frame": "world",
-        "camera_frame": "camera_color_optical_frame",
-        "mouth_frame": "MouthBody",
     },
     "per_trial": True,
     "trials_from": "trials",
+    "shared": ["expected_hz", "world_frame", "camera_frame", "mouth_frame"],
     "versions": ["scipy", "opencv-python-headless"],
 }
 
@@ -202,7 +199,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     trial = tables["trials"].iloc[0]
     sp = tables["smoothed_poses"]
     static = tables["static_transforms"]
-    T_wc, T_wm = frames.static_poses(static, params["parent_frame"], [params["camera_frame"], params["mouth_frame"]])
+    T_wc, T_wm = frames.static_poses(static, params["world_frame"], [params["camera_frame"], params["mouth_frame"]])
     if T_wc is None or T_wm is None or sp.empty:
         return _empty()  # the exclude stage records missing static frames; smooth records missing poses
     surfaces = tables["surfaces"]

@@ -28,12 +28,12 @@ STAGE = {
     "inputs": ["poses", "trials"],
     "outputs": ["smoothed_poses"],
     "params": {
-        "expected_hz": 50.0,          # nominal motion-capture rate
         "window_hz": 3.0,             # window = int(expected_hz / window_hz) samples = 0.33 s
         "continuity_threshold": 0.75,  # a step > 0.75 * 2 pi between samples is a wrap
     },
     "per_trial": True,
     "trials_from": "trials",
+    "shared": ["expected_hz"],     # nominal motion-capture rate; window = int(expected_hz / window_hz)
     "versions": ["scipy"],
 }
 

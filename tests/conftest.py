@@ -13,6 +13,14 @@ REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(str(reference.path("action_schema_data.csv"))).parent   # the paper's data, shipped in the package
 
 
+def run_stage(module, tables, params=None, each=False):
+    """A stage called as the runner calls it (its defaults and shared values under `params`, the result checked);
+    each=True runs it once per fan-out key."""
+    from pipeline.stage import Stage
+    st = Stage.from_module(module.__name__)
+    return st.call_each(tables, params) if each else st.call(tables, params)
+
+
 @pytest.fixture(scope="session")
 def synth_raw(tmp_path_factory) -> Path:
     """The default synthetic dataset in the published layout (seed 0)."""

@@ -20,57 +20,17 @@ import pytest
 from stages.common import frames, schema
 
 SAMPLE = 1 / 50.0
-STAGE_ORDER = ["first_frame", "smooth", "segment_time", "segment_food", "exclude", "fit_schema"]
-
-
-def _direct(data) -> dict:
-    from pipeline import catalog
-    from stages import exclude, first_frame, fit_schema, segment_food, segment_time, smooth
-    mods = {"first_frame": (first_frame, "images"), "smooth": (smooth, "trials"), "segment_time": (segment_time, "trials"),
-            "segment_food": (segment_food, "food_items"), "exclude": (exclude, "trials"),
-            "fit_schema": (fit_schema, "accepted")}
-    tables = {n: catalog.load(n, root=data) for n in ("trials", "poses", "wrenches", "static_transforms", "camera",
-                                                      "images")}
-    tables["manual_exclusions"] = pd.DataFrame(columns=["participant", "food", "trial", "reason"])
-    tables["instance_masks"] = pd.DataFrame(columns=["trial_id", "png"])
-    excl = []
-    for name in STAGE_ORDER:
-        mod, driver = mods[name]
-        spec = mod.STAGE
-        groups = {n: (df.groupby("trial_id").indices if "trial_id" in df else None) for n, df in tables.items()}
-        outs = {o: [] for o in spec["outputs"]}
-        for tid in sorted(tables[driver]["trial_id"].unique()):
-            part = {n: (tables[n].iloc[groups[n][tid]].reset_index(drop=True) if tid in groups[n]
-                        else tables[n].iloc[0:0]) if groups[n] is not None else tables[n]
-                    for n in spec["inputs"] if n in tables}
-            r = mod.run(part, dict(spec["params"]))
-            for o in outs:
-                if r.get(o) is not None and len(r[o]):  # the runner drops empty parts before concatenating
-                    outs[o].append(r[o])
-            if r.get("exclusions") is not None and len(r["exclusions"]):
-                excl.append(r["exclusions"].assign(stage=name))
-        for o, parts in outs.items():
-            tables[o] = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
-    tables["exclusions"] = pd.concat(excl, ignore_index=True) if excl else pd.DataFrame(columns=["trial_id", "rule"])
-    return tables
-
-
 @pytest.fixture(scope="module")
 def extracted(synth_raw, tmp_path_factory):
-    from pipeline import catalog, graph
+    from pipeline import catalog
     from pipeline.runner import RunConfig, Runner
     base = tmp_path_factory.mktemp("extraction")
     data = base / "data"
     cfg = RunConfig(data=data, raw=synth_raw, reports=base / "reports", manifests=base / "manifests", workers=1)
-    registered = set(graph.STAGE_MODULES) >= {f"stages.{s}" for s in STAGE_ORDER}
-    if registered:
-        Runner(cfg, log=lambda *a: None).run(["schema_points"])
-        tables = {n: catalog.load(n, root=data) for n in ("trials", "poses", "static_transforms", "camera",
-                                                          "surfaces", "smoothed_poses", "segments", "accepted",
-                                                          "schema_points", "exclusions")}
-    else:
-        Runner(cfg, log=lambda *a: None).run(["trials"])
-        tables = _direct(data)
+    Runner(cfg, log=lambda *a: None).run(["schema_points"])
+    tables = {n: catalog.load(n, root=data) for n in ("trials", "poses", "static_transforms", "camera", "surfaces",
+                                                      "smoothed_poses", "segments", "accepted", "schema_points",
+                                                      "exclusions")}
     gt = synth_raw / "ground_truth"
     tables["gt_segments"] = pd.read_csv(gt / "segments.csv")
     tables["gt_points"] = pd.read_csv(gt / "schema_points.csv")

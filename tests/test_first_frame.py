@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from stages import first_frame
 from stages.common import vision
+from conftest import run_stage
 
 TABLES = ["trials", "poses", "wrenches", "static_transforms", "camera", "images"]
 
@@ -24,7 +25,7 @@ def ingest_dir(raw_dir) -> dict[str, pd.DataFrame]:
     from stages import ingest
     parts: dict[str, list] = {n: [] for n in TABLES}
     for source in raw.discover(raw_dir):
-        out = ingest.run(raw.read(source), dict(ingest.STAGE["params"]))
+        out = run_stage(ingest, raw.read(source), dict(ingest.STAGE["params"]))
         for n in TABLES:
             if n in out:
                 parts[n].append(out[n])

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import copy_trials
+from conftest import copy_trials, run_stage
 from pipeline import raw
 from stages import ingest
 
@@ -76,7 +76,7 @@ def _check(rawdir: Path) -> None:
     sources = raw.discover(rawdir)
     assert sources, "the damaged trial must still be found"
     for src in sources:
-        out = ingest.run(raw.read(src, PARAMS), PARAMS)
+        out = run_stage(ingest, raw.read(src, PARAMS), PARAMS)
         if "exclusions" in out:
             exc = out["exclusions"]
             assert len(exc) == 1 and exc["rule"].iloc[0] and exc["file"].iloc[0]

@@ -5,7 +5,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import copy_trials
+from conftest import copy_trials, run_stage
 from pipeline import catalog
 from pipeline.runner import RunConfig, Runner
 from stages.common import frames
@@ -122,7 +122,7 @@ def test_zero_norm_quaternion_is_an_exclusion_not_a_crash(synth_raw, tmp_path):
     source = raw.discover(tmp_path / "raw")[0]
     tables = raw.read(source)
     tables["raw_poses"].loc[3, ["qx", "qy", "qz", "qw"]] = 0.0  # as an MCAP PoseStamped may carry
-    out = ingest.run(tables, ingest.STAGE["params"])
+    out = run_stage(ingest, tables, ingest.STAGE["params"])
     assert list(out) == ["exclusions"] and out["exclusions"].iloc[0]["rule"] == "bad_quaternion"
 
 
@@ -187,7 +187,7 @@ def test_infinite_intrinsics_are_an_exclusion(synth_raw, tmp_path):
     cells = row.split(",")
     cells[header.split(",").index("Width")] = "inf"
     cam.write_text(f"{header}\n{','.join(cells)}\n")
-    out = ingest.run(raw.read(raw.discover(tmp_path / "raw")[0]), dict(ingest.STAGE["params"]))
+    out = run_stage(ingest, raw.read(raw.discover(tmp_path / "raw")[0]), dict(ingest.STAGE["params"]))
     assert out["exclusions"]["rule"].tolist() == ["missing_camera"] and "trials" not in out
 
 

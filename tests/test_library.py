@@ -10,6 +10,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from conftest import run_stage
 from stages import cluster, library, reference
 from stages.common.schema import (
     CLUSTER_FEATURES, EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR, INITIAL_ROTATION,
@@ -36,17 +37,17 @@ FIELDS = {  # ada_feeding AcquisitionSchema: field -> vector length (None = scal
 @pytest.fixture(scope="module")
 def medoids():
     points = from_paper_csv(pd.read_csv(REF / "action_schema_data.csv"))
-    return cluster.run({"schema_points": points, "elbow": pd.DataFrame(columns=["k", "chosen"])}, {"k": 11})["medoids"]
+    return run_stage(cluster, {"schema_points": points, "elbow": pd.DataFrame(columns=["k", "chosen"])}, {"k": 11})["medoids"]
 
 
 @pytest.fixture(scope="module")
 def paper(medoids):
-    return library.run({"medoids": medoids}, {"profile": "paper"})
+    return run_stage(library, {"medoids": medoids}, {"profile": "paper"})
 
 
 @pytest.fixture(scope="module")
 def robot(medoids):
-    return library.run({"medoids": medoids}, {"profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
+    return run_stage(library, {"medoids": medoids}, {"profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
 
 
 def load_yaml(out):
@@ -165,7 +166,7 @@ def test_robot_profile_adjusts_medoids_only(paper, robot, medoids):
     acts = load_yaml(robot)
     assert all(a["grasp_torque"] == 1.0 and a["ext_force"] == 50.0 and a["pre_torque"] == 4.0 for a in acts[3:])
     # Without a fixed offset the medoids keep their own target offsets.
-    kept = library.run({"medoids": medoids}, {"profile": "robot"})["actions"]
+    kept = run_stage(library, {"medoids": medoids}, {"profile": "robot"})["actions"]
     np.testing.assert_array_equal(kept.iloc[3:][TARGET_OFFSET].to_numpy(float), medoids[TARGET_OFFSET].to_numpy(float))
 
 
@@ -183,20 +184,20 @@ def test_csv_matches_paper_format(paper):
 
 
 def test_deterministic_files(medoids, paper):
-    again = library.run({"medoids": medoids.copy()}, {"profile": "paper"})
+    again = run_stage(library, {"medoids": medoids.copy()}, {"profile": "paper"})
     assert again["files"] == paper["files"]
     pd.testing.assert_frame_equal(again["actions"], paper["actions"])
 
 
 def test_vertical_pre_force_param(medoids):
-    out = library.run({"medoids": medoids}, {"baseline_vertical_pre_force": 15.0})
+    out = run_stage(library, {"medoids": medoids}, {"baseline_vertical_pre_force": 15.0})
     acts = load_yaml(out)
     assert [a["pre_force"] for a in acts[:3]] == [15.0, 15.0, 15.0]
     assert "VS/TV pre_force: 15 N" in out["files"][library.YAML_PATH].decode()
 
 
 def test_empty_medoids_gives_baselines_only(medoids):
-    out = library.run({"medoids": medoids.iloc[:0]}, {})
+    out = run_stage(library, {"medoids": medoids.iloc[:0]}, {})
     assert list(out["actions"]["action"]) == ["VS", "TV", "TA"]
     assert len(load_yaml(out)) == 3
 
@@ -204,7 +205,7 @@ def test_empty_medoids_gives_baselines_only(medoids):
 def test_default_export_is_robot_ready(medoids):
     """What README tells a user to load on the robot: the robot profile, every field a finite number at one
     precision, and a header that gives units, profile and source."""
-    out = library.run({"medoids": medoids}, {})
+    out = run_stage(library, {"medoids": medoids}, {})
     text = out["files"][library.YAML_PATH].decode()
     assert "# profile: robot" in text and "# units:" in text and "N*m" in text and "rad/s" in text
     assert ".nan" not in text

@@ -9,6 +9,7 @@ import pytest
 
 from stages import cluster, cluster_sweep, reference, report_library
 from stages.common.schema import from_paper_csv
+from conftest import run_stage
 
 REF = reference.path("action_schema_data.csv").parent
 
@@ -16,12 +17,12 @@ REF = reference.path("action_schema_data.csv").parent
 @pytest.fixture(scope="module")
 def tables():
     points = from_paper_csv(pd.read_csv(REF / "action_schema_data.csv"))
-    elbow = cluster_sweep.run({"schema_points": points}, {"k_min": 8, "k_max": 14})["elbow"]
-    return {"schema_points": points, "elbow": elbow, **cluster.run({"schema_points": points, "elbow": elbow}, {})}
+    elbow = run_stage(cluster_sweep, {"schema_points": points}, {"k_min": 8, "k_max": 14})["elbow"]
+    return {"schema_points": points, "elbow": elbow, **run_stage(cluster, {"schema_points": points, "elbow": elbow}, {})}
 
 
 def test_report_page(tables):
-    out = report_library.run(tables, {})
+    out = run_stage(report_library, tables, {})
     assert set(out) == {"files"}
     html = out["files"][report_library.REPORT_PATH].decode()
     assert html.startswith("<!doctype html>")
@@ -44,5 +45,5 @@ def test_report_page(tables):
 def test_report_without_medoids_does_not_raise(tables):
     empty = {**tables, "medoids": tables["medoids"].iloc[:0], "assignments": tables["assignments"].iloc[:0],
              "elbow": tables["elbow"].iloc[:0]}
-    html = report_library.run(empty, {})["files"][report_library.REPORT_PATH].decode()
+    html = run_stage(report_library, empty, {})["files"][report_library.REPORT_PATH].decode()
     assert "No medoids" in html and "No sweep" in html

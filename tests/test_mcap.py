@@ -16,6 +16,7 @@ from pipeline.synth import mcap_writer
 from pipeline.synth.mcap_writer import jpeg_pixels, write_trial
 from pipeline.synth.model import Camera, SynthTrial
 from stages.common import frames
+from conftest import run_stage
 
 T0 = 1637000000.123456
 CAM = Camera("camera_color_optical_frame", 64, 48, 600.0, 601.0, 32.0, 24.0)
@@ -337,12 +338,12 @@ def test_ingest_turns_fatal_mcap_problems_into_exclusions_and_keeps_truncated(tm
     from stages import ingest
     params = dict(ingest.STAGE["params"])
     _, _, out = write_and_read(tmp_path / "a", topics={"depth": None})
-    ex = ingest.run(out, params)["exclusions"]
+    ex = run_stage(ingest, out, params)["exclusions"]
     assert ex["rule"].tolist() == ["mcap_missing_topic"] and "depth" in ex["value"].iloc[0]
     trial = make_trial(n_pose=400, n_wrench=1600, n_img=8)
     path = write_trial(tmp_path / "b", trial, CAM, chunk_size=16 * 1024)
     path.write_bytes(path.read_bytes()[: int(path.stat().st_size * 0.7)])
-    res = ingest.run(mcap_layout.read(source_for(path, tmp_path / "b"), params), params)
+    res = run_stage(ingest, mcap_layout.read(source_for(path, tmp_path / "b"), params), params)
     assert "exclusions" not in res and res["trials"]["warnings"].iloc[0].startswith("mcap_truncated")
     assert 0 < len(res["poses"]) < len(trial.poses)
 

@@ -27,6 +27,7 @@ from stages import ingest
 
 generate = pytest.importorskip("pipeline.synth.generate")
 from pipeline.synth import csv_writer, mcap_writer  # noqa: E402
+from conftest import run_stage
 
 N_TRIALS = 3
 
@@ -130,7 +131,7 @@ def test_ingested_tables_equal_across_layouts(layouts):
     c, m = read_all(csv_dir), read_all(mcap_dir)
     params = dict(ingest.STAGE["params"])
     for tid in ids:
-        oc, om = ingest.run(c[tid], params), ingest.run(m[tid], params)
+        oc, om = run_stage(ingest, c[tid], params), run_stage(ingest, m[tid], params)
         assert "exclusions" not in oc and "exclusions" not in om
         assert_ingested_equal(oc, om)
 
@@ -164,7 +165,7 @@ def test_one_run_mixes_both_layouts(tmp_path):
     srcs = raw.discover(mixed)
     assert [(s["trial_id"], s["source"]) for s in srcs] == [(ids[0], "csv"), (ids[1], "mcap")]
     params = dict(ingest.STAGE["params"])
-    outs = [ingest.run(raw.read(s, params), params) for s in srcs]
+    outs = [run_stage(ingest, raw.read(s, params), params) for s in srcs]
     assert all("exclusions" not in o for o in outs)
     assert [o["trials"]["source"].iloc[0] for o in outs] == ["csv", "mcap"]
 

@@ -10,6 +10,7 @@ import pytest
 
 from stages import cluster, cluster_sweep, reference
 from stages.common.schema import CLUSTER_FEATURES, SCHEMA_COLUMNS, from_paper_csv
+from conftest import run_stage
 
 REF = reference.path("action_schema_data.csv").parent
 PAPER_ROWS = [38, 42, 191, 204, 233, 261, 270, 288, 299, 304, 332]
@@ -23,7 +24,7 @@ def points():
 @pytest.fixture(scope="module")
 def swept(points):
     t0 = time.perf_counter()
-    out = cluster_sweep.run({"schema_points": points}, {})
+    out = run_stage(cluster_sweep, {"schema_points": points}, {})
     return out, time.perf_counter() - t0
 
 
@@ -44,7 +45,7 @@ def test_elbow_is_k11_with_paper_inertia(swept):
 
 
 def test_medoids_are_the_papers(points, swept):
-    out = cluster.run({"schema_points": points, "elbow": swept[0]["elbow"]}, {})
+    out = run_stage(cluster, {"schema_points": points, "elbow": swept[0]["elbow"]}, {})
     med = out["medoids"]
     assert list(med["source_row"]) == PAPER_ROWS  # action ids follow the row order
     assert list(med["action_id"]) == list(range(11))
@@ -70,8 +71,8 @@ def test_medoids_are_the_papers(points, swept):
 
 def test_pam_finds_lower_inertia(points, swept):
     elbow = swept[0]["elbow"]
-    alt = cluster.run({"schema_points": points, "elbow": elbow}, {"k": 11})["medoids"]
-    pam = cluster.run({"schema_points": points, "elbow": elbow}, {"k": 11, "method": "pam"})["medoids"]
+    alt = run_stage(cluster, {"schema_points": points, "elbow": elbow}, {"k": 11})["medoids"]
+    pam = run_stage(cluster, {"schema_points": points, "elbow": elbow}, {"k": 11, "kmedoids_method": "pam"})["medoids"]
     alt_i, pam_i = alt["total_inertia"].iloc[0], pam["total_inertia"].iloc[0]
     print(f"k=11 inertia: alternate {alt_i:.2f}, pam {pam_i:.2f}")
     assert pam_i < alt_i
@@ -80,7 +81,7 @@ def test_pam_finds_lower_inertia(points, swept):
 
 
 def test_compare_pam_keeps_alternate_choice(points):
-    elbow = cluster_sweep.run({"schema_points": points}, {"k_min": 9, "k_max": 13, "compare_pam": True})["elbow"]
+    elbow = run_stage(cluster_sweep, {"schema_points": points}, {"k_min": 9, "k_max": 13, "compare_pam": True})["elbow"]
     assert sorted(elbow["method"].unique()) == ["alternate", "pam"]
     assert elbow["chosen"].sum() == 1
     assert elbow.loc[elbow["chosen"], "method"].item() == "alternate"
@@ -93,22 +94,22 @@ def test_deterministic_and_bad_rows_excluded(points):
     bad.loc[5, CLUSTER_FEATURES[3]] = np.nan
     bad.loc[7, "Grasp_Duration"] = np.inf
     p = {"k_min": 4, "k_max": 12}
-    a = cluster_sweep.run({"schema_points": bad}, p)
-    b = cluster_sweep.run({"schema_points": bad}, p)
+    a = run_stage(cluster_sweep, {"schema_points": bad}, p)
+    b = run_stage(cluster_sweep, {"schema_points": bad}, p)
     pd.testing.assert_frame_equal(a["elbow"], b["elbow"])
     ex = a["exclusions"]
     assert list(ex["trial_id"]) == list(points["trial_id"].iloc[[5, 7]])
     assert (ex["rule"] == "non_finite_features").all()
     assert ex["value"].iloc[1] == "Grasp_Duration"
-    c1 = cluster.run({"schema_points": bad, "elbow": a["elbow"]}, {})
-    c2 = cluster.run({"schema_points": bad, "elbow": a["elbow"]}, {})
+    c1 = run_stage(cluster, {"schema_points": bad, "elbow": a["elbow"]}, {})
+    c2 = run_stage(cluster, {"schema_points": bad, "elbow": a["elbow"]}, {})
     pd.testing.assert_frame_equal(c1["medoids"], c2["medoids"])
     assert len(c1["assignments"]) == 405
     assert not set(ex["trial_id"]) & set(c1["assignments"]["trial_id"])
 
 
 def test_tiny_input_does_not_raise(points):
-    out = cluster_sweep.run({"schema_points": points.iloc[:3]}, {})
+    out = run_stage(cluster_sweep, {"schema_points": points.iloc[:3]}, {})
     assert out["elbow"].empty
-    c = cluster.run({"schema_points": points.iloc[:3], "elbow": out["elbow"]}, {})
+    c = run_stage(cluster, {"schema_points": points.iloc[:3], "elbow": out["elbow"]}, {})
     assert c["medoids"].empty and c["assignments"].empty

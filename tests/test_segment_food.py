@@ -12,6 +12,7 @@ import pytest
 from stages import first_frame, segment_food
 from stages.common import vision
 from test_first_frame import handmade_trial, synth_tables  # noqa: F401 (a fixture)
+from conftest import run_stage
 
 
 def _with_surfaces(tables):
@@ -23,7 +24,7 @@ def _with_surfaces(tables):
 def food(t, params=None):
     """first_frame then segment_food, chained as the runner chains them: their tables, exclusions together."""
     a = first_frame.run(t, params or {})
-    b = segment_food.run({"static_transforms": t["static_transforms"], "food_items": a["food_items"],
+    b = run_stage(segment_food, {"static_transforms": t["static_transforms"], "food_items": a["food_items"],
                           "segments": t.get("segments", pd.DataFrame()),
                           "smoothed_poses": t.get("smoothed_poses", pd.DataFrame())}, {})
     out = {"surfaces": a["surfaces"], "food_items": a["food_items"], "food_frames": b["food_frames"]}
@@ -190,8 +191,8 @@ def synth_frames(synth_raw, synth_tables):
     out, excl = [], []
     for tid in sorted(tables["trials"]["trial_id"]):
         t = _slice(tables, tid)
-        t["smoothed_poses"] = smooth.run(t, dict(smooth.STAGE["params"]))["smoothed_poses"]
-        t["segments"] = segment_time.run(t, dict(segment_time.STAGE["params"]))["segments"]
+        t["smoothed_poses"] = run_stage(smooth, t, dict(smooth.STAGE["params"]))["smoothed_poses"]
+        t["segments"] = run_stage(segment_time, t, dict(segment_time.STAGE["params"]))["segments"]
         r = food(t, {})
         out.append(r["food_frames"])
         if "exclusions" in r:
