@@ -113,8 +113,9 @@ def cmd_dag(args) -> int:
     for text in args.overrides:
         stage, param, value = parse_override(text)
         overrides.setdefault(stage, {})[param] = value
-    for st in graph.load_stages():
-        kind = f"per {st.partition_by}" if st.per_trial else "whole tables"
+    stages = graph.load_stages()
+    for st in stages:
+        kind = f"per {st.fan_out_by}" if st.per_trial else "whole tables"
         print(f"{st.name}  [{kind}]")
         print(f"    in:  {', '.join(st.inputs) or '-'}")
         print(f"    out: {', '.join(st.outputs) or '-'}{' + files' if st.files else ''}")
@@ -122,6 +123,13 @@ def cmd_dag(args) -> int:
         shown = {k: v for k, v in params.items() if not isinstance(v, dict) or len(str(v)) < 80}
         if shown:
             print(f"    params: {', '.join(f'{k}={v!r}' for k, v in shown.items())}")
+        if st.shared:
+            print(f"    shared: {', '.join(st.shared)}")
+    print("shared values (--set shared.NAME=VALUE changes them for every stage that uses them):")
+    for name, decl in graph.shared_declarations().items():
+        value = overrides.get("shared", {}).get(name, decl["default"])
+        users = [st.name for st in stages if name in st.shared]
+        print(f"  {name} = {value!r}  used by {', '.join(users) or 'no stage'}  ({decl.get('doc', '')})")
     return 0
 
 
