@@ -110,8 +110,10 @@ class _Rig:
 
 
 def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, trial_no: int, seed: int,
-                long_dropout: bool, t0_ms: int) -> SynthTrial:
+                long_dropout: bool, t0_ms: int, cfg: scene.SceneConfig = scene.SCENES["clean"]) -> SynthTrial:
     rng = _trial_rng(seed, participant, food, trial_no)
+    dt = 1.0 / cfg.pose_hz
+    k_rate = cfg.pose_hz / 50.0       # sample counts below were set at 50 Hz
     food_norm = schema.normalise_food(food)
     cam, T_wc = rig.cam, rig.T_world_cam
     t0 = t0_ms / 1000.0
@@ -127,11 +129,17 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
     axis = R_wf_design.apply([1.0, 0.0, 0.0])
     axis[1] = 0.0
     axis /= np.linalg.norm(axis)
-    pieces = scene.place_pieces(rng, food_norm, plate_centre, axis)
+    if cfg.clean:
+        pieces = scene.place_pieces(rng, food_norm, plate_centre, axis)
+    else:
+        pieces = scene.place_pieces_realistic(rng, food_norm, plate_centre, axis, cfg)
     u_p, v_p, _ = scene.project(cam, T_wc, plate_centre[None])[0]
     glare = [(u_p + rng.uniform(-70, 70), v_p + rng.uniform(-70, 70), rng.uniform(3, 7), rng.uniform(2, 5),
               rng.uniform(0, 180)) for _ in range(int(rng.integers(1, 3)))]
-    sc = scene.Scene(cam=cam, T_world_cam=T_wc, plate_centre=plate_centre, pieces=pieces, glare=glare)
+    sc = scene.Scene(cam=cam, T_world_cam=T_wc, plate_centre=plate_centre, pieces=pieces, glare=glare,
+                     cfg=None if cfg.clean else cfg)
+    if not cfg.clean:
+        sc.clutter = scene.place_clutter(np.random.default_rng(rng.integers(2 ** 63)), sc, cfg)
     bgr1, d16_1, depth_nf, labels = scene.render(sc, rng)
 
     food_frames = [truth.food_frame_from_ellipse(p.fit["ellipse"], T_wc, cam, rig.table_depth_at) for p in pieces]
@@ -142,10 +150,10 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
     mouth += rig.toward_participant * MOUTH_OFFSET[0] + np.array([0.0, MOUTH_OFFSET[1], 0.0])
     mouth += np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02)])
 
-    row = motion.intent_schema(proto, rng, T_wf, pieces[0], float(plate_centre[1]))
+    row = motion.intent_schema(proto, rng, T_wf, pieces[0], float(plate_centre[1]), dt)
     t_first = t0 + 0.004
-    n_grid = 1000
-    t_grid = np.round(t_first + np.arange(n_grid) * motion.DT_POSE
+    n_grid = int(round(1000 * k_rate))
+    t_grid = np.round(t_first + np.arange(n_grid) * dt
                       + np.concatenate([[0.0], np.clip(rng.normal(0, 0.0004, n_grid - 1), -0.001, 0.001)]), 6)
     path = motion.build_path(row, T_wf, mouth, t_grid, t_first, rng, slow=long_dropout)
     t_stop = path["times"]["mouth"] + rng.uniform(1.0, 1.4)
@@ -161,8 +169,9 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
     for k in ("contact", "extraction", "end"):
         quiet |= np.abs(t_all - pt[k]) < 0.12
     for _ in range(int(rng.integers(0, 4))):
-        a, m = int(rng.integers(5, n - 15)), int(rng.integers(1, 9))
-        span, near = slice(a, a + m), slice(max(a - 2, 0), a + m + 2)
+        a, m = int(rng.integers(5, n - 15)), int(rng.integers(1, int(round(9 * k_rate))))
+        g2 = int(round(2 * k_rate))
+        span, near = slice(a, a + m), slice(max(a - g2, 0), a + m + g2)
         if not quiet[span].any() and not drop[near].any():      # separate gaps stay separate (<= 0.2 s)
             drop[span] = True
     if long_dropout:
@@ -170,10 +179,11 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
         ft = truth.segment_times(t_all, s_full, pos_nf, mouth, T_wc, cam, depth_nf, sc.plate_circle)
         # Missing samples: a gap of 0.82-0.98 s, before contact if it fits, else in the grasp/extraction, so the
         # contact itself stays observable; the 0.5 s tracking-loss rule must exclude the trial either way.
-        L = int(rng.integers(40, 45))
-        spans = [(ft["start_i"] + 2, ft["contact_i"] - 6 - L), (ft["contact_i"] + 3, ft["end_i"] - 2 - L)]
+        L = int(rng.integers(int(round(40 * k_rate)), int(round(45 * k_rate))))
+        c2, c3, c6 = (int(round(c * k_rate)) for c in (2, 3, 6))
+        spans = [(ft["start_i"] + c2, ft["contact_i"] - c6 - L), (ft["contact_i"] + c3, ft["end_i"] - c2 - L)]
         fits = [(lo, hi) for lo, hi in spans if hi >= lo]
-        lo, hi = fits[0] if fits else (ft["start_i"] + 2, max(ft["start_i"] + 2, ft["end_i"] - 2 - L))
+        lo, hi = fits[0] if fits else (ft["start_i"] + c2, max(ft["start_i"] + c2, ft["end_i"] - c2 - L))
         a = int(rng.integers(lo, hi + 1))
         drop[a:a + L] = True
     keep = ~drop
@@ -253,7 +263,7 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
                       "yaw": float(frames.xyz_euler(frames.rotation_of(T))[0][2]), "image_angle": ang,
                       "u": eu, "v": ev, "major_radius": p.a, "minor_radius": p.b, "height": p.h,
                       "rect_area_px": float(p.fit["rect"][1][0] * p.fit["rect"][1][1])})
-    n_short = int(np.sum(np.diff(t_rec) > 1.5 * motion.DT_POSE))
+    n_short = int(np.sum(np.diff(t_rec) > 1.5 * dt))
     info = {"trial_id": tid, "max_gap_in_action_s": max_gap, "has_long_dropout": bool(max_gap >= 0.5),
             "food": food, "participant": participant, "trial": trial_no, "food_normalised": food_norm,
             "long_dropout_planned": bool(long_dropout), "n_gaps": n_short, "n_poses": len(t_rec),
@@ -270,10 +280,23 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
                                             "mouth": mouth, "phase": path["phase"][:n][keep]}})
 
 
+def scene_config(scene_name="realistic", pose_hz: float | None = None) -> scene.SceneConfig:
+    """The named scene (realistic | clean, or a SceneConfig), with its pose rate overridden when pose_hz is given."""
+    import dataclasses
+    cfg = scene.SceneConfig.named(scene_name)
+    if pose_hz is not None:
+        if not (np.isfinite(pose_hz) and 10 <= pose_hz <= 1000):
+            raise ValueError(f"pose_hz must be in [10, 1000] Hz, got {pose_hz!r}")
+        cfg = dataclasses.replace(cfg, pose_hz=float(pose_hz))
+    return cfg
+
+
 def generate_trials(size: str = "default", seed: int = 0, reference_csv: Path | None = None,
-                    limit: int | None = None) -> tuple[Camera, Iterator[SynthTrial]]:
-    """The camera and a lazy iterator over the trials of a size; the same (size, seed) gives the same trials
-    (each trial is seeded by its own key, so `limit` only truncates the list)."""
+                    limit: int | None = None, scene_name="realistic",
+                    pose_hz: float | None = None) -> tuple[Camera, Iterator[SynthTrial]]:
+    """The camera and a lazy iterator over the trials of a size; the same (size, seed, scene, rate) gives the same
+    trials (each trial is seeded by its own key, so `limit` only truncates the list)."""
+    cfg = scene_config(scene_name, pose_hz)
     ref = load_reference(reference_csv)
     rig = _Rig()
     master = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
@@ -287,7 +310,7 @@ def generate_trials(size: str = "default", seed: int = 0, reference_csv: Path | 
 
     def it():
         for i, (p, f, k) in enumerate(plan[:limit]):
-            yield build_trial(rig, protos, p, f, k, seed, i in long_set, int(starts[i]))
+            yield build_trial(rig, protos, p, f, k, seed, i in long_set, int(starts[i]), cfg)
 
     return rig.cam, it()
 
@@ -310,9 +333,13 @@ def write_ground_truth(out_dir: Path, trials: list[dict]) -> None:
 
 def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
                progress: Callable[[int, int, str], None] | None = None, reference_csv: Path | None = None,
-               limit: int | None = None) -> dict:
+               limit: int | None = None, scene: str = "realistic", pose_hz: float | None = None) -> dict:
     """Write a synthetic dataset to out_dir (fmt "csv": the published layout; "mcap": one MCAP per trial) and its
-    ground truth to out_dir/ground_truth/. Returns a summary."""
+    ground truth to out_dir/ground_truth/. Returns a summary.
+
+    scene: "realistic" (default: depth holes on the plate, a hand on the rim, the marker fork and its cable, tape,
+    a mat, far background, a napkin, irregular touching chunks, poses at 110 Hz) or "clean" (the earlier scene, 50 Hz
+    poses, byte-identical to what earlier versions wrote); pose_hz overrides the scene's pose rate."""
     from pipeline.synth import csv_writer
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -321,7 +348,8 @@ def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
     if fmt == "mcap":
         from pipeline.synth import mcap_writer
     tic = _time.perf_counter()
-    cam, trials = generate_trials(size, seed, reference_csv, limit)
+    cfg = scene_config(scene, pose_hz)
+    cam, trials = generate_trials(size, seed, reference_csv, limit, cfg)
     if fmt == "csv":
         csv_writer.write_camera(out_dir, cam)
     kept = []
@@ -339,7 +367,8 @@ def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
     write_ground_truth(out_dir, kept)
     info = pd.DataFrame([t["trial"] for t in kept])
     return {
-        "out_dir": str(out_dir), "size": size, "seed": seed, "fmt": fmt, "trials": len(kept),
+        "out_dir": str(out_dir), "size": size, "seed": seed, "fmt": fmt, "scene": cfg.name, "pose_hz": cfg.pose_hz,
+        "trials": len(kept),
         "participants": int(info["participant"].nunique()), "foods": int(info["food_normalised"].nunique()),
         "long_dropout_trials": int(info["has_long_dropout"].sum()), "stamp_unit": STAMP_UNIT,
         "bytes": int(sum(f.stat().st_size for f in out_dir.rglob("*") if f.is_file())),

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from stages.common import frames, schema
 
-DT_POSE = 0.02      # 50 Hz motion capture
+DT_POSE = 0.02      # 50 Hz motion capture (the clean scene's rate; the realistic scene records at ~110 Hz)
 DT_WRENCH = 0.01    # 100 Hz F/T sensor
 # At the contact sample the tines are this far below the food's top surface, so the documented contact rule (first
 # sample with fork-to-surface distance <= 0) fires on that sample despite ~1 mm of noise, not somewhere during the
@@ -27,7 +27,8 @@ def _set(row, cols, values):
         row[c] = float(v)
 
 
-def intent_schema(proto: dict, rng: np.random.Generator, T_world_food: np.ndarray, piece, plate_top_y: float) -> dict:
+def intent_schema(proto: dict, rng: np.random.Generator, T_world_food: np.ndarray, piece, plate_top_y: float,
+                  dt_pose: float = DT_POSE) -> dict:
     """A schema point near a prototype, made executable on this piece: the target on the piece's top face, the
     approach from above, a grasp that stays above the plate, an extraction that lifts ~7 cm."""
     row = {c: float(proto[c]) for c in schema.SCHEMA_COLUMNS}
@@ -76,7 +77,7 @@ def intent_schema(proto: dict, rng: np.random.Generator, T_world_food: np.ndarra
     hor = lin[:2] * ed
     if np.linalg.norm(hor) > 0.04:
         lin[:2] *= 0.04 / np.linalg.norm(hor)
-    rise = 0.07 / (1 + 0.6 * DT_POSE / ed) - 0.0005
+    rise = 0.07 / (1 + 0.6 * dt_pose / ed) - 0.0005
     lin[2] += (rise / ed - (R_wa @ lin)[1]) / R_wa[1, 2]
     angv = _vec(row, schema.EXTRACTION_ANGULAR) * rng.uniform(0.85, 1.15, 3)
     angv = np.clip(angv * ed, [-1.2, -0.7, -1.2], [1.2, 0.7, 1.2]) / ed

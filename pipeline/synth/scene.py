@@ -49,6 +49,58 @@ FOODS = {
 }
 
 
+# The realistic scene's food looks (measured on a published first frame: pale chunks with a brown crust). Foods not
+# listed get a crust of 0.78 x their colour.
+CRUST = {"bagel": dict(rgb=(224, 200, 156), crust=(150, 96, 52), n=4)}
+MAT_RGB = np.array([50.0, 62.0, 104.0])       # dark blue-grey: B > 85 but B < 1.75 G (not plate blue), B > 100 (not cable)
+SKIN_RGB = np.array([204.0, 156.0, 128.0])
+TAPE_RGB = np.array([222.0, 207.0, 166.0])
+NAPKIN_RGB = np.array([238.0, 236.0, 228.0])
+LEGS_RGB = np.array([58.0, 66.0, 90.0])
+FORK_RGB = np.array([88.0, 88.0, 95.0])
+MARKER_RGB = np.array([226.0, 226.0, 224.0])
+CABLE_RGB = np.array([34.0, 34.0, 38.0])
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What a first frame contains beyond the plate and the food. Defaults: the realistic scene, near what one published
+    first frame shows (subject 1, bagel, trial 1); CLEAN is the earlier scene (plate, elliptic pieces, glare)."""
+    name: str = "realistic"
+    plate_hole_fraction: float = 0.21   # share of the plate circle without depth (measured 21%; 39% of the inner 70%)
+    hand: bool = True                   # a hand/forearm resting on the rim
+    fork: bool = True                   # the motion-capture fork with four marker balls and its cable, on the table
+    tape_strips: int = 2                # masking-tape strips across the rim
+    mat: bool = True                    # a darker blue-grey mat around the plate
+    far_background: bool = True         # the participant's legs at the top of the image, ~0.9-1.1 m away
+    napkin: bool = True                 # a napkin at the image edge
+    irregular: float = 0.10             # radial roughness of the piece outlines (0: ellipses)
+    crust: bool = True                  # pieces darker toward their edge
+    touching: float = 0.5               # chance that a trial has a piece placed next to another one
+    touch_gap: tuple = (0.0005, 0.002)  # m between two touching pieces' footprints
+    piece_gap: float = 0.012            # m between other pieces
+    pose_hz: float = 110.0              # motion-capture rate (measured ~110 Hz; wrenches stay at 100 Hz)
+
+    @staticmethod
+    def named(name) -> "SceneConfig":
+        if isinstance(name, SceneConfig):
+            return name
+        if name not in SCENES:
+            raise ValueError(f"unknown scene {name!r} ({' | '.join(SCENES)})")
+        return SCENES[name]
+
+    @property
+    def clean(self) -> bool:
+        return self.name == "clean"
+
+
+SCENES = {
+    "realistic": SceneConfig(),
+    "clean": SceneConfig(name="clean", plate_hole_fraction=0.0, hand=False, fork=False, tape_strips=0, mat=False,
+                         far_background=False, napkin=False, irregular=0.0, crust=False, touching=0.0, pose_hz=50.0),
+}
+
+
 def camera_rotation() -> Rotation:
     """world <- camera_color_optical_frame (+z out of the lens, looking down; image top toward the participant)."""
     return Rotation.from_euler("XYZ", [-1.6008, -0.0260, CAMERA_YAW]) * Rotation.from_euler("x", np.pi)
@@ -80,19 +132,45 @@ class Piece:
     tex: float
     is_target: bool = False
     fit: dict = field(default_factory=dict)   # ellipse fitted to its noise-free silhouette (filled by render)
+    radial: tuple = ()        # ((k, amplitude, phase), ...): outline radius x (1 + sum amp cos(k t + phase)); () ellipse
+    crust_rgb: object = None  # colour at the edge (None: uniform)
 
     @property
     def top_y(self) -> float:
         return float(self.centre[1] + self.h)
 
+    def factor(self, al: np.ndarray) -> np.ndarray:
+        """Radius factor of the outline at parametric angles al (1 for an ellipse)."""
+        f = np.ones_like(al)
+        for k, amp, ph in self.radial:
+            f = f + amp * np.cos(k * al + ph)
+        return f
+
     def outline(self, y: float, n: int = 64) -> np.ndarray:
-        """(n, 3) world points of the elliptical outline at height y."""
+        """(n, 3) world points of the outline (an ellipse, roughened by `radial`) at height y."""
         up = np.array([0.0, 1.0, 0.0])
         minor = np.cross(up, self.axis)
         al = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        pts = self.centre[None] + self.a * np.cos(al)[:, None] * self.axis[None] + self.b * np.sin(al)[:, None] * minor[None]
+        if self.radial:
+            f = self.factor(al)[:, None]
+            pts = self.centre[None] + f * (self.a * np.cos(al)[:, None] * self.axis[None]
+                                           + self.b * np.sin(al)[:, None] * minor[None])
+        else:
+            pts = self.centre[None] + self.a * np.cos(al)[:, None] * self.axis[None] + self.b * np.sin(al)[:, None] * minor[None]
         pts[:, 1] = y
         return pts
+
+    def contains(self, pts: np.ndarray, grow: float = 0.0) -> np.ndarray:
+        """Which world points (N, 3) fall inside the (roughened) footprint grown by about `grow` (m)."""
+        d = pts[:, [0, 2]] - self.centre[[0, 2]]
+        ax = self.axis[[0, 2]]
+        x = d @ ax
+        y = d @ np.array([ax[1], -ax[0]])   # the outline's minor direction, up x axis
+        # parametric angle of the point on the scaled ellipse, then compare its scaled radius with the factor there
+        al = np.arctan2(y / self.b, x / self.a)
+        rho = np.hypot(x / self.a, y / self.b)
+        scale = grow / np.hypot(self.a * np.cos(al), self.b * np.sin(al))
+        return rho <= self.factor(al) + scale
 
 
 @dataclass
@@ -103,6 +181,8 @@ class Scene:
     pieces: list
     glare: list               # [(u, v, ru, rv, angle_deg)]
     plate_circle: tuple = None   # (u, v, r) px of the projected plate rim (filled by render)
+    cfg: SceneConfig = None      # None: the clean scene
+    clutter: dict = None         # pixel geometry of the hand, fork, tape, napkin, legs, mat (place_clutter)
 
 
 def project(cam: Camera, T_world_cam: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -169,11 +249,257 @@ def place_pieces(rng: np.random.Generator, food: str, plate_centre: np.ndarray, 
     return pieces
 
 
+def _gap(p: "Piece", q: "Piece", n: int = 256) -> float:
+    """Smallest distance (m) between two footprints, negative when they overlap (to ~0.3 mm at n = 256)."""
+    po, qo = p.outline(p.centre[1], n), q.outline(q.centre[1], n)
+    if p.contains(qo).any() or q.contains(po).any():
+        return -1.0
+    d = po[:, None, [0, 2]] - qo[None, :, [0, 2]]
+    return float(np.sqrt((d ** 2).sum(-1).min()))
+
+
+def place_pieces_realistic(rng: np.random.Generator, food: str, plate_centre: np.ndarray, target_axis: np.ndarray,
+                           cfg: SceneConfig, max_tries: int = 600) -> list:
+    """Irregular chunks (an ellipse with odd-harmonic roughness: its fitted axes stay the ellipse's), the first one the
+    target; with probability cfg.touching one piece is placed cfg.touch_gap from another, the rest cfg.piece_gap apart."""
+    spec = {**FOODS[food], **CRUST.get(food, {})}
+    n_want = int(spec["n"])
+    touch_at = int(rng.integers(1, n_want)) if n_want > 1 and rng.uniform() < cfg.touching else -1
+    pieces: list[Piece] = []
+    tries = 0
+    while len(pieces) < n_want and tries < max_tries:
+        tries += 1
+        s = rng.uniform(0.85, 1.15) * 0.92 ** (tries // 100)
+        a = spec["a"] * s
+        b = min(spec["b"] * s * rng.uniform(0.9, 1.1), a / 1.3)
+        h = spec["h"] * rng.uniform(0.85, 1.15)
+        radial = tuple((k, float(rng.uniform(0.3, 1.0) * cfg.irregular / (k - 2)), float(rng.uniform(0, 2 * np.pi)))
+                       for k in (3, 5)) if cfg.irregular > 0 else ()
+        rgb = np.clip(np.asarray(spec["rgb"], float) * rng.uniform(0.93, 1.07, 3), 0, 255)
+        crust = None
+        if cfg.crust:
+            crust = np.asarray(spec.get("crust", np.asarray(spec["rgb"], float) * 0.78), float) * rng.uniform(0.93, 1.07, 3)
+        if pieces:
+            yaw = rng.uniform(0, np.pi)
+            axis = np.array([np.cos(yaw), 0.0, np.sin(yaw)])
+        else:
+            axis = target_axis
+        touching = len(pieces) == touch_at
+        if touching:
+            # next to a random earlier piece: along a random direction, at the distance that leaves the wanted gap
+            host = pieces[int(rng.integers(len(pieces)))]
+            ang = rng.uniform(0, 2 * np.pi)
+            direc = np.array([np.cos(ang), 0.0, np.sin(ang)])
+            want = rng.uniform(*cfg.touch_gap)
+            cand = Piece(centre=host.centre, axis=axis, a=a, b=b, h=h, rgb=rgb, tex=spec["tex"], radial=radial,
+                         crust_rgb=crust)
+            lo, hi = 0.0, 3 * (host.a + a)
+            for _ in range(30):
+                mid = 0.5 * (lo + hi)
+                cand.centre = host.centre + mid * direc
+                lo, hi = (mid, hi) if _gap(host, cand) < want else (lo, mid)
+            cand.centre = host.centre + hi * direc
+        else:
+            rad = (PLATE_RADIUS - 0.02) * np.sqrt(rng.uniform(0.0, 1.0)) * (0.6 if not pieces else 1.0)
+            ang = rng.uniform(0, 2 * np.pi)
+            c = plate_centre + np.array([rad * np.cos(ang), 0.0, rad * np.sin(ang)])
+            cand = Piece(centre=c, axis=axis, a=a, b=b, h=h, rgb=rgb, tex=spec["tex"], is_target=not pieces,
+                         radial=radial, crust_rgb=crust)
+        rim = np.hypot(*(cand.outline(cand.centre[1], 64) - plate_centre)[:, [0, 2]].T)
+        if rim.max() > PLATE_RADIUS - 0.016:
+            continue
+        gaps = [_gap(q, cand) for q in pieces]
+        if touching:
+            others = [g for q, g in zip(pieces, gaps) if q is not host]
+            if min(gaps) < cfg.touch_gap[0] * 0.5 or (others and min(others) < cfg.piece_gap):
+                continue
+        elif gaps and min(gaps) < cfg.piece_gap:
+            continue
+        pieces.append(cand)
+    if len(pieces) < min(2, n_want):
+        raise RuntimeError("could not place food pieces")
+    return pieces
+
+
 def _piece_polys(scene: Scene, p: Piece):
     top = project(scene.cam, scene.T_world_cam, p.outline(p.top_y))[:, :2]
     bottom = project(scene.cam, scene.T_world_cam, p.outline(p.centre[1]))[:, :2]
     hull = cv2.convexHull(np.round(np.vstack([top, bottom]) * 16).astype(np.int32))
     return np.round(top * 16).astype(np.int32), hull
+
+
+def plate_circle_px(scene: Scene) -> tuple:
+    """(u, v, r) px of the projected plate rim, as render() computes it."""
+    al = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+    c = scene.plate_centre
+    pts = np.column_stack([c[0] + PLATE_RADIUS * np.cos(al), np.full(al.size, c[1]), c[2] + PLATE_RADIUS * np.sin(al)])
+    outer = project(scene.cam, scene.T_world_cam, pts)[:, :2]
+    u_c, v_c, _ = project(scene.cam, scene.T_world_cam, c[None])[0]
+    return float(u_c), float(v_c), float(np.mean(np.hypot(outer[:, 0] - u_c, outer[:, 1] - v_c)))
+
+
+def _rect(centre, direction, length, width) -> np.ndarray:
+    """(4, 2) corners of a rectangle from its centre, unit long-axis direction and size (px)."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    n = np.array([-d[1], d[0]])
+    c = np.asarray(centre, float)
+    return np.array([c - d * length / 2 - n * width / 2, c + d * length / 2 - n * width / 2,
+                     c + d * length / 2 + n * width / 2, c - d * length / 2 + n * width / 2])
+
+
+def _poly_mask(shape, polys, ellipses=(), thick_lines=()) -> np.ndarray:
+    m = np.zeros(shape, np.uint8)
+    for q in polys:
+        cv2.fillPoly(m, [np.round(np.asarray(q) * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
+    for (c, axes, ang) in ellipses:
+        cv2.ellipse(m, (int(round(c[0])), int(round(c[1]))), (int(axes[0]), int(axes[1])), float(ang), 0, 360, 1, -1)
+    for pts, w in thick_lines:
+        cv2.polylines(m, [np.round(np.asarray(pts)).astype(np.int32)], False, 1, int(w))
+    return m.astype(bool)
+
+
+def place_clutter(rng: np.random.Generator, scene: Scene, cfg: SceneConfig) -> dict:
+    """Pixel geometry of what else is in view, placed clear of the food: {name: (mask (H, W) bool, height m above the
+    table or None for far, extra)}. Drawn by render() in both images of a trial."""
+    cam = scene.cam
+    H, W = cam.height, cam.width
+    u0, v0, r = plate_circle_px(scene)
+    food = np.zeros((H, W), np.uint8)
+    for pc in scene.pieces:
+        cv2.fillConvexPoly(food, _piece_polys(scene, pc)[1], 1, lineType=cv2.LINE_8, shift=4)
+    food = cv2.dilate(food, np.ones((9, 9), np.uint8)).astype(bool)
+    out: dict = {}
+
+    def clear(mask):
+        return not (mask & food).any()
+
+    if cfg.mat:
+        # a rectangle under the plate, slightly rotated, cut by the image
+        ang = rng.uniform(-0.12, 0.12)
+        d = np.array([np.cos(ang), np.sin(ang)])
+        out["mat"] = (_poly_mask((H, W), [_rect((u0 + rng.uniform(-20, 20), v0 + rng.uniform(-15, 15)), d,
+                                              2 * r + rng.uniform(150, 220), 2 * r + rng.uniform(70, 110))]), 0.0, None)
+    if cfg.far_background:
+        x = np.arange(0, W + 8, 8, dtype=float)
+        base = rng.uniform(38, 58)
+        ph = rng.uniform(0, 2 * np.pi, 2)
+        y = base + 10 * np.sin(x / 90.0 + ph[0]) + 6 * np.sin(x / 37.0 + ph[1])
+        out["legs"] = (_poly_mask((H, W), [np.vstack([np.column_stack([x, y]), [[W, 0], [0, 0]]])]), None,
+                       rng.uniform(0.9, 1.05))
+    if cfg.napkin:
+        y0 = rng.uniform(330, 380)
+        x0 = W - rng.uniform(55, 80)
+        poly = np.array([[x0, y0], [W + 1, y0 - rng.uniform(10, 30)], [W + 1, H + 1], [x0 - rng.uniform(20, 50), H + 1]])
+        m = _poly_mask((H, W), [poly])
+        if clear(m):
+            out["napkin"] = (m, 0.004, None)
+    taken = np.zeros((H, W), bool)
+    if cfg.hand:
+        # resting on the rim toward the participant (image top) or the right, palm over the rim, forearm to the edge
+        for _ in range(40):
+            th = rng.uniform(-2.6, -0.5)
+            d = np.array([np.cos(th), np.sin(th)])
+            palm = np.array([u0, v0]) + d * (r + rng.uniform(4, 14))
+            far = palm + d * 400.0
+            m = _poly_mask((H, W), [_rect((palm + far) / 2, d, 400.0, rng.uniform(52, 62))],
+                           ellipses=[(palm, (rng.uniform(40, 48), rng.uniform(30, 36)), np.degrees(th))])
+            if clear(m):
+                out["hand"] = (m, rng.uniform(0.028, 0.036), (palm, d))
+                taken |= cv2.dilate(m.astype(np.uint8), np.ones((25, 25), np.uint8)).astype(bool)
+                break
+    for k in range(cfg.tape_strips):
+        for _ in range(40):
+            th = rng.uniform(-np.pi, np.pi)
+            d = np.array([np.cos(th), np.sin(th)])
+            tilt = rng.uniform(-0.25, 0.25)
+            dd = np.array([np.cos(th + tilt), np.sin(th + tilt)])
+            m = _poly_mask((H, W), [_rect(np.array([u0, v0]) + d * (r + rng.uniform(4, 10)), dd,
+                                          rng.uniform(55, 70), rng.uniform(18, 24))])
+            if clear(m) and not (m & taken).any():
+                out[f"tape{k}"] = (m, 0.0003, None)
+                taken |= cv2.dilate(m.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+                break
+    if cfg.fork:
+        # left of the plate, about along the image's v axis; its tines end inside the table ring of the plane fit
+        for _ in range(40):
+            th = rng.uniform(np.radians(60), np.radians(120))
+            d = np.array([np.cos(th), np.sin(th)])
+            tip = np.array([u0 - r - rng.uniform(18, 40), v0 + rng.uniform(-70, 40)])
+            back = tip - d * rng.uniform(140, 170)
+            n = np.array([-d[1], d[0]])
+            handle = _rect((tip + back) / 2, d, np.linalg.norm(tip - back), rng.uniform(10, 13))
+            head = _rect(tip + d * 12, d, 26, 16)
+            balls = [back + d * (s0 * 14) + n * (s1 * 13) for s0, s1 in ((0.3, 1), (-0.6, -1), (1.4, -0.9), (-1.5, 1.1))]
+            ball_r = rng.uniform(6, 7.5)
+            ends = back - d * 10
+            cable = np.array([ends + t * np.array([-60.0 * t, 120.0]) for t in np.linspace(0, 1, 12)])
+            cable[:, 0] += 25 * np.sin(np.linspace(0, np.pi, 12)) * rng.uniform(-1, 1)
+            m_all = _poly_mask((H, W), [handle, head], ellipses=[(b, (ball_r, ball_r), 0) for b in balls])
+            inside_plate = np.hypot(*(np.vstack([handle, head, balls]) - [u0, v0]).T).min() < r + 8
+            if not inside_plate and clear(m_all) and not (m_all & taken).any() and back.min() > 30 and tip.min() > 30:
+                out["fork"] = (_poly_mask((H, W), [handle, head]), 0.012, None)
+                out["markers"] = (_poly_mask((H, W), [], ellipses=[(b, (ball_r, ball_r), 0) for b in balls]), 0.03, None)
+                out["cable"] = (_poly_mask((H, W), [], thick_lines=[(cable, 4)]) & ~m_all, 0.003, None)
+                break
+    return out
+
+
+_CLUTTER_RGB = {"mat": MAT_RGB, "legs": LEGS_RGB, "napkin": NAPKIN_RGB, "hand": SKIN_RGB, "fork": FORK_RGB,
+                "markers": MARKER_RGB, "cable": CABLE_RGB}
+# drawing order: under the plate, over the plate (before the food), over everything
+_UNDER = ("mat",)
+
+
+def _draw_clutter(names, scene, img, depth, labels, table_y_depth, rng):
+    """Paint clutter (flat colour, low-frequency shading, a little texture) and set its depth."""
+    H, W = img.shape[:2]
+    for name in names:
+        m, height, extra = scene.clutter[name]
+        if not m.any():
+            continue
+        rgb = _CLUTTER_RGB.get(name, TAPE_RGB)
+        low = cv2.resize(rng.standard_normal((6, 8), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+        amp = {"hand": 10.0, "legs": 8.0, "napkin": 4.0, "mat": 5.0}.get(name, 3.0)
+        col = rgb[None].astype(np.float32) + (low[m] * amp)[:, None]
+        if name == "napkin":   # folds
+            yy, xx = np.nonzero(m)
+            col *= (1 - 0.06 * (np.sin((xx + yy) / 9.0) > 0.6))[:, None]
+        img[m] = col
+        if name == "mat":
+            continue      # flat on the table (no thickness)
+        if height is None:
+            depth[m] = extra + 0.04 * low[m]
+        elif name == "hand":
+            # palm on the rim, forearm rising toward the image edge
+            palm, d = extra
+            yy, xx = np.nonzero(m)
+            s = np.clip(((xx - palm[0]) * d[0] + (yy - palm[1]) * d[1]) / 150.0, 0, 1)
+            depth[yy, xx] = table_y_depth(height + 0.04 * s, yy, xx)
+        else:
+            yy, xx = np.nonzero(m)
+            base = labels[yy, xx] == 1
+            h = np.where(base, PLATE_HEIGHT + height, height)
+            depth[yy, xx] = table_y_depth(h, yy, xx)
+        labels[m] = 100 + sorted(_CLUTTER_RGB).index(name) if name in _CLUTTER_RGB else 120
+
+
+def _plate_holes(scene, labels, dist_food, frac, rng) -> np.ndarray:
+    """Where the plate returns no depth: patches of a low-frequency field, weighted toward the food and the plate's
+    centre, covering `frac` of the plate circle (the food keeps its depth)."""
+    H, W = labels.shape
+    u0, v0, r = scene.plate_circle
+    xx, yy = _grid(W, H)
+    rr = cv2.magnitude(xx - np.float32(u0), yy - np.float32(v0)) / np.float32(r)
+    field = cv2.resize(rng.standard_normal((16, 20), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+    score = field + 1.6 * np.exp(-dist_food / 30.0) + 1.4 * np.clip((0.85 - rr) / 0.25, 0, 1)
+    plate = labels == 1
+    n_circle = int((rr <= 1).sum())
+    k = int(round(frac * n_circle))
+    vals = score[plate]
+    if k <= 0 or vals.size == 0:
+        return np.zeros((H, W), bool)
+    thr = np.partition(vals, max(vals.size - k, 0))[max(vals.size - k, 0)]
+    return plate & (score >= thr)
 
 
 _RAY_CACHE: dict = {}
@@ -233,6 +559,11 @@ def render(scene: Scene, rng: np.random.Generator, skip_target: bool = False):
     low = cv2.resize(rng.standard_normal((12, 16), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
     grad = ((np.arange(W, dtype=np.float32)[None, :] / W - 0.5) * 10.0)
     img = TABLE_RGB.astype(np.float32)[None, None] + (low * 5.0 + grad)[..., None]
+    clutter = scene.clutter or {}
+    # the realistic scene's extra draws come from their own generator, so the clean scene renders as it always did
+    crng = np.random.default_rng(rng.integers(2 ** 63)) if scene.cfg is not None else None
+    if "mat" in clutter:
+        _draw_clutter(["mat"], scene, img, None, None, None, crng)
     cv2.fillPoly(img, [outer_i], RIM_RGB.tolist(), lineType=cv2.LINE_8, shift=4)
     cv2.fillPoly(img, [inner_i], PLATE_RGB.tolist(), lineType=cv2.LINE_8, shift=4)
     xx, yy = _grid(W, H)
@@ -240,6 +571,12 @@ def render(scene: Scene, rng: np.random.Generator, skip_target: bool = False):
     img -= shade[..., None]
     depth = np.where(plate, plate_depth, table_depth)
     labels = plate_m.copy()
+
+    def at_height(h, yy, xx):       # camera depth of the points at height h above the table seen at pixels (yy, xx)
+        return (TABLE_Y + h - C[1]) / dy[yy, xx]
+
+    tapes = sorted(k for k in clutter if k.startswith("tape"))
+    _draw_clutter(tapes, scene, img, depth, labels, at_height, crng)
 
     # Food pieces: silhouette = convex hull of the projected top and bottom outlines (an elliptic cylinder).
     # Work inside each piece's bounding box.
@@ -268,8 +605,15 @@ def render(scene: Scene, rng: np.random.Generator, skip_target: bool = False):
         dep[wall] = 0.5 * (d_top[wall] + plate_depth[y0:y1, x0:x1][wall])
         tex = cv2.GaussianBlur(rng.standard_normal(sil.shape, dtype=np.float32), (0, 0), 1.5) * (p.tex * 2.5)
         shade = np.where(wall, 0.86, 1.0)[sil]
-        img[y0:y1, x0:x1][sil] = p.rgb[None].astype(np.float32) * shade[:, None] + tex[sil][:, None]
+        if p.crust_rgb is None:
+            img[y0:y1, x0:x1][sil] = p.rgb[None].astype(np.float32) * shade[:, None] + tex[sil][:, None]
+        else:   # a crust: the edge colour blending into the inside over ~5 px
+            w = np.clip(1.0 - cv2.distanceTransform(m_all, cv2.DIST_L2, 3) / 5.0, 0, 1)[sil][:, None]
+            base = p.rgb[None] * (1 - w) + np.asarray(p.crust_rgb)[None] * w
+            img[y0:y1, x0:x1][sil] = base.astype(np.float32) * shade[:, None] + tex[sil][:, None]
         labels[y0:y1, x0:x1][sil] = 2 + k
+    _draw_clutter([k for k in ("napkin", "cable", "fork", "markers", "legs", "hand") if k in clutter], scene, img,
+                  depth, labels, at_height, crng)
 
     # Small specular glare spots on the free plate (the reference inpaints them).
     for (gu, gv, ru, rv, ga) in scene.glare:
@@ -292,6 +636,13 @@ def render(scene: Scene, rng: np.random.Generator, skip_target: bool = False):
     cv2.randn(dn, 0.0, 0.6)
     d16 = np.clip(np.rint(depth * 1000.0 + dn), 1, 65535).astype(np.uint16)
     d16[:, :24] = 0
+    if scene.cfg is not None and scene.cfg.plate_hole_fraction > 0:
+        is_food = (labels >= 2) & (labels < 100)
+        dist_food = cv2.distanceTransform(np.where(is_food, 0, 255).astype(np.uint8), cv2.DIST_L2, 3)
+        holes = _plate_holes(scene, labels, dist_food, scene.cfg.plate_hole_fraction, crng)
+        d16[holes] = 0
+        depth = depth.copy()
+        depth[holes] = 0.0      # the truth's surface has the same holes (the rules see no depth there either)
     u_p, v_p, r_p = scene.plate_circle
     for _ in range(int(rng.integers(3, 8))):
         hu, hv, hr = int(rng.integers(0, W)), int(rng.integers(0, H)), int(rng.integers(2, 7))
