@@ -52,7 +52,11 @@ STAGE = {
         "depth": "plane",           # "plane" | "mean_valid"
         "depth_window": 5,          # px, half-size of the mean_valid window
         "masks": "none",            # "none" | "external"
-        "image_path": "fast",       # "fast" | "reference" (the slow transcription, for agreement and speed checks)
+        "segmentation": "robust",   # "robust" (plate-circle segmentation, clutter dropped, touching pieces split)
+                                    # | "colour" (the released script's k-means colour pipeline)
+        "plane": "ransac",          # "ransac" | "lsq" (the released script's open/close + 2-sigma least squares)
+        "image_path": "fast",       # "fast" | "reference": the released script's image steps as a slow, exact
+                                    # transcription (colour segmentation, lsq plane), for agreement and speed checks
     },
     "per_trial": True,
     "trials_from": "images",
@@ -92,7 +96,10 @@ def _surface(tid, rgb, depth, files, p):
         return None, None, None, exclusion(
             tid, "no_plate", "no Hough circle of plate radius in the first image", file=files[0],
             threshold=f"r in [{p['hough_min_radius']}, {p['hough_max_radius']}] px")
-    plane = vision.fit_table_plane(depth, plate, p, fast=p["image_path"] != "reference")
+    if _reference(p) or p["plane"] == "lsq":
+        plane = vision.fit_table_plane(depth, plate, p, fast=not _reference(p))
+    else:
+        plane = vision.fit_table_plane_ransac(depth, plate, p)
     if plane is None:
         return None, plate, None, exclusion(tid, "no_table", "no valid depth in the ring around the plate",
                                             file=files[1], value=str(plate))
@@ -102,12 +109,18 @@ def _surface(tid, rgb, depth, files, p):
     return row, plate, plane, None
 
 
-def _items(tid, rgb, food, masks, p):
+def _reference(p) -> bool:
+    return p["image_path"] == "reference"
+
+
+def _items(tid, rgb, food, masks, plate, p):
     """[((u, v), (w, h), angle_deg, contour or None)] and the method's source name."""
     if p["masks"] == "external":
         labels = vision.decode_png(masks.iloc[0]["png"], cv2.IMREAD_ANYDEPTH) if len(masks) else None
         ok = labels is not None and labels.shape == rgb.shape[:2]
         return (_items_from_labels(labels, rgb.shape) if ok else []), "external"
+    if p["segmentation"] == "robust" and not _reference(p):
+        return (vision.plate_items(rgb, plate, p) if plate is not None else []), "robust"
     hard = any(h in food for h in p["hard_foods"])
     k = int(p["food_k_hard"] if hard else p["food_k"])
     return vision.food_ellipses(rgb, k, p, fast=p["image_path"] != "reference"), "colour"
@@ -125,20 +138,28 @@ def _item_rows(tid, items, method, depth, plane, cam, p):
         ui, vi = int(u), int(v)  # the reference's pixel for the depth look-up and back-projection
         if not (0 <= ui < w and 0 <= vi < h):
             continue
+        z_table = (plane[0] * ui + plane[1] * vi + plane[2]) / 1000.0 if plane is not None else float("nan")
+        z = z_table
         if p["depth"] == "mean_valid":
             z = vision.mean_valid_depth(depth, ui, vi, int(p["depth_window"])) / 1000.0
-        else:
-            z = (plane[0] * ui + plane[1] * vi + plane[2]) / 1000.0
+            if not np.isfinite(z) and contour is not None:   # no reading around the centre: the item's own pixels
+                z = z_table - 2 * vision.item_height(depth, contour, z_table * 1000.0, p)
+            if not np.isfinite(z):
+                z = z_table
         if not np.isfinite(z) or z <= 0:
             continue
         size_w, size_h = ew * z / fx, eh * z / fy
         # a_pca is in [0, pi): the same +pi rule as the ellipse angle's
         rot = a_pca + np.pi if use_pca else vision.major_axis_angle(size_w, size_h, ang)
-        food_depth = depth[vi, ui] / 1000.0
+        if contour is not None and not _reference(p) and np.isfinite(z_table):
+            height = vision.item_height(depth, contour, z_table * 1000.0, p)   # from the item's own valid pixels
+        else:   # the released script's: half of (plane - depth at the centre pixel)
+            food_depth = depth[vi, ui] / 1000.0
+            height = (z - food_depth) / 2 if food_depth > 0 else np.nan
         rows.append({"trial_id": tid, "u": u, "v": v, "angle": float(rot),
                      "cam_x": (ui - cx) * z / fx, "cam_y": (vi - cy) * z / fy, "cam_z": z,
                      "radius_major": max(size_w, size_h) / 2, "radius_minor": min(size_w, size_h) / 2,
-                     "height": (z - food_depth) / 2 if food_depth > 0 else np.nan, "method": method})
+                     "height": height, "method": method})
     rows.sort(key=lambda r: (r["v"], r["u"]))  # stable item numbering: by image position
     for i, r in enumerate(rows):
         r["item"] = i
@@ -163,7 +184,7 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
     if camera.empty:
         return surface, [], excl + [exclusion(tid, "no_camera", "no camera intrinsics")]
     food = " ".join(str(trials.iloc[0].get(c, "")) for c in ("food", "food_raw")) if len(trials) else ""
-    items, source = _items(tid, rgb, food, masks, p)
+    items, source = _items(tid, rgb, food, masks, plate, p)
     method = f"{source}+{p['orientation']}"
     if not items:
         if plate is None:
@@ -171,7 +192,8 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
                                                   "no food item and no plate circle in the first image")]
         items, method = [((plate[0], plate[1]), (plate[2], plate[2]), 0.0, None)], "plate"
     if plane is None:
-        plane = vision.fit_table_plane(depth, None, p)
+        plane = (vision.fit_table_plane(depth, None, p) if _reference(p) or p["plane"] == "lsq"
+                 else vision.fit_table_plane_ransac(depth, None, p))
     if plane is None and p["depth"] == "plane":
         return surface, [], excl + [exclusion(tid, "no_table", "no valid depth to fit the table plane")]
     rows = _item_rows(tid, items, method, depth, plane, camera.iloc[0], p)

@@ -132,7 +132,8 @@ def build_trial(rig: _Rig, protos_by_food: dict, participant: int, food: str, tr
     if cfg.clean:
         pieces = scene.place_pieces(rng, food_norm, plate_centre, axis)
     else:
-        pieces = scene.place_pieces_realistic(rng, food_norm, plate_centre, axis, cfg)
+        pieces = scene.place_pieces_realistic(rng, food_norm, plate_centre, axis, cfg,
+                                              lambda pts: scene.project(cam, T_wc, pts)[:, :2])
     u_p, v_p, _ = scene.project(cam, T_wc, plate_centre[None])[0]
     glare = [(u_p + rng.uniform(-70, 70), v_p + rng.uniform(-70, 70), rng.uniform(3, 7), rng.uniform(2, 5),
               rng.uniform(0, 180)) for _ in range(int(rng.integers(1, 3)))]

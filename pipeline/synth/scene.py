@@ -52,7 +52,8 @@ FOODS = {
 # The realistic scene's food looks (measured on a published first frame: pale chunks with a brown crust). Foods not
 # listed get a crust of 0.78 x their colour.
 CRUST = {"bagel": dict(rgb=(224, 200, 156), crust=(150, 96, 52), n=4)}
-MAT_RGB = np.array([50.0, 62.0, 104.0])       # dark blue-grey: B > 85 but B < 1.75 G (not plate blue), B > 100 (not cable)
+MAT_RGB = np.array([48.0, 60.0, 102.0])       # dark blue-grey: B > 85 but B < 1.75 G (not plate blue), B > 100 (not cable)
+REAL_RIM_RGB = np.array([70.0, 105.0, 235.0])  # a brighter rim against the dark mat (still blue, G < 110: not glare)
 SKIN_RGB = np.array([204.0, 156.0, 128.0])
 TAPE_RGB = np.array([222.0, 207.0, 166.0])
 NAPKIN_RGB = np.array([238.0, 236.0, 228.0])
@@ -77,7 +78,7 @@ class SceneConfig:
     irregular: float = 0.10             # radial roughness of the piece outlines (0: ellipses)
     crust: bool = True                  # pieces darker toward their edge
     touching: float = 0.5               # chance that a trial has a piece placed next to another one
-    touch_gap: tuple = (0.0005, 0.002)  # m between two touching pieces' footprints
+    touch_gap: tuple = (0.6, 2.0)       # px between two touching pieces' silhouettes in the image
     piece_gap: float = 0.012            # m between other pieces
     pose_hz: float = 110.0              # motion-capture rate (measured ~110 Hz; wrenches stay at 100 Hz)
 
@@ -258,10 +259,37 @@ def _gap(p: "Piece", q: "Piece", n: int = 256) -> float:
     return float(np.sqrt((d ** 2).sum(-1).min()))
 
 
+def _silhouette(p: "Piece", project) -> np.ndarray:
+    """(K, 2) convex hull (px) of a piece's projected top and bottom outlines."""
+    pts = project(np.vstack([p.outline(p.top_y, 96), p.outline(p.centre[1], 96)]))
+    return cv2.convexHull(pts.astype(np.float32)).reshape(-1, 2).astype(float)
+
+
+def _inside_convex(hull: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    e = np.roll(hull, -1, axis=0) - hull
+    rel = pts[:, None, :] - hull[None]
+    cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
+    return (cross >= 0).all(1) | (cross <= 0).all(1)
+
+
+def _pixel_gap(p: "Piece", q: "Piece", project) -> float:
+    """Smallest distance (px) between two pieces' silhouettes in the image, negative when they overlap."""
+    a, b = _silhouette(p, project), _silhouette(q, project)
+    if _inside_convex(a, b).any() or _inside_convex(b, a).any():
+        return -1.0
+    def to_edges(pts, h):      # distance of each point to each edge of the convex polygon h
+        e = np.roll(h, -1, axis=0) - h
+        rel = pts[:, None, :] - h[None]
+        t = np.clip((rel * e[None]).sum(-1) / np.maximum((e * e).sum(-1), 1e-12)[None], 0, 1)
+        return np.hypot(*(rel - t[..., None] * e[None]).transpose(2, 0, 1)).min()
+    return float(min(to_edges(a, b), to_edges(b, a)))
+
+
 def place_pieces_realistic(rng: np.random.Generator, food: str, plate_centre: np.ndarray, target_axis: np.ndarray,
-                           cfg: SceneConfig, max_tries: int = 600) -> list:
+                           cfg: SceneConfig, project, max_tries: int = 600) -> list:
     """Irregular chunks (an ellipse with odd-harmonic roughness: its fitted axes stay the ellipse's), the first one the
-    target; with probability cfg.touching one piece is placed cfg.touch_gap from another, the rest cfg.piece_gap apart."""
+    target; with probability cfg.touching one piece is placed so that its silhouette nearly touches another's in the
+    image (cfg.touch_gap px apart: project maps world points to pixels), the others cfg.piece_gap (m) apart."""
     spec = {**FOODS[food], **CRUST.get(food, {})}
     n_want = int(spec["n"])
     touch_at = int(rng.integers(1, n_want)) if n_want > 1 and rng.uniform() < cfg.touching else -1
@@ -271,7 +299,7 @@ def place_pieces_realistic(rng: np.random.Generator, food: str, plate_centre: np
         tries += 1
         s = rng.uniform(0.85, 1.15) * 0.92 ** (tries // 100)
         a = spec["a"] * s
-        b = min(spec["b"] * s * rng.uniform(0.9, 1.1), a / 1.3)
+        b = min(spec["b"] * s * rng.uniform(0.9, 1.1), a / 1.45)   # roughened: a clearer major axis than 1.3
         h = spec["h"] * rng.uniform(0.85, 1.15)
         radial = tuple((k, float(rng.uniform(0.3, 1.0) * cfg.irregular / (k - 2)), float(rng.uniform(0, 2 * np.pi)))
                        for k in (3, 5)) if cfg.irregular > 0 else ()
@@ -294,10 +322,10 @@ def place_pieces_realistic(rng: np.random.Generator, food: str, plate_centre: np
             cand = Piece(centre=host.centre, axis=axis, a=a, b=b, h=h, rgb=rgb, tex=spec["tex"], radial=radial,
                          crust_rgb=crust)
             lo, hi = 0.0, 3 * (host.a + a)
-            for _ in range(30):
+            for _ in range(18):
                 mid = 0.5 * (lo + hi)
                 cand.centre = host.centre + mid * direc
-                lo, hi = (mid, hi) if _gap(host, cand) < want else (lo, mid)
+                lo, hi = (mid, hi) if _pixel_gap(host, cand, project) < want else (lo, mid)
             cand.centre = host.centre + hi * direc
         else:
             rad = (PLATE_RADIUS - 0.02) * np.sqrt(rng.uniform(0.0, 1.0)) * (0.6 if not pieces else 1.0)
@@ -311,7 +339,7 @@ def place_pieces_realistic(rng: np.random.Generator, food: str, plate_centre: np
         gaps = [_gap(q, cand) for q in pieces]
         if touching:
             others = [g for q, g in zip(pieces, gaps) if q is not host]
-            if min(gaps) < cfg.touch_gap[0] * 0.5 or (others and min(others) < cfg.piece_gap):
+            if _pixel_gap(host, cand, project) < 0.5 * cfg.touch_gap[0] or (others and min(others) < cfg.piece_gap):
                 continue
         elif gaps and min(gaps) < cfg.piece_gap:
             continue
@@ -459,7 +487,7 @@ def _draw_clutter(names, scene, img, depth, labels, table_y_depth, rng):
             continue
         rgb = _CLUTTER_RGB.get(name, TAPE_RGB)
         low = cv2.resize(rng.standard_normal((6, 8), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
-        amp = {"hand": 10.0, "legs": 8.0, "napkin": 4.0, "mat": 5.0}.get(name, 3.0)
+        amp = {"hand": 10.0, "legs": 8.0, "napkin": 4.0, "mat": 3.0}.get(name, 3.0)
         col = rgb[None].astype(np.float32) + (low[m] * amp)[:, None]
         if name == "napkin":   # folds
             yy, xx = np.nonzero(m)
@@ -564,7 +592,7 @@ def render(scene: Scene, rng: np.random.Generator, skip_target: bool = False):
     crng = np.random.default_rng(rng.integers(2 ** 63)) if scene.cfg is not None else None
     if "mat" in clutter:
         _draw_clutter(["mat"], scene, img, None, None, None, crng)
-    cv2.fillPoly(img, [outer_i], RIM_RGB.tolist(), lineType=cv2.LINE_8, shift=4)
+    cv2.fillPoly(img, [outer_i], (RIM_RGB if scene.cfg is None else REAL_RIM_RGB).tolist(), lineType=cv2.LINE_8, shift=4)
     cv2.fillPoly(img, [inner_i], PLATE_RGB.tolist(), lineType=cv2.LINE_8, shift=4)
     xx, yy = _grid(W, H)
     shade = cv2.magnitude(xx - np.float32(u_c), yy - np.float32(v_c)) * np.float32(8.0 / r_px) * plate_m.astype(np.float32)

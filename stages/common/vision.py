@@ -45,6 +45,13 @@ VISION_DEFAULTS = {
     "inpaint_scale": 4, "band_fine_scale": 3, "kmeans_stride": 6, "kmeans_attempts": 3, "kmeans_max_iter": 10,
     "kmeans_eps": 1.0,
     "seed": 0,
+    # robust table plane (RANSAC over the ring around the plate: hands, the fork, tape and holes are outliers)
+    "ransac_threshold": 3.0, "ransac_trials": 100, "ransac_points": 2000,
+    # robust food segmentation (inside the plate circle: not plate blue, not glare; clutter reaching the rim dropped;
+    # touching pieces split by a distance transform + watershed)
+    "plate_margin": 3, "item_blue_ratio": 1.4, "item_min_blue": 60, "item_open": 3, "rim_touch_px": 6,
+    "split_solidity": 0.93, "split_levels": [0.5, 0.6, 0.7], "split_min_marker": 12, "height_erode": 2,
+    "valley_kernel": 7, "valley_depth": 20.0, "core_dist": 3.0, "core_share": 0.08,
 }
 
 
@@ -157,6 +164,177 @@ def fit_table_plane(depth: np.ndarray, plate, p: dict, fast: bool = True):
     uu, uv, vv = (u * u).sum(), (u * v).sum(), (v * v).sum()
     a, b = np.linalg.solve([[uu, uv], [uv, vv]], [(u * z).sum(), (v * z).sum()])
     return float(a), float(b), float(mz - a * mu - b * mv)
+
+
+def _lsq_plane(u, v, z):
+    # least squares through the normal equations in centred pixels (plain sums: see fit_table_plane)
+    mu, mv, mz = u.mean(), v.mean(), z.mean()
+    u, v, z = u - mu, v - mv, z - mz
+    uu, uv, vv = (u * u).sum(), (u * v).sum(), (v * v).sum()
+    a, b = np.linalg.solve([[uu, uv], [uv, vv]], [(u * z).sum(), (v * z).sum()])
+    return float(a), float(b), float(mz - a * mu - b * mv)
+
+
+def fit_table_plane_ransac(depth: np.ndarray, plate, p: dict):
+    """Table plane depth = a*u + b*v + c (mm, full-image pixels) robust to occluders and holes: scikit-learn's RANSAC
+    (residual ransac_threshold mm, seeded) on an even subsample of the valid ring r..r+buffer around the plate (the
+    whole valid image without a plate), then least squares over every ring pixel within the threshold of it.
+    Returns (a, b, c) or None with fewer than 3 valid pixels or no consensus."""
+    from sklearn.linear_model import LinearRegression, RANSACRegressor
+    h, w = depth.shape
+    if plate is None:
+        m = depth > 0
+        y0, x0 = 0, 0
+    else:
+        u0, v0, r = plate
+        outer = int(r + p["table_buffer"])
+        x0, x1 = max(0, u0 - outer), min(w, u0 + outer + 1)
+        y0, y1 = max(0, v0 - outer), min(h, v0 + outer + 1)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        ring = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        cv2.circle(ring, (u0 - x0, v0 - y0), outer, 1, -1)
+        cv2.circle(ring, (u0 - x0, v0 - y0), int(r), 0, -1)
+        m = (ring > 0) & (depth[y0:y1, x0:x1] > 0)
+    vs, us = np.nonzero(m)
+    if vs.size < 3:
+        return None
+    z = depth[y0:, x0:][vs, us].astype(float)
+    us, vs = us + x0, vs + y0
+    step = max(1, vs.size // int(p["ransac_points"]))
+    X = np.column_stack([us[::step], vs[::step]]).astype(float)
+    if len(X) < 3:
+        return None
+    thr = float(p["ransac_threshold"])
+    try:
+        fit = RANSACRegressor(LinearRegression(), min_samples=3, residual_threshold=thr,
+                              max_trials=int(p["ransac_trials"]), random_state=int(p["seed"])).fit(X, z[::step])
+    except ValueError:   # no consensus set
+        return None
+    a, b = fit.estimator_.coef_
+    c = fit.estimator_.intercept_
+    inl = np.abs(a * us + b * vs + c - z) <= thr
+    if inl.sum() < 3:
+        return None
+    return _lsq_plane(us[inl].astype(float), vs[inl].astype(float), z[inl])
+
+
+def plate_items(bgr: np.ndarray, plate, p: dict) -> list:
+    """Food items on the plate, robust to clutter: [((u, v), (w, h), angle_deg, contour)].
+
+    Inside the plate circle (less plate_margin px), a pixel is food when it is neither plate blue (B > item_min_blue,
+    B > item_blue_ratio * R and * G) nor glare; a small open removes speckle. A connected region reaching the circle's
+    edge over rim_touch_px pixels or more is something lying across the rim (a hand, tape, a utensil) and is dropped.
+    A region that is clearly not convex (solidity below split_solidity) is split where its distance transform has
+    separate cores (the first of split_levels x its maximum that gives two or more cores of split_min_marker px),
+    by OpenCV's watershed on the colour image from those cores. Items keep the released script's min-area-rectangle
+    bounds (min_area..max_area px^2) and its ellipse fit.
+    """
+    h, w = bgr.shape[:2]
+    u0, v0, r = plate
+    rr = int(r) - int(p["plate_margin"])
+    x0, x1, y0, y1 = max(0, u0 - rr - 1), min(w, u0 + rr + 2), max(0, v0 - rr - 1), min(h, v0 + rr + 2)
+    if x1 - x0 < 3 or y1 - y0 < 3:
+        return []
+    sub = bgr[y0:y1, x0:x1]
+    disk = np.zeros(sub.shape[:2], np.uint8)
+    cv2.circle(disk, (u0 - x0, v0 - y0), rr, 255, -1)
+    k = float(p["item_blue_ratio"])
+    M = np.float32([[1, 0, 0, -float(p["item_min_blue"])], [1, 0, -k, 0], [1, -k, 0, 0]])
+    blue = cv2.inRange(cv2.transform(sub.astype(np.float32), M), (1e-6,) * 3, (np.inf,) * 3)
+    glare = cv2.inRange(sub, _bgr(p["glare_lo"]), _bgr(p["glare_hi"]))
+    food = cv2.bitwise_and(disk, cv2.bitwise_not(cv2.bitwise_or(blue, glare)))
+    o = int(p["item_open"])
+    if o > 1:
+        food = cv2.morphologyEx(food, cv2.MORPH_OPEN, np.ones((o, o), np.uint8))
+    edge = np.zeros_like(disk)
+    cv2.circle(edge, (u0 - x0, v0 - y0), rr, 255, 2)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(food, connectivity=8)
+    touch = np.bincount(lab[edge > 0], minlength=n)
+    # cores: food pixels off any narrow valley of "foodness" (max(R, G) - B): the blend of plate and food in a thin
+    # gap between two pieces is such a valley (a black top-hat of the score), so pieces merged across it keep
+    # separate cores
+    f32 = sub.astype(np.float32)
+    score = cv2.max(f32[..., 1], f32[..., 2]) - f32[..., 0]
+    kv = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(p["valley_kernel"]),) * 2)
+    valley = cv2.morphologyEx(score, cv2.MORPH_BLACKHAT, kv) > float(p["valley_depth"])
+    core = cv2.bitwise_and(food, np.where(valley, 0, 255).astype(np.uint8))
+    # and at least core_dist px inside: a neck narrower than 2 core_dist where the valley is broken does not join them
+    core = np.where(cv2.distanceTransform(core, cv2.DIST_L2, 3) >= float(p["core_dist"]), 255, 0).astype(np.uint8)
+    out = []
+    for i in range(1, n):
+        if touch[i] >= int(p["rim_touch_px"]):
+            continue
+        bx, by, bw, bh, area = stats[i]
+        comp = (lab[by:by + bh, bx:bx + bw] == i).astype(np.uint8)
+        for part in _split(comp, sub[by:by + bh, bx:bx + bw], core[by:by + bh, bx:bx + bw], area, p):
+            cs, _ = cv2.findContours(part, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            if not cs:
+                continue
+            c = max(cs, key=cv2.contourArea) + np.array([x0 + bx, y0 + by], np.int32)
+            (_, _), (rw, rh), _ = cv2.minAreaRect(c)
+            if not (p["min_area"] <= rw * rh <= p["max_area"]):
+                continue
+            e = ellipse_of(c, bgr.shape)
+            if e is not None:
+                out.append((*e, c))
+    return out
+
+
+def _watershed(comp: np.ndarray, bgr: np.ndarray, cores: list) -> list:
+    """Split a region (0/1 mask in its box) by OpenCV's watershed on the colour image from the given core masks."""
+    pad = 2
+    comp_p = cv2.copyMakeBorder(comp, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+    markers = np.zeros(comp_p.shape, np.int32)
+    for m_id, m in enumerate(cores, start=1):
+        markers[pad:-pad, pad:-pad][m] = m_id
+    markers[comp_p == 0] = len(cores) + 1          # the background is its own basin
+    img = cv2.copyMakeBorder(np.ascontiguousarray(bgr), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+    cv2.watershed(img, markers)
+    parts = [((markers == m_id) & (comp_p > 0)).astype(np.uint8)[pad:-pad, pad:-pad] for m_id in range(1, len(cores) + 1)]
+    return [q for q in parts if q.any()]
+
+
+def _split(comp: np.ndarray, bgr: np.ndarray, core: np.ndarray, area: int, p: dict) -> list:
+    """One region's parts (uint8 0/1 masks in its box): itself, or its watershed split from separate cores: first the
+    colour cores (clearly-food pixels), else, for a clearly non-convex region, the distance transform's cores."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(core & comp, connectivity=8)
+    need = max(int(p["split_min_marker"]), float(p["core_share"]) * area)
+    big = [lab == j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= need]
+    if len(big) >= 2:
+        return _watershed(comp, bgr, big)
+    cs, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not cs:
+        return []
+    c = max(cs, key=cv2.contourArea)
+    hull = cv2.contourArea(cv2.convexHull(c))
+    if hull <= 0 or cv2.contourArea(c) / hull >= float(p["split_solidity"]):
+        return [comp]
+    dist = cv2.distanceTransform(comp, cv2.DIST_L2, 5)
+    for level in p["split_levels"]:
+        cores = (dist >= float(level) * dist.max()).astype(np.uint8)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(cores, connectivity=8)
+        big = [lab == j for j in range(1, n) if stats[j, cv2.CC_STAT_AREA] >= int(p["split_min_marker"])]
+        if len(big) >= 2:
+            return _watershed(comp, bgr, big)
+    return [comp]
+
+
+def item_height(depth: np.ndarray, contour, z_table_mm: float, p: dict) -> float:
+    """(table depth - the item's top) / 2 in m, the top being the median of the item's own valid depth pixels (mask
+    eroded by height_erode px, so its blurred edge is left out); NaN when the item has no valid depth pixel."""
+    x, y, bw, bh = cv2.boundingRect(contour)
+    m = np.zeros((bh, bw), np.uint8)
+    cv2.drawContours(m, [contour - np.array([x, y], np.int32)], 0, 1, -1)
+    e = int(p["height_erode"])
+    if e > 0:
+        er = cv2.erode(m, np.ones((2 * e + 1, 2 * e + 1), np.uint8))
+        m = er if er.any() else m
+    d = depth[y:y + bh, x:x + bw][m > 0]
+    d = d[d > 0]
+    if d.size == 0:
+        return float("nan")
+    return float((z_table_mm - np.median(d)) / 2000.0)
 
 
 def plane_image(plane, shape, dtype=np.float64) -> np.ndarray:
