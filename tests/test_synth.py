@@ -90,8 +90,8 @@ def test_layout_conformance(data):
         t = np.array([float(r[0]) for r in body])
         assert (np.diff(t) >= 0).all()
         tp = t[is_pose]
-        assert 40 < (len(tp) - 1) / (tp[-1] - tp[0]) <= 51          # ~50 Hz mocap, minus dropouts
-        assert is_wrench.sum() > 1.5 * is_pose.sum()               # F/T faster than mocap
+        assert 95 < (len(tp) - 1) / (tp[-1] - tp[0]) <= 111         # ~110 Hz mocap (measured rate), minus dropouts
+        assert 0.75 * is_pose.sum() < is_wrench.sum() < 1.05 * is_pose.sum()  # F/T at 100 Hz, mocap ~110 Hz
         st = _rows(d / f"{trial}_static_transforms.csv")
         assert st[0][0] == "Parent Frame" and all(len(r) == 8 for r in st)
         pairs = {(r[0], r[1]) for r in st[1:]}
@@ -118,12 +118,14 @@ def test_plate_found_by_documented_hough(data):
         c = cv2.HoughCircles(grey[60:], cv2.HOUGH_GRADIENT, 1.5, 100, param1=100, param2=70, minRadius=103, maxRadius=140)
         assert c is not None, tid
         u, v, rad = max(c[0], key=lambda x: x[2])
-        assert np.hypot(u - r.plate_u, v + 60 - r.plate_v) < 6 and abs(rad - r.plate_r) < 6, tid
+        # within a few px (the hand, tape and mat leave fewer and weaker rim edges than the clean scene's 6 px)
+        assert np.hypot(u - r.plate_u, v + 60 - r.plate_v) < 8 and abs(rad - r.plate_r) < 8, tid
         assert r.plate_u - r.plate_r >= 160 and r.plate_v - r.plate_r >= 60       # clear of the crop margins
         rgb = bgr[..., ::-1].astype(int)
         yy, xx = np.mgrid[0:480, 0:640]
         table = np.hypot(xx - r.plate_u, yy - r.plate_v) > r.plate_r + 10
-        assert rgb[table][:, 2].max() < 185                       # the table never reads as glare
+        # off the plate only the clutter reads as glare (napkin, marker balls): a few percent of the pixels
+        assert (rgb[table][:, 2] >= 185).mean() < 0.08
         b, g, rr = rgb[..., 2], rgb[..., 1], rgb[..., 0]
         blue = (b > 85) & (b > 1.75 * rr) & (b > 1.75 * g)
         inner = np.hypot(xx - r.plate_u, yy - r.plate_v) < r.plate_r - 20
@@ -138,6 +140,7 @@ def test_target_food_recoverable_from_image(data):
     foods = gt["foods.csv"]
     info = gt["trials.csv"].set_index("trial_id")
     sp = gt["schema_points.csv"].set_index("trial_id")
+    touching = []
     for tid, f in foods[foods.is_target].set_index("trial_id").iterrows():
         folder, trial = tid.split("/")
         T_wc = _T(_static(out / folder / f"{trial}_static_transforms.csv")[("world", "camera_color_optical_frame")])
@@ -155,6 +158,10 @@ def test_target_food_recoverable_from_image(data):
         n, lab = cv2.connectedComponents(cv2.morphologyEx(food.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3))))
         k = lab[int(round(f.v)), int(round(f.u))]
         assert k > 0, tid
+        others = foods[(foods.trial_id == tid) & ~foods.is_target]
+        if any(lab[int(round(o.v)), int(round(o.u))] == k for o in others.itertuples()):
+            touching.append(tid)      # this simple segmentation merges touching pieces (first_frame splits them)
+            continue
         cnts, _ = cv2.findContours((lab == k).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         (eu, ev), (ew, eh), ang = cv2.fitEllipse(max(cnts, key=cv2.contourArea))
         (_, (rw, rh), _) = cv2.minAreaRect(max(cnts, key=cv2.contourArea))
@@ -165,6 +172,7 @@ def test_target_food_recoverable_from_image(data):
         assert np.hypot(eu - f.u, ev - f.v) < 2.5, tid
         # The truth row's food frame is this food's frame.
         assert np.allclose(sp.loc[tid, schema.FOOD_FRAME_COLUMNS[:3]].to_numpy(float), [f.x, f.y, f.z])
+    assert len(touching) <= 2 * len(info) // 3, touching
 
 
 def test_truth_contact_on_target_and_segments(data):
@@ -252,3 +260,66 @@ def test_paper_plan_matches_dataset():
     assert len(set(plan)) == len(plan)
     with pytest.raises(ValueError):
         generate.trial_plan("huge", ref, None)
+
+
+def _first_images(out, tid):
+    folder, trial = tid.split("/")
+    stem = min(int(p.name.split("_")[0]) for p in (out / folder / trial).iterdir())
+    return (cv2.imread(str(out / folder / trial / f"{stem}_rgb.jpg")),
+            cv2.imread(str(out / folder / trial / f"{stem}_depth.png"), cv2.IMREAD_ANYDEPTH))
+
+
+def test_realistic_scene_has_the_measured_depth_holes_and_clutter(data):
+    """The default scene as the published first frame measured: ~21% of the plate circle without depth, more toward
+    its centre (39% inside 70% of the radius there), the food's own depth kept; skin on the rim; far background at the
+    top edge; dark cable and bright marker balls on the table."""
+    out, _, gt = data
+    info = gt["trials.csv"].set_index("trial_id")
+    foods = gt["foods.csv"]
+    yy, xx = np.mgrid[0:480, 0:640]
+    plate_frac, inner_frac, food_valid = [], [], []
+    for tid, r in info.iterrows():
+        bgr, depth = _first_images(out, tid)
+        rad = np.hypot(xx - r.plate_u, yy - r.plate_v) / r.plate_r
+        plate_frac.append((depth[rad <= 1] == 0).mean())
+        inner_frac.append((depth[rad <= 0.7] == 0).mean())
+        for f in foods[foods.trial_id == tid].itertuples():
+            win = depth[int(f.v) - 2:int(f.v) + 3, int(f.u) - 2:int(f.u) + 3]
+            food_valid.append((win > 0).mean())
+        rgb = bgr[..., ::-1].astype(int)
+        skin = (rgb[..., 0] > 170) & (rgb[..., 0] - rgb[..., 2] > 50) & (rgb[..., 1] > 120)
+        assert skin[(rad > 0.9) & (rad < 1.1)].sum() > 300, tid            # a hand over the rim
+        assert np.median(depth[:20][depth[:20] > 0]) > 850, tid           # legs ~0.9 m+ at the top edge
+        dark = (rgb < 80).all(-1) & (rad > 1.3)
+        assert dark.sum() > 80, tid                                        # the fork's cable
+    assert 0.17 < np.mean(plate_frac) < 0.25, np.mean(plate_frac)
+    assert np.mean(inner_frac) > 0.3, np.mean(inner_frac)
+    assert min(food_valid) == 1.0                                          # every piece keeps its depth
+    # some trials have two pieces nearly touching in the image (first_frame must split them)
+    n_touch = 0
+    for tid, f in foods.groupby("trial_id"):
+        uv = f[["u", "v"]].to_numpy()
+        size = f["major_radius"].to_numpy()
+        d = np.linalg.norm(uv[:, None] - uv[None], axis=2) + np.eye(len(f)) * 1e9
+        n_touch += int((d.min(1) < 2.6 * 615 * size.max() / 0.55).any())
+    assert n_touch >= 5
+
+
+def test_clean_scene_and_pose_rate_are_options(tmp_path):
+    summary = synthesize(tmp_path / "clean", seed=0, limit=2, scene="clean")
+    assert summary["scene"] == "clean" and summary["pose_hz"] == 50.0
+    gt = pd.read_csv(tmp_path / "clean" / "ground_truth" / "trials.csv")
+    for tid in gt["trial_id"]:
+        _, depth = _first_images(tmp_path / "clean", tid)
+        r = gt.set_index("trial_id").loc[tid]
+        yy, xx = np.mgrid[0:480, 0:640]
+        assert (depth[np.hypot(xx - r.plate_u, yy - r.plate_v) <= r.plate_r] == 0).mean() == 0   # no holes
+        folder, trial = tid.split("/")
+        p = _poses(tmp_path / "clean" / folder / f"{trial}_wrenches_poses.csv").dropna(subset=["x"])
+        assert 40 < (len(p) - 1) / (p.t.iloc[-1] - p.t.iloc[0]) <= 51
+    s = synthesize(tmp_path / "r80", seed=0, limit=1, pose_hz=80)
+    assert s["scene"] == "realistic" and s["pose_hz"] == 80.0
+    with pytest.raises(ValueError):
+        synthesize(tmp_path / "bad", seed=0, limit=1, scene="dark")
+    with pytest.raises(ValueError):
+        synthesize(tmp_path / "bad", seed=0, limit=1, pose_hz=0)

@@ -449,10 +449,10 @@ def place_clutter(rng: np.random.Generator, scene: Scene, cfg: SceneConfig) -> d
                 break
     if cfg.fork:
         # left of the plate, about along the image's v axis; its tines end inside the table ring of the plane fit
-        for _ in range(40):
+        for _ in range(100):
             th = rng.uniform(np.radians(60), np.radians(120))
             d = np.array([np.cos(th), np.sin(th)])
-            tip = np.array([u0 - r - rng.uniform(18, 40), v0 + rng.uniform(-70, 40)])
+            tip = np.array([u0 - r - rng.uniform(18, 70), v0 + rng.uniform(-70, 60)])
             back = tip - d * rng.uniform(140, 170)
             n = np.array([-d[1], d[0]])
             handle = _rect((tip + back) / 2, d, np.linalg.norm(tip - back), rng.uniform(10, 13))
