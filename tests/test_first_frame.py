@@ -119,7 +119,7 @@ def test_handmade_plate_and_plane():
 
 def test_fast_plane_equals_reference_morphology():
     tables, _ = handmade_trial(seed=3)
-    fast = first_frame.run(tables, {})["surfaces"].iloc[0]
+    fast = first_frame.run(tables, {"plane": "lsq"})["surfaces"].iloc[0]
     ref = first_frame.run(tables, {"image_path": "reference"})["surfaces"].iloc[0]
     for c in ("plane_a", "plane_b", "plane_c"):
         assert fast[c] == pytest.approx(ref[c], rel=1e-12)
@@ -140,3 +140,51 @@ def test_degenerate_trials_are_excluded(kind):
     assert ex["rule"].iloc[0] == ("no_plate" if kind in ("no_plate", "blank") else "no_image")
     # without the blue plate the colour segmentation finds no food either; a bad image stops at the first rule
     assert ex["rule"].tolist()[1:] == (["no_food_no_plate"] if kind in ("no_plate", "blank") else [])
+
+
+def _occluded_trial(seed=0):
+    """The hand-made trial with what a real ring around the plate holds: a hand-sized block 40 mm proud, a fork 15 mm
+    proud, and holes (no reading) over a third of the plate."""
+    tables, truth = handmade_trial(seed=seed)
+    depth = vision.decode_png(tables["images"]["encoded"].iloc[1], cv2.IMREAD_ANYDEPTH).astype(np.int32)
+    pu, pv, pr = truth["plate"]
+    depth[pv - 30:pv + 30, pu + pr - 10:pu + pr + 60] -= 40
+    cv2.line(depth, (pu - pr - 20, pv - 80), (pu - pr - 25, pv + 90), -15, 12)   # drawn as a depth offset
+    depth = np.clip(depth, 0, 65535).astype(np.uint16)
+    rng = np.random.default_rng(seed)
+    V, U = np.mgrid[0:480, 0:640]
+    plate = (U - pu) ** 2 + (V - pv) ** 2 < (pr - 5) ** 2
+    depth[plate & (rng.uniform(size=depth.shape) < 0.35)] = 0
+    tables["images"].loc[1, "encoded"] = vision.encode_png(depth)
+    return tables, truth
+
+
+def test_ransac_plane_ignores_occluders_in_the_ring():
+    """The default RANSAC plane is the table's under occluders in the ring; the released script's lsq plane is not."""
+    tables, truth = _occluded_trial()
+    s = first_frame.run(tables, {})["surfaces"].iloc[0]
+    lsq = first_frame.run(tables, {"plane": "lsq"})["surfaces"].iloc[0]
+    V, U = np.mgrid[0:480:40, 0:640:40]
+    want = 520 + 0.02 * (U - 320) + 0.05 * (V - 240)
+
+    def err(r):
+        return np.abs(r.plane_a * U + r.plane_b * V + r.plane_c - want).max()
+    assert err(s) < 1.5, err(s)          # mm over the whole image (depth is truncated to whole mm)
+    assert err(lsq) > 2 * err(s)
+
+
+def test_plane_ransac_deterministic_and_synthetic_table(synth_tables):
+    """On the realistic synthetic set the plane is the table: at the plate centre it is the table depth there (the
+    rig's table plane y = 0.010 m) within 2 mm, though the ring holds a hand, the fork, tape and the mat."""
+    from stages.common import frames
+    out = first_frame.run(synth_tables, {})
+    again = first_frame.run(synth_tables, {})
+    pd.testing.assert_frame_equal(out["surfaces"], again["surfaces"])
+    cam = synth_tables["camera"].set_index("trial_id")
+    st = synth_tables["static_transforms"]
+    for r in out["surfaces"].itertuples():
+        c = cam.loc[r.trial_id]
+        T = frames.static_poses(st[st.trial_id == r.trial_id], "world", ["camera_color_optical_frame"])[0]
+        d = T[:3, :3] @ np.array([(r.plate_u - c.fx * 0 - c.cx) / c.fx, (r.plate_v - c.cy) / c.fy, 1.0])
+        z_table = (0.010 - T[1, 3]) / d[1] * 1000
+        assert abs(r.plane_a * r.plate_u + r.plane_b * r.plate_v + r.plane_c - z_table) < 2.0, r.trial_id

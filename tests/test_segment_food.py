@@ -64,8 +64,12 @@ def test_items_and_angles_on_handmade_trial():
     # world <- food: +Z up is world +Y, the origin sits on the table (world y = 0.53 - table depth)
     R = np.array([vision_rot(r) for _, r in ff.iterrows()])
     assert np.allclose(R[:, :, 2], [0, 1, 0], atol=1e-9)
-    assert set(ff["method"]) == {"colour+ellipse"}
+    assert set(ff["method"]) == {"robust+ellipse"}
     assert ff["item"].tolist() == [0, 1, 2] and not ff["is_target"].any()  # no segments: no target
+    # the released script's colour pipeline finds the same items
+    col = food(_with_surfaces(tables), {"segmentation": "colour"})["food_frames"]
+    assert set(col["method"]) == {"colour+ellipse"}
+    assert np.abs(col[["x", "y", "z"]].to_numpy() - ff[["x", "y", "z"]].to_numpy()).max() < 0.002
 
 
 def vision_rot(r):
@@ -80,7 +84,7 @@ def test_pca_agrees_with_ellipse_on_elongated_items():
     assert len(ell) == len(pca) == 3
     assert (np.degrees(_angle_diff_mod_pi(ell["angle"], pca["angle"])) < 2).all()
     assert np.allclose(ell[["x", "y", "z"]], pca[["x", "y", "z"]], atol=0.002)
-    assert set(pca["method"]) == {"colour+pca"}
+    assert set(pca["method"]) == {"robust+pca"}
 
 
 def test_mean_valid_depth_reads_the_food_top():
@@ -157,12 +161,14 @@ def test_deterministic():
 
 
 def test_fast_image_pipeline_agrees_with_the_reference_transcription():
-    """Food origins within 5 mm of the slow transcription (full-image Telea, 10-attempt k-means on all pixels)."""
+    """The released script's colour pipeline, fast: food origins within 5 mm of the slow transcription (full-image
+    Telea, 10-attempt k-means on all pixels)."""
     fast_s = ref_s = 0.0
+    colour = {"segmentation": "colour", "plane": "lsq"}
     for seed in (6, 7):
         t = _with_surfaces(handmade_trial(seed=seed)[0])
         t0 = time.perf_counter()
-        fast = food(t, {})["food_frames"]
+        fast = food(t, colour)["food_frames"]
         t1 = time.perf_counter()
         ref = food(t, {"image_path": "reference"})["food_frames"]
         t2 = time.perf_counter()
@@ -209,30 +215,46 @@ def test_synthetic_target_food_position_and_yaw(synth_frames):
     want = truth[truth["is_target"]].set_index("trial_id").loc[got.index]
     err_mm = 1e3 * np.linalg.norm(got[["x", "y", "z"]].to_numpy() - want[["x", "y", "z"]].to_numpy(), axis=1)
     yaw_deg = np.degrees(_angle_diff_mod_pi(got["rz"].to_numpy(), want["yaw"].to_numpy()))
-    assert np.median(err_mm) < 2.5 and err_mm.max() < 6.0, dict(zip(got.index, err_mm.round(2)))
+    assert np.median(err_mm) < 2.5 and err_mm.max() < 5.0, dict(zip(got.index, err_mm.round(2)))
     assert np.median(yaw_deg) < 1.5 and yaw_deg.max() < 5.0, dict(zip(got.index, yaw_deg.round(2)))
-    assert (got["method"] == "colour+ellipse").all()
+    assert (got["method"] == "robust+ellipse").all()
 
 
 def test_synthetic_every_item_found(synth_frames):
-    """Every piece is found; a piece cut by the plate rim may leave an extra sliver (the reference's rule does too)."""
+    """The issue's accuracy on the realistic default set: every piece found (touching ones split), nothing else
+    reported (no hand, fork, tape or napkin), every origin within 5 mm and yaw within 5 deg (mod pi) of the truth,
+    the target right at contact on >= 98% of trials; heights from the pieces' own depth within 3 mm of the truth's."""
     _, ff, _, truth = synth_frames
+    n_ok_target = 0
     for tid, want in truth.groupby("trial_id"):
         got = ff[ff["trial_id"] == tid]
+        assert len(got) == len(want), tid
         d = np.linalg.norm(want[["x", "y", "z"]].to_numpy()[:, None] - got[["x", "y", "z"]].to_numpy()[None], axis=2)
-        assert (d.min(axis=1) < 0.010).all(), (tid, d.min(axis=1))
-        assert len(want) <= len(got) <= len(want) + 1, tid
+        j = d.argmin(axis=1)
+        assert len(set(j)) == len(want) and (d.min(axis=1) < 0.005).all(), (tid, d.min(axis=1))
+        yaw = np.degrees(_angle_diff_mod_pi(got["rz"].to_numpy()[j], want["yaw"].to_numpy()))
+        assert (yaw < 5).all(), (tid, yaw)
+        # height: half of (table - top), the top 8 mm plate + the piece's thickness above the table
+        h_want = (0.008 + want["height"].to_numpy()) / 2
+        assert (np.abs(got["height"].to_numpy()[j] - h_want) < 0.003).all(), (tid, got["height"].to_numpy()[j], h_want)
+        n_ok_target += bool(got["is_target"].to_numpy()[j][want["is_target"].to_numpy()][0])
+    assert n_ok_target >= 0.98 * truth["trial_id"].nunique()
 
 
 @pytest.mark.slow
-def test_synthetic_fast_agrees_with_reference_transcription(synth_tables):
-    tables = synth_tables
+def test_synthetic_fast_agrees_with_reference_transcription(tmp_path):
+    """The released script's colour pipeline (fast) against its slow transcription, on clean synthetic trials."""
+    from pipeline.synth import synthesize
+    from test_first_frame import ingest_dir
+    synthesize(tmp_path / "raw", seed=0, scene="clean", limit=19)
+    tables = ingest_dir(tmp_path / "raw")
+    colour = {"segmentation": "colour", "plane": "lsq"}
     fast_s = ref_s = 0.0
     for tid in sorted(tables["trials"]["trial_id"])[::9][:3]:
         t = _slice(tables, tid)
         t0 = time.perf_counter()
-        t["surfaces"] = first_frame.run(t, {})["surfaces"]
-        fast = food(t, {})["food_frames"]
+        t["surfaces"] = first_frame.run(t, colour)["surfaces"]
+        fast = food(t, colour)["food_frames"]
         t1 = time.perf_counter()
         t["surfaces"] = first_frame.run(t, {"image_path": "reference"})["surfaces"]
         ref = food(t, {"image_path": "reference"})["food_frames"]
@@ -254,7 +276,7 @@ def test_synthetic_pca_agrees_with_ellipse_on_elongated_foods(synth_frames):
         big = (ell["radius_major"] / ell["radius_minor"]).to_numpy() > 2  # elongated pieces (not rim slivers)
         d = np.linalg.norm(ell[["x", "y", "z"]].to_numpy()[:, None] - pca[["x", "y", "z"]].to_numpy()[None], axis=2)
         j = d.argmin(axis=1)
-        assert (d.min(axis=1)[big] < 0.002).all(), tid
+        assert (d.min(axis=1)[big] < 0.003).all(), tid   # irregular outlines: centroid vs fitted-ellipse centre
         assert (np.degrees(_angle_diff_mod_pi(ell["angle"].to_numpy()[big], pca["angle"].to_numpy()[j][big])) < 3).all()
 
 
