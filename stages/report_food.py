@@ -1,5 +1,7 @@
-"""HTML report of the vision step: for a sample of trials, the first image with the plate circle and the food
-ellipses drawn (target thick red with its +X axis, other items green, plate yellow), and a summary of the methods."""
+"""HTML report of the vision step: for a sample of trials, the first image with the plate circle and every food item
+drawn (plate yellow; items green with their number; the target at contact thick magenta with its +X axis), a legend, each
+trial's items in a table, and a summary of the methods. Each drawn image is also written as a PNG next to the page
+(reports/extraction/food_frames/<trial>.png), so a user with the real dataset can judge the detection at a glance."""
 from __future__ import annotations
 
 import html
@@ -9,9 +11,15 @@ import numpy as np
 import pandas as pd
 
 from stages.common import frames, vision
-from stages.common.report import img_tag, page, table_html
+from stages.common.report import img_tag, page, safe_name, table_html
 
 REPORT_PATH = "reports/extraction/food_frames.html"
+PNG_DIR = "reports/extraction/food_frames"
+PLATE_BGR, ITEM_BGR, TARGET_BGR = (0, 255, 255), (0, 200, 0), (255, 0, 255)   # yellow, green, magenta (not food-red)
+LEGEND = [(PLATE_BGR, "circle", "plate: the Hough circle (surfaces.plate_u, plate_v, plate_r)"),
+          (ITEM_BGR, "ellipse", "food item: its ellipse (radii back in pixels), the number is food_frames.item"),
+          (TARGET_BGR, "ellipse", "target food: the item nearest the fork tip at contact (thick); the arrow is the "
+                                  "food frame's +X (major axis, toward the top of the image)")]
 
 STAGE = {
     "name": "report_food",
@@ -49,12 +57,15 @@ def draw_trial(rgb, surf: pd.DataFrame, ff: pd.DataFrame, cam: pd.DataFrame, sta
                 continue
             axes = (max(1, int(round(r["radius_major"] * fx / z))), max(1, int(round(r["radius_minor"] * fy / z))))
             centre = (int(round(r["u"])), int(round(r["v"])))
-            colour, width = ((0, 0, 255), 3) if r["is_target"] else ((0, 200, 0), 2)
+            colour, width = (TARGET_BGR, 3) if r["is_target"] else (ITEM_BGR, 2)
             cv2.ellipse(img, centre, axes, float(np.rad2deg(r["angle"])), 0, 360, colour, width)
             if r["is_target"]:
                 tip = (int(round(r["u"] + axes[0] * np.cos(r["angle"]))),
                        int(round(r["v"] + axes[0] * np.sin(r["angle"]))))
                 cv2.arrowedLine(img, centre, tip, colour, 2, tipLength=0.3)
+            label = (centre[0] + axes[0] // 2 + 4, centre[1] - axes[1] // 2 - 4)
+            cv2.putText(img, str(int(r["item"])), label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+            cv2.putText(img, str(int(r["item"])), label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()  # small report, once
 
 
@@ -65,7 +76,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
     ids = sorted(images["trial_id"].unique()) if len(images) else []
     rng = np.random.default_rng(int(p["seed"]))
     sample = sorted(rng.choice(ids, size=min(int(p["n_sample"]), len(ids)), replace=False)) if ids else []
-    figures = []
+    figures, files = [], {}
     for tid in sample:
         rgb = _first_rgb(images[images["trial_id"] == tid])
         if rgb is None:
@@ -76,17 +87,33 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
         png = draw_trial(rgb, surfaces[surfaces["trial_id"] == tid] if len(surfaces) else surfaces, f,
                          camera[camera["trial_id"] == tid] if len(camera) else camera,
                          static[static["trial_id"] == tid] if len(static) else static, p)
-        figures.append(f'<figure style="display:inline-block;width:48%;margin:0 1% 1em 0">'
+        name = f"{PNG_DIR}/{safe_name(tid)}.png"
+        files[name] = png
+        target = f[f["is_target"].astype(bool)] if len(f) else f
+        tgt = (f"target: item {int(target['item'].iloc[0])}" if len(target) else "no target (no contact)")
+        cols = [c for c in ("item", "is_target", "u", "v", "x", "y", "z", "rz", "radius_major", "radius_minor",
+                            "height") if c in f.columns]
+        items = table_html(f[cols].reset_index(drop=True)) if len(f) else ""
+        figures.append(f'<figure style="display:inline-block;vertical-align:top;width:48%;margin:0 1% 1em 0">'
                        f'{img_tag(png, str(tid))}'
                        f'<figcaption>{html.escape(str(tid))} ({html.escape(str(food))}): {len(f)} item(s), '
-                       f'{html.escape(method)}</figcaption></figure>')
+                       f'{html.escape(tgt)}, {html.escape(method)} - '
+                       f'<a href="{html.escape(name.split("/", 2)[2])}">PNG</a>'
+                       f'<details><summary>items (world m, rad)</summary>{items}</details></figcaption></figure>')
     summary = (ff.groupby("method").agg(trials=("trial_id", "nunique"), items=("item", "size")).reset_index()
                if len(ff) else pd.DataFrame({"method": [], "trials": [], "items": []}))
     missing = sorted(set(ids) - set(ff["trial_id"] if len(ff) else []))
+    legend = "".join(
+        f'<li><span style="display:inline-block;width:2.2em;height:0.9em;border:3px solid '
+        f'rgb({c[2]},{c[1]},{c[0]});border-radius:{"50%" if shape != "none" else "0"};margin-right:0.5em"></span>'
+        f'{html.escape(text)}</li>' for c, shape, text in LEGEND)
     sections = [
+        ("Legend", f"<ul style='list-style:none;padding-left:0'>{legend}</ul><p>Drawn on the trial's first colour "
+         "image. Every item first_frame reported is drawn: anything outlined that is not food (a hand, the fork, tape, "
+         "a napkin), a piece without an outline, or two pieces inside one outline is a detection error.</p>"),
         ("Methods", table_html(summary) + f"<p>{len(ids)} trials with images; {len(missing)} without a food frame"
          + (": " + html.escape(", ".join(missing[:50])) if missing else "") + ".</p>"),
         (f"First image of {len(figures)} sampled trials", "\n".join(figures) or "<p>No trial to show.</p>"),
     ]
-    return {"files": {REPORT_PATH: page("Plate and food frames", sections)}}
+    return {"files": {REPORT_PATH: page("Plate and food frames", sections), **files}}
 

@@ -289,7 +289,11 @@ def test_report_draws_sampled_trials():
     out = report_food.run(tables, {"n_sample": 2})
     html_text = out["files"][report_food.REPORT_PATH].decode()
     assert html_text.count("<figure") == 2 and html_text.count("data:image/png;base64,") == 2
-    assert "colour+ellipse" in html_text or "plate" in html_text
+    assert "robust+ellipse" in html_text or "plate" in html_text
+    assert "<h2>Legend</h2>" in html_text and html_text.count("<li>") == len(report_food.LEGEND)
+    pngs = sorted(k for k in out["files"] if k.startswith(report_food.PNG_DIR + "/"))
+    assert len(pngs) == 2 and all(vision.decode_png(out["files"][k]).shape == (480, 640, 3) for k in pngs)
+    assert all(f'href="food_frames/{k.rsplit("/", 1)[1]}"' in html_text for k in pngs)
     png = report_food.draw_trial(vision.decode_png(tables["images"]["encoded"].iloc[0]), tables["surfaces"].iloc[:1],
                                  tables["food_frames"][tables["food_frames"]["trial_id"] == "subject1_banana/0"],
                                  tables["camera"].iloc[:1], tables["static_transforms"].iloc[:1],
