@@ -1,17 +1,26 @@
-"""Per-trial cost of acqlib's vision stages (first_frame + segment_food) against a straightforward transcription of the
-reference's image steps (full-image Telea inpaints, 10-attempt k-means on every pixel, full-image morphology).
+"""Per-trial cost of the first_frame stage, before and after a change, in one run; and acqlib's colour pipeline against a
+straightforward transcription of the reference's image steps (full-image Telea inpaints, 10-attempt k-means on every
+pixel, full-image morphology).
 
-    python benchmarks/bench_vision.py [RAW_DIR] [--trials N] [--repeat R]
+    python benchmarks/bench_vision.py [--raw NAME=DIR ...] [--baseline-repo DIR] [--trials N] [--repeat R]
+                                      [--transcription]
 
-Without RAW_DIR a synthetic dataset (pipeline.synth, seed 0) is written to a temporary directory. Each trial's
-tables come through the real reader and ingest stage; the timed part is first_frame.run + segment_food.run on one
-trial (image decoding and the surface PNG encoding included: the artifacts carry images encoded). The image steps
-alone (plate, plane, surface, food ellipses on decoded arrays) are timed too. Prints per-trial CPU and wall times,
-their ratios and the largest food-origin difference between the two paths (each item against its nearest).
+Datasets: without --raw, the first N trials of the synthetic default set in both scenes ("clean" and "realistic",
+seed 0) are written to a temporary directory. Each trial's tables come through the real reader and ingest stage.
+
+Timed, per trial (CPU time of the best of R calls: the figure to trust on a shared machine; one OpenCV thread), for
+each dataset:
+  - after:          this checkout's first_frame.run with its defaults (robust segmentation, RANSAC plane);
+  - after colour:   the same with segmentation=colour, plane=lsq (the released script's rules, fast path);
+  - before:         with --baseline-repo, that checkout's first_frame.run with its own defaults (e.g. a worktree of the
+                    commit before the change), loaded in this process under its own module objects.
+Image decoding and the surface PNG encoding are included (the artifacts carry images encoded).
+--transcription also times segmentation=colour against image_path=reference and prints their food-origin agreement.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import tempfile
 import time
@@ -25,7 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline import raw  # noqa: E402
 from stages import first_frame, ingest, segment_food  # noqa: E402
-from stages.common import vision  # noqa: E402
 
 
 def ingest_trials(raw_dir, n):
@@ -39,87 +47,88 @@ def ingest_trials(raw_dir, n):
     return out
 
 
-def image_steps(rgb, depth, food, fast):
-    """The image work alone (no PNG decoding/encoding, no tables): plate, plane, surface, food ellipses."""
-    p = vision.VISION_DEFAULTS
-    plate = vision.find_plate(cv2.cvtColor(rgb, cv2.COLOR_BGR2GRAY), p)
-    plane = vision.fit_table_plane(depth, plate, p, fast)
-    vision.surface_depth(depth, plane, p)
-    k = p["food_k_hard"] if any(h in food for h in p["hard_foods"]) else p["food_k"]
-    return vision.food_ellipses(rgb, k, p, fast)
+def load_baseline(repo: Path):
+    """The first_frame module of another checkout, imported with its own `stages` package, then this checkout's
+    modules put back (the baseline module keeps references to its own helpers)."""
+    mine = {k: sys.modules.pop(k) for k in list(sys.modules) if k == "stages" or k.startswith("stages.")}
+    sys.path.insert(0, str(repo))
+    try:
+        mod = importlib.import_module("stages.first_frame")
+    finally:
+        sys.path.remove(str(repo))
+        for k in [k for k in sys.modules if k == "stages" or k.startswith("stages.")]:
+            del sys.modules[k]
+        sys.modules.update(mine)
+    if Path(mod.__file__).resolve().is_relative_to(Path(__file__).resolve().parents[1]):
+        raise SystemExit(f"--baseline-repo {repo}: imported this checkout's first_frame, not the baseline's")
+    return mod
 
 
-def cpu_ms(f, repeat):
-    best = np.inf
+def cpu_best(f, repeat):
+    best_c, best_w, out = np.inf, np.inf, None
     for _ in range(repeat):
-        c0 = time.process_time()
-        f()
-        best = min(best, time.process_time() - c0)
-    return 1e3 * best
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = f()
+        best_c, best_w = min(best_c, time.process_time() - c0), min(best_w, time.perf_counter() - w0)
+    return 1e3 * best_c, 1e3 * best_w, out
 
 
-def run_trial(t, image_path):
-    items = first_frame.run(t, {"image_path": image_path})["food_items"]
+def frames_of(t, items):
     return segment_food.run({**t, "food_items": items, "segments": pd.DataFrame(), "smoothed_poses": pd.DataFrame()},
                             {})["food_frames"]
 
 
-def timed(t, image_path, repeat):
-    """(best wall s, best CPU s, food frames). CPU time is the figure to trust on a shared machine (one OpenCV
-    thread, so it is not inflated by thread sums); wall time is shown too."""
-    wall, cpu, ff = [], [], None
-    for _ in range(repeat):
-        w0, c0 = time.perf_counter(), time.process_time()
-        ff = run_trial(t, image_path)
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return min(wall), min(cpu), ff
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("raw_dir", nargs="?")
-    ap.add_argument("--trials", type=int, default=6)
-    ap.add_argument("--repeat", type=int, default=3, help="fast-path repeats (the minimum is kept)")
+    ap.add_argument("--raw", action="append", default=[], metavar="NAME=DIR", help="a dataset to time on")
+    ap.add_argument("--baseline-repo", type=Path, help="checkout whose first_frame is 'before'")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--repeat", type=int, default=3, help="repeats per trial (the minimum is kept)")
+    ap.add_argument("--transcription", action="store_true", help="also time the slow reference transcription")
     args = ap.parse_args(argv)
-    cv2.setNumThreads(1)  # both paths single-threaded: CPU time then measures the work, not the thread count
+    cv2.setNumThreads(1)  # single-threaded: CPU time then measures the work, not the thread count
+    variants = {"after": (first_frame, {}), "after colour": (first_frame, {"segmentation": "colour", "plane": "lsq"})}
+    if args.baseline_repo:
+        variants = {"before": (load_baseline(args.baseline_repo), {}), **variants}
     with tempfile.TemporaryDirectory() as tmp:
-        raw_dir = args.raw_dir
-        if raw_dir is None:
+        sets = dict(kv.split("=", 1) for kv in args.raw)
+        if not sets:
             from pipeline.synth import synthesize
-            raw_dir = Path(tmp) / "raw"
-            synthesize(raw_dir, size="default", seed=0)
-        trials = ingest_trials(raw_dir, args.trials)
+            for scene in ("clean", "realistic"):
+                sets[scene] = Path(tmp) / scene
+                synthesize(sets[scene], size="default", seed=0, scene=scene, limit=args.trials)
+        data = {name: ingest_trials(d, args.trials) for name, d in sets.items()}
     rows = []
-    for t in trials:
-        tid = t["trials"]["trial_id"].iloc[0]
-        fast_w, fast_c, fast = timed(t, "fast", args.repeat)
-        ref_w, ref_c, ref = timed(t, "reference", 1)
-        d = np.nan
-        if len(fast) and len(ref):  # each fast item against its nearest reference item
-            a, b = fast[["x", "y", "z"]].to_numpy(), ref[["x", "y", "z"]].to_numpy()
-            d = float(np.linalg.norm(a[:, None] - b[None], axis=2).min(axis=1).max())
-        im = t["images"]
-        rgb = vision.decode_png(im.loc[im["kind"] == "rgb", "encoded"].iloc[0], cv2.IMREAD_COLOR)
-        depth = vision.decode_png(im.loc[im["kind"] == "depth", "encoded"].iloc[0], cv2.IMREAD_ANYDEPTH)
-        food = str(t["trials"]["food_raw"].iloc[0])
-        img_fast = cpu_ms(lambda: image_steps(rgb, depth, food, True), args.repeat)
-        img_ref = cpu_ms(lambda: image_steps(rgb, depth, food, False), 1)
-        rows.append({"trial_id": tid, "img_fast_ms": img_fast, "img_ref_ms": img_ref,
-                     "fast_cpu_ms": 1e3 * fast_c, "ref_cpu_ms": 1e3 * ref_c,
-                     "fast_wall_ms": 1e3 * fast_w, "ref_wall_ms": 1e3 * ref_w, "cpu_ratio": ref_c / fast_c,
-                     "items": f"{len(fast)}/{len(ref)}", "max_origin_diff_mm": 1e3 * d})
+    for name, trials in data.items():
+        for t in trials:
+            tid = t["trials"]["trial_id"].iloc[0]
+            row = {"dataset": name, "trial_id": tid}
+            for v, (mod, params) in variants.items():
+                c, w, out = cpu_best(lambda: mod.run(t, params), args.repeat)
+                row[f"{v} cpu ms"], row[f"{v} wall ms"] = c, w
+                row[f"{v} items"] = len(out["food_items"])
+            if args.transcription:
+                colour = {"segmentation": "colour", "plane": "lsq"}
+                fast = frames_of(t, first_frame.run(t, colour)["food_items"])
+                c, _, ref_items = cpu_best(lambda: first_frame.run(t, {"image_path": "reference"}), 1)
+                ref = frames_of(t, ref_items["food_items"])
+                row["transcription cpu ms"] = c
+                if len(fast) and len(ref):
+                    a, b = fast[["x", "y", "z"]].to_numpy(), ref[["x", "y", "z"]].to_numpy()
+                    row["colour vs transcription mm"] = 1e3 * float(np.linalg.norm(a[:, None] - b[None], axis=2)
+                                                                    .min(axis=1).max())
+            rows.append(row)
     df = pd.DataFrame(rows)
-    with pd.option_context("display.width", 160, "display.float_format", "{:.1f}".format):
+    with pd.option_context("display.width", 220, "display.float_format", "{:.1f}".format):
         print(df.to_string(index=False))
-    if len(df):
-        print(f"\nper trial (CPU): fast {df.fast_cpu_ms.mean():.1f} ms, reference transcription "
-              f"{df.ref_cpu_ms.mean():.0f} ms, ratio {df.ref_cpu_ms.sum() / df.fast_cpu_ms.sum():.1f}x "
-              f"(wall {df.ref_wall_ms.sum() / df.fast_wall_ms.sum():.1f}x); image steps alone: fast "
-              f"{df.img_fast_ms.mean():.1f} ms vs {df.img_ref_ms.mean():.0f} ms, "
-              f"{df.img_ref_ms.sum() / df.img_fast_ms.sum():.1f}x; largest origin difference "
-              f"{np.nanmax(df.max_origin_diff_mm):.2f} mm; item counts equal in "
-              f"{sum(a == b for a, b in (s.split('/') for s in df['items']))}/{len(df)} trials")
+        cols = [c for c in df.columns if c.endswith("cpu ms")]
+        summary = df.groupby("dataset")[cols].mean()
+        print("\nfirst_frame per trial, mean CPU ms (best of %d calls per trial):" % args.repeat)
+        print(summary.to_string())
+        if "before cpu ms" in df and "clean" in summary.index:
+            base = summary.loc["clean", "before cpu ms"]
+            print(f"\nratio to 'before' on the clean set ({base:.1f} ms): "
+                  + ", ".join(f"{ds}/{c[:-7]} {summary.loc[ds, c] / base:.2f}x" for ds in summary.index for c in cols))
     return df
 
 
