@@ -33,6 +33,11 @@ first_frame.image_path=reference runs acqlib's exact, slow image path); --no-cli
 Agreement: trial-by-trial accept/exclude, the five times in samples at 50 Hz, food frame origin (mm) and yaw, and
 every schema column (absolute and relative differences) with the tolerances of the "Correct means measured" list.
 Trial_Duration is left out: the reference takes max() over CSV seconds and image stems in ns, so its value is ~1.6e18.
+First frames (the issue-15 checks): the reference's plate circle (its own fit_table on the same first images) against
+acqlib's `surfaces` (within 3 px in u, v and r), the target food each picked (the same piece: both origins nearest the
+same ground-truth piece, or within 10 mm of each other without a ground truth), and, with the synthetic ground truth
+(RAW/ground_truth/foods.csv), each one's target origin error and how many pieces each found (--items: the reference's
+own remove_background + get_food_bounding_box on every first image, ~1.5 s a trial).
 Rotation columns are compared modulo 2 pi; food yaw and the utensil's rotation also as one rotation angle, since
 XYZ Euler angles trade X against Z near Y = +-90 deg.
 """
@@ -191,6 +196,76 @@ def acqlib_per_trial(raw: Path, data: Path, sets: list[str]) -> pd.DataFrame:
 
 # ------------------------------------------------------------------ agreement
 
+def first_images(trial_dir: Path):
+    """(RGB, depth) of a trial's first image pair in the CSV layout, as the reference reads them."""
+    import cv2
+    stems = sorted(int(f.name.split("_")[0]) for f in trial_dir.iterdir() if f.name[0].isdigit())
+    rgb = next(s for s in stems if (trial_dir / f"{s}_rgb.jpg").exists())
+    dep = next(s for s in stems if (trial_dir / f"{s}_depth.png").exists())
+    return (cv2.cvtColor(cv2.imread(str(trial_dir / f"{rgb}_rgb.jpg")), cv2.COLOR_BGR2RGB),
+            cv2.imread(str(trial_dir / f"{dep}_depth.png"), cv2.IMREAD_ANYDEPTH))
+
+
+def reference_first_frames(script: Path, raw: Path, ids, items: bool) -> pd.DataFrame:
+    """The reference's plate circle (fit_table) and, with items, its food ellipse count, per trial."""
+    import cv2
+    ref = load_reference(script)
+    rows = []
+    for tid in ids:
+        folder, trial = tid.split("/")
+        rgb, depth = first_images(raw / folder / trial)
+        uv, r, _, _ = ref.fit_table(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), depth)
+        row = {"trial_id": tid, "ref_plate_u": uv[0] if uv else np.nan, "ref_plate_v": uv[1] if uv else np.nan,
+               "ref_plate_r": r if r else np.nan}
+        if items:
+            img = ref.remove_background(rgb, image_name=tid, save_process=False)
+            k = 4 if "broc" in folder or "jello" in folder else 3
+            row["ref_items"] = len(ref.get_food_bounding_box(img, k=k, save_process=False))
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def first_frame_checks(ref_t, sp, surfaces, food_frames, ref_ff, truth) -> dict:
+    """Plate within 3 px, same target food, origin within 5 mm; with a truth, each side's target error and piece
+    counts. Returns the figures; prints where acqlib is better and where worse."""
+    m = ref_t.merge(sp[["trial_id"] + ORIGIN], on="trial_id", suffixes=("_ref", "_acq"))
+    m = m.merge(surfaces[["trial_id", "plate_u", "plate_v", "plate_r"]], on="trial_id", how="left")
+    m = m.merge(ref_ff, on="trial_id", how="left")
+    dp = np.maximum.reduce([np.abs(m.plate_u - m.ref_plate_u), np.abs(m.plate_v - m.ref_plate_v),
+                            np.abs(m.plate_r - m.ref_plate_r)])
+    p_ref = m[[f"{c}_ref" for c in ORIGIN]].to_numpy(float)
+    p_acq = m[[f"{c}_acq" for c in ORIGIN]].to_numpy(float)
+    d = np.linalg.norm(p_ref - p_acq, axis=1) * 1000
+    out = {"trials": len(m), "plate_within_3px": int((dp <= 3).sum()), "plate_max_px": float(np.nanmax(dp)),
+           "origin_within_5mm": int((d <= 5).sum()), "origin_median_mm": float(np.median(d))}
+    if truth is not None:
+        tgt = truth[truth.is_target].set_index("trial_id")
+        pieces = {t: g[["x", "y", "z"]].to_numpy(float) for t, g in truth.groupby("trial_id")}
+        near = lambda t, p: int(np.argmin(np.linalg.norm(pieces[t] - p, axis=1)))   # noqa: E731
+        t_idx = [int(np.flatnonzero(truth[truth.trial_id == t].is_target)[0]) for t in m.trial_id]
+        ref_piece = np.array([near(t, p) for t, p in zip(m.trial_id, p_ref)])
+        acq_piece = np.array([near(t, p) for t, p in zip(m.trial_id, p_acq)])
+        want = tgt.loc[m.trial_id, ["x", "y", "z"]].to_numpy(float)
+        e_ref = np.linalg.norm(p_ref - want, axis=1) * 1000
+        e_acq = np.linalg.norm(p_acq - want, axis=1) * 1000
+        out.update(same_target=int((ref_piece == acq_piece).sum()),
+                   ref_target_correct_5mm=int(((ref_piece == t_idx) & (e_ref <= 5)).sum()),
+                   acq_target_correct_5mm=int(((acq_piece == t_idx) & (e_acq <= 5)).sum()),
+                   ref_target_err_median_mm=float(np.median(e_ref)), acq_target_err_median_mm=float(np.median(e_acq)))
+        n_true = truth.groupby("trial_id").size()
+        n_acq = food_frames.groupby("trial_id").size().reindex(m.trial_id).fillna(0).to_numpy()
+        out["acq_piece_count_right"] = int((n_acq == n_true.loc[m.trial_id].to_numpy()).sum())
+        if "ref_items" in m:
+            out["ref_piece_count_right"] = int((m.ref_items.to_numpy() == n_true.loc[m.trial_id].to_numpy()).sum())
+        worse = m.trial_id[(acq_piece != t_idx) & (ref_piece == t_idx)].tolist()
+        better = m.trial_id[(acq_piece == t_idx) & (ref_piece != t_idx)].tolist()
+        out.update(acqlib_better_target=better, acqlib_worse_target=worse)
+    else:
+        out["same_target"] = int((d <= 10).sum())
+    out["plate_beyond_3px"] = m.trial_id[~(dp <= 3)].tolist()
+    return out
+
+
 def wrap(a):
     return (np.asarray(a, float) + np.pi) % (2 * np.pi) - np.pi
 
@@ -239,6 +314,7 @@ def main(argv=None):
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "acqlib-bench-reference")
     ap.add_argument("--json", type=Path, help="write the figures here")
     ap.add_argument("--no-cli", action="store_true", help="skip the whole-CLI run of the reference")
+    ap.add_argument("--items", action="store_true", help="also count the reference's food ellipses per first image")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="STAGE.PARAM=VALUE",
                     help="acqlib parameter override, as for `acqlib run` (e.g. first_frame.image_path=reference)")
     a = ap.parse_args(argv)
@@ -300,6 +376,16 @@ def main(argv=None):
         dev = max(float(np.nanmax(np.abs(chk[k] - chk[f"{k}_inproc"]))) for k in TIMES[1:] + FORCES) if len(chk) else 0
         print(f"reference CLI CSV vs in-process calls: {len(chk)} rows, max |diff| over times/forces {dev:.3g}")
 
+    # first frames
+    truth_csv = raw / "ground_truth" / "foods.csv"
+    truth = pd.read_csv(truth_csv) if truth_csv.exists() else None
+    ref_ff = reference_first_frames(a.reference_script, raw, both, a.items)
+    ffc = first_frame_checks(ref_rows, acq_rows, catalog.load("surfaces", root=run["data"]),
+                             catalog.load("food_frames", root=run["data"]), ref_ff, truth)
+    print("\n== first frames (trials both accepted) ==")
+    for k, v in ffc.items():
+        print(f"  {k}: {v}")
+
     # speed
     per = ref_t.merge(acq_t, on="trial_id", how="outer").sort_values("trial_id")
     per["acq_total_wall_s"] = per.ingest_wall_s + per.extract_wall_s
@@ -332,7 +418,7 @@ def main(argv=None):
     for k, v in summ.items():
         print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
     if a.json:
-        a.json.write_text(json.dumps({"summary": summ, "agreement": ag.to_dict("records"),
+        a.json.write_text(json.dumps({"summary": summ, "first_frames": ffc, "agreement": ag.to_dict("records"),
                                       "frames": fr.to_dict("records"), "per_trial": per.to_dict("records")},
                                      indent=1, default=str))
 
