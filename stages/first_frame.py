@@ -1,31 +1,42 @@
 """First frame: everything read from a trial's first RGB-D frame, in one pass (extraction.md, "Surface and plate",
 "Food frame"). Each image is decoded once; the stages after this one work on numbers.
 
-Surface (artifact `surfaces`): the plate is the largest Hough circle below row 60; the table is the least-squares
-plane over the ring r..r+50 px around it (after a 6x6 open/close and 2-sigma outlier removal); the surface depth is
-the first depth image clipped to that plane (zeros kept as "no reading"), then a 2x2 open/close. A trial without a
-plate circle or table depth gets an exclusion (no_plate, no_table) and no surfaces row.
+Surface (artifact `surfaces`): the plate is the largest Hough circle below row 60 (the released script's rule); the
+table plane depth = a*u + b*v + c is fitted over the ring r..r+50 px around it:
+- plane "ransac" (default): scikit-learn's RANSAC (3 mm residual, seeded) on the valid ring pixels, refined by least
+  squares on its inliers, so a hand on the rim, the fork, tape or depth holes in the ring do not tilt it;
+- plane "lsq": the released script's 6x6 open/close and 2-sigma outlier removal, then least squares.
+The surface depth is the first depth image clipped to that plane (zeros kept as "no reading"), then a 2x2 open/close.
+A trial without a plate circle or table depth gets an exclusion (no_plate, no_table) and no surfaces row.
 
 Food items (artifact `food_items`, in the camera's optical frame; segment_food puts them in the world):
-- masks "none": the released script's colour pipeline (stages.common.vision): background removal (crop x >= 160,
-  y >= 60, inpaint cable and glare, k-means k = 3, blue plate hull, paint outside blue), then food items (inpaint
-  glare, k-means k = 3, or 4 for broccoli and jello, blue out, Canny 100/300 edges removed, contours whose min-area
-  rectangle is 500..50000 px^2, fitted ellipses with the centre in the image);
+- segmentation "robust" (default; stages.common.vision.plate_items): inside the plate circle, pixels that are neither
+  plate blue nor glare; regions reaching the circle's edge (a hand, tape, a utensil across the rim) are dropped, so
+  nothing on the hand, fork, tape or napkin is reported; touching pieces are split by OpenCV's watershed from separate
+  cores (a thin valley of "foodness" between them, else the distance transform of a clearly non-convex region);
+  the released script's min-area-rectangle bounds and ellipse fit;
+- segmentation "colour": the released script's colour pipeline (background removal: crop x >= 160, y >= 60, inpaint
+  cable and glare, k-means k = 3, blue plate hull, paint outside blue; then inpaint glare, k-means k = 3, or 4 for
+  broccoli and jello, blue out, Canny 100/300 edges removed, contours whose min-area rectangle is 500..50000 px^2,
+  fitted ellipses with the centre in the image);
 - masks "external": the optional input table `instance_masks` (trial_id, png: uint16 label image, 0 = background)
-  replaces the colour segmentation; each label is one item (its largest outer contour, no area filter).
+  replaces the segmentation; each label is one item (its largest outer contour, no area filter).
 Each item, as the reference's get_food_origin_frames:
     (u, v) the ellipse centre, truncated to a pixel as the reference does for the depth look-up and back-projection;
-    z (m) at that pixel from the table plane (depth "plane"), or seed 002's mean of the non-zero depth pixels in a
-      (2 depth_window + 1)^2 window (depth "mean_valid": the food's top, not the table);
+    z (m) at that pixel from the table plane (depth "plane": never missing, so an item is never dropped for a hole in
+      the depth around it), or seed 002's mean of the non-zero depth pixels in a (2 depth_window + 1)^2 window
+      (depth "mean_valid"; with no reading there, the item's own valid pixels, else the plane);
     cam_x = (u - cx) z / fx, cam_y = (v - cy) z / fy, cam_z = z;
     angle: the ellipse angle if its (metric) width > height, else + 90 deg; below pi, + pi (toward the top of the
       image, where the participant sat). Orientation "pca" (seed 002) takes the major axis of the item mask's pixel
       covariance instead (and its centroid as (u, v)), with the same pi rule;
-    radius_major / radius_minor = the ellipse half axes * z / f; height = (z - first depth at the pixel) / 2
-      (NaN where the depth has no reading).
+    radius_major / radius_minor = the ellipse half axes * z / f; height = (table depth at the centre - the median of
+      the item's own valid depth pixels) / 2 (its mask eroded 2 px; NaN when it has none). image_path "reference"
+      keeps the released script's height, (z - first depth at the centre pixel) / 2.
 No item at all: the plate circle as one item (method "plate", the reference's fallback ellipse ((u, v), (r, r), 0)).
 No item and no plate: excluded (no_food_no_plate). Without a plate the items use a plane fitted to the whole depth.
-Items are numbered by image position (v, then u).
+Items are numbered by image position (v, then u). image_path "reference" runs the released script's image steps as a
+slow, exact transcription (colour segmentation, lsq plane), for agreement and speed checks.
 
 Deviation from the released script, on purpose: it fits the table plane in the row-60-cropped image's coordinates but
 evaluates it in full-image coordinates (a bias of 60 * b mm); here the plane is fitted and used in full-image pixels.

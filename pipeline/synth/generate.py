@@ -5,6 +5,12 @@ Each trial executes a ground-truth schema point sampled near one of the paper's 
 (scene.py), with motion-capture noise, tracking dropouts and an F/T signal; the truth is what the documented rules give
 on the noise-free recording (truth.py). Everything is seeded per trial: same seed -> byte-identical files.
 
+Scenes (scene.SceneConfig): "realistic" (default) renders what a published first frame shows - depth holes over the
+plate around the food (the food keeps its depth), a hand on the rim, the marker fork and its cable on the table, tape
+strips, a dark mat, far background at the top edge, a napkin, irregular crusted chunks some of which nearly touch - and
+records poses at 110 Hz (measured ~110 Hz; wrenches 100 Hz); "clean" is the earlier scene at 50 Hz, byte-identical to
+what earlier versions wrote. synthesize(scene=..., pose_hz=...) chooses.
+
 Sizes: "default" = 3 participants x 5 foods x 2 trials (30; two folder spellings are aliases: chicken, mashedpotato);
 "paper" = 9 participants x 13 foods with each participant's own folder spellings from the paper CSV and one trial more
 per (participant, food) than the paper kept (524). A seeded ~7% of trials get one tracking gap of 0.82-0.9 s inside the
