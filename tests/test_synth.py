@@ -19,10 +19,14 @@ REF_CSV = reference.path("action_schema_data.csv")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("synth")
-    summary = synthesize(out, size="default", seed=0)
+def data(synth_raw):
+    """The session's default dataset (conftest: synthesize(size="default", seed=0)) and its summary, restated from
+    the ground truth as synthesize() computes it (one synthesis per session, not two)."""
+    out = synth_raw
     gt = {n: pd.read_csv(out / "ground_truth" / n) for n in generate.GT_FILES}
+    info = gt["trials.csv"]
+    summary = {"trials": len(info), "participants": int(info["participant"].nunique()),
+               "foods": int(info["food_normalised"].nunique()), "long_dropout_trials": int(info["has_long_dropout"].sum())}
     return out, summary, gt
 
 
