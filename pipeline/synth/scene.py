@@ -480,13 +480,16 @@ _UNDER = ("mat",)
 
 def _draw_clutter(names, scene, img, depth, labels, table_y_depth, rng):
     """Paint clutter (flat colour, low-frequency shading, a little texture) and set its depth."""
+    if not names:
+        return
     H, W = img.shape[:2]
+    # one low-frequency shading field for this call's objects (a full-image resize each costs more than the drawing)
+    low = cv2.resize(rng.standard_normal((6, 8), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
     for name in names:
         m, height, extra = scene.clutter[name]
         if not m.any():
             continue
         rgb = _CLUTTER_RGB.get(name, TAPE_RGB)
-        low = cv2.resize(rng.standard_normal((6, 8), dtype=np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
         amp = {"hand": 10.0, "legs": 8.0, "napkin": 4.0, "mat": 3.0}.get(name, 3.0)
         col = rgb[None].astype(np.float32) + (low[m] * amp)[:, None]
         if name == "napkin":   # folds
