@@ -49,7 +49,7 @@ VISION_DEFAULTS = {
     "ransac_threshold": 3.0, "ransac_trials": 100, "ransac_points": 2000,
     # robust food segmentation (inside the plate circle: not plate blue, not glare; clutter reaching the rim dropped;
     # touching pieces split by a distance transform + watershed)
-    "plate_margin": 3, "item_blue_ratio": 1.4, "item_min_blue": 60, "item_open": 3, "rim_touch_px": 6,
+    "plate_margin": 3, "plate_reach": 20, "item_blue_ratio": 1.4, "item_min_blue": 60, "item_open": 3, "rim_touch_px": 6,
     "split_solidity": 0.93, "split_levels": [0.5, 0.6, 0.7], "split_min_marker": 12, "height_erode": 2,
     "valley_kernel": 7, "valley_depth": 20.0, "core_dist": 3.0, "core_share": 0.08,
 }
@@ -222,9 +222,10 @@ def fit_table_plane_ransac(depth: np.ndarray, plate, p: dict):
 def plate_items(bgr: np.ndarray, plate, p: dict) -> list:
     """Food items on the plate, robust to clutter: [((u, v), (w, h), angle_deg, contour)].
 
-    Inside the plate circle (less plate_margin px), a pixel is food when it is neither plate blue (B > item_min_blue,
-    B > item_blue_ratio * R and * G) nor glare; a small open removes speckle. A connected region reaching the circle's
-    edge over rim_touch_px pixels or more is something lying across the rim (a hand, tape, a utensil) and is dropped.
+    On the plate (the convex hull of its blue region near the Hough circle, less plate_margin px), a pixel is food when
+    it is neither plate blue (B > item_min_blue, B > item_blue_ratio * R and * G) nor glare; a small open removes
+    speckle. A connected region reaching the plate's edge over rim_touch_px pixels or more is something lying across
+    the rim (a hand, tape, a utensil) and is dropped.
     A region that is clearly not convex (solidity below split_solidity) is split where its distance transform has
     separate cores (the first of split_levels x its maximum that gives two or more cores of split_min_marker px),
     by OpenCV's watershed on the colour image from those cores. Items keep the released script's min-area-rectangle
@@ -232,23 +233,37 @@ def plate_items(bgr: np.ndarray, plate, p: dict) -> list:
     """
     h, w = bgr.shape[:2]
     u0, v0, r = plate
-    rr = int(r) - int(p["plate_margin"])
-    x0, x1, y0, y1 = max(0, u0 - rr - 1), min(w, u0 + rr + 2), max(0, v0 - rr - 1), min(h, v0 + rr + 2)
+    # the plate region: the convex hull of the plate's own blue (the released script's rule, B > min_blue and
+    # > blue_ratio x R and G) near the Hough circle, which follows the plate even where the circle is a few px off;
+    # the Hough disk when no blue region is found
+    reach = int(r) + int(p["plate_reach"])
+    x0, x1, y0, y1 = max(0, u0 - reach), min(w, u0 + reach + 1), max(0, v0 - reach), min(h, v0 + reach + 1)
     if x1 - x0 < 3 or y1 - y0 < 3:
         return []
     sub = bgr[y0:y1, x0:x1]
     disk = np.zeros(sub.shape[:2], np.uint8)
-    cv2.circle(disk, (u0 - x0, v0 - y0), rr, 255, -1)
+    cv2.circle(disk, (u0 - x0, v0 - y0), reach, 255, -1)
+    plate_blue = cv2.bitwise_and(simple_blue(sub, p), disk)
+    nb, lb, sb, _ = cv2.connectedComponentsWithStats(plate_blue, connectivity=8)
+    region = np.zeros_like(disk)
+    if nb > 1 and sb[1:, cv2.CC_STAT_AREA].max() > 0.25 * np.pi * r * r:
+        big = 1 + int(np.argmax(sb[1:, cv2.CC_STAT_AREA]))
+        cs, _ = cv2.findContours((lb == big).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.fillConvexPoly(region, cv2.convexHull(max(cs, key=cv2.contourArea)), 255)
+    else:
+        cv2.circle(region, (u0 - x0, v0 - y0), int(r), 255, -1)
+    m = int(p["plate_margin"])
+    if m > 0:
+        region = cv2.erode(region, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * m + 1, 2 * m + 1)))
     k = float(p["item_blue_ratio"])
     M = np.float32([[1, 0, 0, -float(p["item_min_blue"])], [1, 0, -k, 0], [1, -k, 0, 0]])
     blue = cv2.inRange(cv2.transform(sub.astype(np.float32), M), (1e-6,) * 3, (np.inf,) * 3)
     glare = cv2.inRange(sub, _bgr(p["glare_lo"]), _bgr(p["glare_hi"]))
-    food = cv2.bitwise_and(disk, cv2.bitwise_not(cv2.bitwise_or(blue, glare)))
+    food = cv2.bitwise_and(region, cv2.bitwise_not(cv2.bitwise_or(blue, glare)))
     o = int(p["item_open"])
     if o > 1:
         food = cv2.morphologyEx(food, cv2.MORPH_OPEN, np.ones((o, o), np.uint8))
-    edge = np.zeros_like(disk)
-    cv2.circle(edge, (u0 - x0, v0 - y0), rr, 255, 2)
+    edge = cv2.subtract(region, cv2.erode(region, np.ones((3, 3), np.uint8)))   # the region's 1-2 px border
     n, lab, stats, _ = cv2.connectedComponentsWithStats(food, connectivity=8)
     touch = np.bincount(lab[edge > 0], minlength=n)
     # cores: food pixels off any narrow valley of "foodness" (max(R, G) - B): the blend of plate and food in a thin
