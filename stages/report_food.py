@@ -66,7 +66,8 @@ def draw_trial(rgb, surf: pd.DataFrame, ff: pd.DataFrame, cam: pd.DataFrame, sta
             label = (centre[0] + axes[0] // 2 + 4, centre[1] - axes[1] // 2 - 4)
             cv2.putText(img, str(int(r["item"])), label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
             cv2.putText(img, str(int(r["item"])), label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-    return cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes()  # small report, once
+    # level 3: on the noisy realistic frames level 9 takes ~20x the time (0.3 s an image) for ~17% fewer bytes
+    return cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])[1].tobytes()
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
