@@ -16,6 +16,13 @@ each dataset:
                     commit before the change), loaded in this process under its own module objects.
 Image decoding and the surface PNG encoding are included (the artifacts carry images encoded).
 --transcription also times segmentation=colour against image_path=reference and prints their food-origin agreement.
+
+    python benchmarks/bench_vision.py --accuracy RAW_DIR [--set PARAM=VALUE ...]
+
+instead measures first_frame against a synthetic ground truth (RAW_DIR/ground_truth/foods.csv; e.g. the paper-size
+realistic set: `acqlib synth DIR --size paper`): per trial ingest -> first_frame -> smooth -> segment_time ->
+segment_food, then every truth piece matched to its nearest food frame: pieces found (one frame each, nothing else
+reported), origin error, yaw error (mod pi), and whether the target at contact is the truth's target.
 """
 from __future__ import annotations
 
@@ -78,14 +85,60 @@ def frames_of(t, items):
                             {})["food_frames"]
 
 
+def accuracy(raw_dir: Path, params: dict) -> pd.DataFrame:
+    from stages import segment_time, smooth
+    truth = pd.read_csv(Path(raw_dir) / "ground_truth" / "foods.csv")
+    rows = []
+    for source in raw.discover(raw_dir):
+        t = ingest.run(raw.read(source), dict(ingest.STAGE["params"]))
+        if not len(t.get("trials", [])):
+            continue
+        tid = t["trials"]["trial_id"].iloc[0]
+        a = first_frame.run(t, params)
+        t["surfaces"] = a["surfaces"]
+        t["smoothed_poses"] = smooth.run(t, dict(smooth.STAGE["params"]))["smoothed_poses"]
+        t["segments"] = segment_time.run(t, dict(segment_time.STAGE["params"]))["segments"]
+        ff = segment_food.run({"static_transforms": t["static_transforms"], "food_items": a["food_items"],
+                               "segments": t["segments"], "smoothed_poses": t["smoothed_poses"]}, {})["food_frames"]
+        want = truth[truth.trial_id == tid]
+        row = {"trial_id": tid, "pieces": len(want), "found": len(ff)}
+        if len(ff) and len(want):
+            d = np.linalg.norm(want[["x", "y", "z"]].to_numpy()[:, None] - ff[["x", "y", "z"]].to_numpy()[None], axis=2)
+            j = d.argmin(1)
+            dy = (want["yaw"].to_numpy() - ff["rz"].to_numpy()[j]) % np.pi
+            tgt = want["is_target"].to_numpy()
+            row.update(one_each=len(set(j)) == len(want), max_origin_mm=1e3 * d.min(1).max(),
+                       max_yaw_deg=float(np.degrees(np.minimum(dy, np.pi - dy)).max()),
+                       target_ok=bool(ff["is_target"].to_numpy()[j][tgt].any()) and d.min(1)[tgt].max() < 0.005)
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    n = len(df)
+    every = (df.found == df.pieces) & df.get("one_each", False)
+    print(f"{n} trials: every piece found, nothing else: {int(every.sum())}; all origins within 5 mm: "
+          f"{int((df.max_origin_mm < 5).sum())} (median of the per-trial max {df.max_origin_mm.median():.2f} mm); "
+          f"all yaws within 5 deg: {int((df.max_yaw_deg < 5).sum())} (largest {df.max_yaw_deg.max():.1f} deg); "
+          f"target right at contact: {int(df.target_ok.sum())} ({100 * df.target_ok.mean():.1f}%)")
+    bad = df[~every | (df.max_origin_mm >= 5) | (df.max_yaw_deg >= 5) | ~df.target_ok.astype(bool)]
+    if len(bad):
+        with pd.option_context("display.width", 160, "display.float_format", "{:.2f}".format):
+            print(bad.to_string(index=False))
+    return df
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--accuracy", type=Path, metavar="RAW_DIR", help="measure against RAW_DIR's ground truth")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="PARAM=VALUE",
+                    help="first_frame parameter for --accuracy (a JSON value, e.g. valley_depth=12)")
     ap.add_argument("--raw", action="append", default=[], metavar="NAME=DIR", help="a dataset to time on")
     ap.add_argument("--baseline-repo", type=Path, help="checkout whose first_frame is 'before'")
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--repeat", type=int, default=3, help="repeats per trial (the minimum is kept)")
     ap.add_argument("--transcription", action="store_true", help="also time the slow reference transcription")
     args = ap.parse_args(argv)
+    if args.accuracy:
+        import json
+        return accuracy(args.accuracy, {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sets)})
     cv2.setNumThreads(1)  # single-threaded: CPU time then measures the work, not the thread count
     variants = {"after": (first_frame, {}), "after colour": (first_frame, {"segmentation": "colour", "plane": "lsq"})}
     if args.baseline_repo:
