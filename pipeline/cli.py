@@ -157,7 +157,8 @@ def _synth_progress():
 
 def cmd_synth(args) -> int:
     from pipeline.synth import synthesize
-    summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format, progress=_synth_progress())
+    summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format, scene=args.scene,
+                         progress=_synth_progress())
     print(f"wrote {summary.get('trials', '?')} synthetic trials to {args.dir} ({args.format})")
     return 0
 
@@ -203,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
     p.add_argument("--format", choices=["csv", "mcap"], default="csv",
                    help="csv: the published CSV/PNG/JPG layout; mcap: one ROS 2 MCAP file per trial")
+    p.add_argument("--scene", choices=["realistic", "clean"], default="realistic",
+                   help="realistic (default): first frames with depth holes, a hand, the marker fork, tape, a mat, "
+                        "touching pieces, poses at ~110 Hz; clean: the plain plate scene at ~50 Hz")
     p.set_defaults(func=cmd_synth)
     return parser
 

@@ -1,31 +1,42 @@
 """First frame: everything read from a trial's first RGB-D frame, in one pass (extraction.md, "Surface and plate",
 "Food frame"). Each image is decoded once; the stages after this one work on numbers.
 
-Surface (artifact `surfaces`): the plate is the largest Hough circle below row 60; the table is the least-squares
-plane over the ring r..r+50 px around it (after a 6x6 open/close and 2-sigma outlier removal); the surface depth is
-the first depth image clipped to that plane (zeros kept as "no reading"), then a 2x2 open/close. A trial without a
-plate circle or table depth gets an exclusion (no_plate, no_table) and no surfaces row.
+Surface (artifact `surfaces`): the plate is the largest Hough circle below row 60 (the released script's rule); the
+table plane depth = a*u + b*v + c is fitted over the ring r..r+50 px around it:
+- plane "ransac" (default): scikit-learn's RANSAC (3 mm residual, seeded) on the valid ring pixels, refined by least
+  squares on its inliers, so a hand on the rim, the fork, tape or depth holes in the ring do not tilt it;
+- plane "lsq": the released script's 6x6 open/close and 2-sigma outlier removal, then least squares.
+The surface depth is the first depth image clipped to that plane (zeros kept as "no reading"), then a 2x2 open/close.
+A trial without a plate circle or table depth gets an exclusion (no_plate, no_table) and no surfaces row.
 
 Food items (artifact `food_items`, in the camera's optical frame; segment_food puts them in the world):
-- masks "none": the released script's colour pipeline (stages.common.vision): background removal (crop x >= 160,
-  y >= 60, inpaint cable and glare, k-means k = 3, blue plate hull, paint outside blue), then food items (inpaint
-  glare, k-means k = 3, or 4 for broccoli and jello, blue out, Canny 100/300 edges removed, contours whose min-area
-  rectangle is 500..50000 px^2, fitted ellipses with the centre in the image);
+- segmentation "robust" (default; stages.common.vision.plate_items): inside the plate circle, pixels that are neither
+  plate blue nor glare; regions reaching the circle's edge (a hand, tape, a utensil across the rim) are dropped, so
+  nothing on the hand, fork, tape or napkin is reported; touching pieces are split by OpenCV's watershed from separate
+  cores (a thin valley of "foodness" between them, else the distance transform of a clearly non-convex region);
+  the released script's min-area-rectangle bounds and ellipse fit;
+- segmentation "colour": the released script's colour pipeline (background removal: crop x >= 160, y >= 60, inpaint
+  cable and glare, k-means k = 3, blue plate hull, paint outside blue; then inpaint glare, k-means k = 3, or 4 for
+  broccoli and jello, blue out, Canny 100/300 edges removed, contours whose min-area rectangle is 500..50000 px^2,
+  fitted ellipses with the centre in the image);
 - masks "external": the optional input table `instance_masks` (trial_id, png: uint16 label image, 0 = background)
-  replaces the colour segmentation; each label is one item (its largest outer contour, no area filter).
+  replaces the segmentation; each label is one item (its largest outer contour, no area filter).
 Each item, as the reference's get_food_origin_frames:
     (u, v) the ellipse centre, truncated to a pixel as the reference does for the depth look-up and back-projection;
-    z (m) at that pixel from the table plane (depth "plane"), or seed 002's mean of the non-zero depth pixels in a
-      (2 depth_window + 1)^2 window (depth "mean_valid": the food's top, not the table);
+    z (m) at that pixel from the table plane (depth "plane": never missing, so an item is never dropped for a hole in
+      the depth around it), or seed 002's mean of the non-zero depth pixels in a (2 depth_window + 1)^2 window
+      (depth "mean_valid"; with no reading there, the item's own valid pixels, else the plane);
     cam_x = (u - cx) z / fx, cam_y = (v - cy) z / fy, cam_z = z;
     angle: the ellipse angle if its (metric) width > height, else + 90 deg; below pi, + pi (toward the top of the
       image, where the participant sat). Orientation "pca" (seed 002) takes the major axis of the item mask's pixel
       covariance instead (and its centroid as (u, v)), with the same pi rule;
-    radius_major / radius_minor = the ellipse half axes * z / f; height = (z - first depth at the pixel) / 2
-      (NaN where the depth has no reading).
+    radius_major / radius_minor = the ellipse half axes * z / f; height = (table depth at the centre - the median of
+      the item's own valid depth pixels) / 2 (its mask eroded 2 px; NaN when it has none). image_path "reference"
+      keeps the released script's height, (z - first depth at the centre pixel) / 2.
 No item at all: the plate circle as one item (method "plate", the reference's fallback ellipse ((u, v), (r, r), 0)).
 No item and no plate: excluded (no_food_no_plate). Without a plate the items use a plane fitted to the whole depth.
-Items are numbered by image position (v, then u).
+Items are numbered by image position (v, then u). image_path "reference" runs the released script's image steps as a
+slow, exact transcription (colour segmentation, lsq plane), for agreement and speed checks.
 
 Deviation from the released script, on purpose: it fits the table plane in the row-60-cropped image's coordinates but
 evaluates it in full-image coordinates (a bias of 60 * b mm); here the plane is fitted and used in full-image pixels.
@@ -51,7 +62,11 @@ STAGE = {
         "depth": "plane",           # "plane" | "mean_valid"
         "depth_window": 5,          # px, half-size of the mean_valid window
         "masks": "none",            # "none" | "external"
-        "image_path": "fast",       # "fast" | "reference" (the slow transcription, for agreement and speed checks)
+        "segmentation": "robust",   # "robust" (plate-circle segmentation, clutter dropped, touching pieces split)
+                                    # | "colour" (the released script's k-means colour pipeline)
+        "plane": "ransac",          # "ransac" | "lsq" (the released script's open/close + 2-sigma least squares)
+        "image_path": "fast",       # "fast" | "reference": the released script's image steps as a slow, exact
+                                    # transcription (colour segmentation, lsq plane), for agreement and speed checks
     },
     "per_trial": True,
     "trials_from": "images",
@@ -91,7 +106,10 @@ def _surface(tid, rgb, depth, files, p):
         return None, None, None, exclusion(
             tid, "no_plate", "no Hough circle of plate radius in the first image", file=files[0],
             threshold=f"r in [{p['hough_min_radius']}, {p['hough_max_radius']}] px")
-    plane = vision.fit_table_plane(depth, plate, p, fast=p["image_path"] != "reference")
+    if _reference(p) or p["plane"] == "lsq":
+        plane = vision.fit_table_plane(depth, plate, p, fast=not _reference(p))
+    else:
+        plane = vision.fit_table_plane_ransac(depth, plate, p)
     if plane is None:
         return None, plate, None, exclusion(tid, "no_table", "no valid depth in the ring around the plate",
                                             file=files[1], value=str(plate))
@@ -101,12 +119,18 @@ def _surface(tid, rgb, depth, files, p):
     return row, plate, plane, None
 
 
-def _items(tid, rgb, food, masks, p):
+def _reference(p) -> bool:
+    return p["image_path"] == "reference"
+
+
+def _items(tid, rgb, food, masks, plate, p):
     """[((u, v), (w, h), angle_deg, contour or None)] and the method's source name."""
     if p["masks"] == "external":
         labels = vision.decode_png(masks.iloc[0]["png"], cv2.IMREAD_ANYDEPTH) if len(masks) else None
         ok = labels is not None and labels.shape == rgb.shape[:2]
         return (_items_from_labels(labels, rgb.shape) if ok else []), "external"
+    if p["segmentation"] == "robust" and not _reference(p):
+        return (vision.plate_items(rgb, plate, p) if plate is not None else []), "robust"
     hard = any(h in food for h in p["hard_foods"])
     k = int(p["food_k_hard"] if hard else p["food_k"])
     return vision.food_ellipses(rgb, k, p, fast=p["image_path"] != "reference"), "colour"
@@ -124,20 +148,28 @@ def _item_rows(tid, items, method, depth, plane, cam, p):
         ui, vi = int(u), int(v)  # the reference's pixel for the depth look-up and back-projection
         if not (0 <= ui < w and 0 <= vi < h):
             continue
+        z_table = (plane[0] * ui + plane[1] * vi + plane[2]) / 1000.0 if plane is not None else float("nan")
+        z = z_table
         if p["depth"] == "mean_valid":
             z = vision.mean_valid_depth(depth, ui, vi, int(p["depth_window"])) / 1000.0
-        else:
-            z = (plane[0] * ui + plane[1] * vi + plane[2]) / 1000.0
+            if not np.isfinite(z) and contour is not None:   # no reading around the centre: the item's own pixels
+                z = z_table - 2 * vision.item_height(depth, contour, z_table * 1000.0, p)
+            if not np.isfinite(z):
+                z = z_table
         if not np.isfinite(z) or z <= 0:
             continue
         size_w, size_h = ew * z / fx, eh * z / fy
         # a_pca is in [0, pi): the same +pi rule as the ellipse angle's
         rot = a_pca + np.pi if use_pca else vision.major_axis_angle(size_w, size_h, ang)
-        food_depth = depth[vi, ui] / 1000.0
+        if contour is not None and not _reference(p) and np.isfinite(z_table):
+            height = vision.item_height(depth, contour, z_table * 1000.0, p)   # from the item's own valid pixels
+        else:   # the released script's: half of (plane - depth at the centre pixel)
+            food_depth = depth[vi, ui] / 1000.0
+            height = (z - food_depth) / 2 if food_depth > 0 else np.nan
         rows.append({"trial_id": tid, "u": u, "v": v, "angle": float(rot),
                      "cam_x": (ui - cx) * z / fx, "cam_y": (vi - cy) * z / fy, "cam_z": z,
                      "radius_major": max(size_w, size_h) / 2, "radius_minor": min(size_w, size_h) / 2,
-                     "height": (z - food_depth) / 2 if food_depth > 0 else np.nan, "method": method})
+                     "height": height, "method": method})
     rows.sort(key=lambda r: (r["v"], r["u"]))  # stable item numbering: by image position
     for i, r in enumerate(rows):
         r["item"] = i
@@ -164,7 +196,7 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
     if camera.empty:
         return surface, [], excl + [exclusion(tid, "no_camera", "no camera intrinsics", file=trial_file(trial))]
     food = " ".join(str(trials.iloc[0].get(c, "")) for c in ("food", "food_raw")) if len(trials) else ""
-    items, source = _items(tid, rgb, food, masks, p)
+    items, source = _items(tid, rgb, food, masks, plate, p)
     method = f"{source}+{p['orientation']}"
     if not items:
         if plate is None:
@@ -173,7 +205,8 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
                                                   file=files[0])]
         items, method = [((plate[0], plate[1]), (plate[2], plate[2]), 0.0, None)], "plate"
     if plane is None:
-        plane = vision.fit_table_plane(depth, None, p)
+        plane = (vision.fit_table_plane(depth, None, p) if _reference(p) or p["plane"] == "lsq"
+                 else vision.fit_table_plane_ransac(depth, None, p))
     if plane is None and p["depth"] == "plane":
         return surface, [], excl + [exclusion(tid, "no_table", "no valid depth to fit the table plane",
                                               file=files[1])]
@@ -184,7 +217,7 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
 
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     parts = {n: by_trial(tables.get(n)) for n in ("images", "camera", "trials", "instance_masks")}
     none = pd.DataFrame()
     surfaces, items, excl = [], [], []
