@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from pipeline.runner import RunConfig, Runner
-from pipeline.synth import synthesize
+from stages.common.synth import synthesize
 
 
 def dataset(base: Path, size: str, fmt: str) -> Path:

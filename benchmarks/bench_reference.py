@@ -150,7 +150,8 @@ def acqlib_run(raw: Path, work: Path, sets: list[str]) -> dict:
 
 def acqlib_per_trial(raw: Path, data: Path, sets: list[str]) -> pd.DataFrame:
     """Each extraction stage's run() on one trial's slice of the stored tables, and ingest per trial."""
-    from pipeline import catalog, raw as rawmod
+    from pipeline import catalog
+    from stages.common import raw as rawmod
     from pipeline.runner import RunConfig, Runner, parse_override
     overrides: dict = {}
     for kv in sets:

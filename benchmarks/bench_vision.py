@@ -39,7 +39,7 @@ import pandas as pd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import raw  # noqa: E402
+from stages.common import raw  # noqa: E402
 from stages import first_frame, ingest, segment_food  # noqa: E402
 
 
@@ -159,7 +159,7 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         sets = dict(kv.split("=", 1) for kv in args.raw)
         if not sets:
-            from pipeline.synth import synthesize
+            from stages.common.synth import synthesize
             for scene in ("clean", "realistic"):
                 sets[scene] = Path(tmp) / scene
                 synthesize(sets[scene], size="default", seed=0, scene=scene, limit=args.trials)

@@ -11,7 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from pipeline import workspace
+from pipeline import graph, workspace
 from pipeline.catalog import CatalogError
 from pipeline.runner import RunConfig, Runner, UsageError, parse_override
 from pipeline.stage import StageError
@@ -67,7 +67,7 @@ def _ensure_raw(cfg: RunConfig, explicit_raw: bool) -> None:
         return
     if cfg.raw.is_dir() and any(cfg.raw.iterdir()):
         return
-    from pipeline.synth import synthesize
+    synthesize = graph.hook("synthesize")
     print(f"{cfg.raw} is empty: synthesising the default dataset there (acqlib synth {cfg.raw})")
     summary = synthesize(cfg.raw, progress=_synth_progress())
     print(f"  wrote {summary.get('trials', '?')} trials")
@@ -108,7 +108,6 @@ def cmd_status(args) -> int:
 
 
 def cmd_dag(args) -> int:
-    from pipeline import graph
     overrides: dict = {}
     for text in args.overrides:
         stage, param, value = parse_override(text)
@@ -156,7 +155,7 @@ def _synth_progress():
 
 
 def cmd_synth(args) -> int:
-    from pipeline.synth import synthesize
+    synthesize = graph.hook("synthesize")
     summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format, scene=args.scene,
                          progress=_synth_progress())
     print(f"wrote {summary.get('trials', '?')} synthetic trials to {args.dir} ({args.format})")

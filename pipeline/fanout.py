@@ -100,7 +100,8 @@ def run_chunk(item):
 
 def run_sources(item):
     """One ingest task: read each raw source (a trial on disk) and run the stage on its raw tables."""
-    from pipeline import raw
+    from pipeline import graph
+    raw = graph.hook("raw")
     module, name, sources, params = item
     run = importlib.import_module(module).run
     with threadpool_limits(1):  # as in run_chunk

@@ -70,5 +70,20 @@ def shared_declarations(package: str = STAGE_PACKAGE) -> dict:
     return dict(getattr(importlib.import_module(package), "SHARED", {}))
 
 
+def hook(name: str, package: str = STAGE_PACKAGE):
+    """The domain object the stage package names for `name` in its ENGINE_HOOKS ("module" or "module:attribute")."""
+    hooks = getattr(importlib.import_module(package), "ENGINE_HOOKS", {})
+    if name not in hooks:
+        raise StageDeclarationError(f"the stage package {package!r} declares no {name!r} in ENGINE_HOOKS")
+    module, _, attr = hooks[name].partition(":")
+    mod = importlib.import_module(module)
+    return getattr(mod, attr) if attr else mod
+
+
+def hook_module(name: str, package: str = STAGE_PACKAGE) -> str:
+    hooks = getattr(importlib.import_module(package), "ENGINE_HOOKS", {})
+    return hooks.get(name, "").partition(":")[0]
+
+
 def producers(stages: list[Stage]) -> dict[str, Stage]:
     return {out: st for st in stages for out in st.outputs}

@@ -59,8 +59,7 @@ class RunConfig:
             if self.workspace is not None:
                 self.manual_exclusions = Path(self.workspace) / "manifests" / "manual_exclusions.csv"
             else:  # fully explicit paths outside a workspace: the list shipped with the paper's data
-                from stages import reference
-                self.manual_exclusions = reference.path("manual_exclusions.csv")
+                self.manual_exclusions = graph.hook("manual_exclusions")()
         self.data = Path(self.data)
         self.raw = Path(self.raw) if self.raw else self.data / "raw"
         self.reports, self.manifests = Path(self.reports), Path(self.manifests)
@@ -143,8 +142,8 @@ class Sources:
     def hash(self, name: str) -> str:
         if name not in self._hash:
             cfg = self.cfg
-            if name == "raw":  # exactly what discovery and the readers look at (pipeline.raw.input_files)
-                from pipeline import raw
+            if name == "raw":  # exactly what discovery and the readers look at (stages.common.raw.input_files)
+                raw = graph.hook("raw")
                 self._hash[name] = (_hash_tree(cfg.raw, self.cache, raw.input_files(cfg.raw))
                                     if cfg.raw.is_dir() else "missing")
             elif name == "manual_exclusions":
@@ -176,7 +175,7 @@ class Sources:
                     rows.append({"trial_id": str(rel), "png": p.read_bytes()})
             return pd.DataFrame(rows, columns=["trial_id", "png"])
         if name == "schema_points":
-            from stages.common.schema import from_paper_csv
+            from_paper_csv = graph.hook("schema_csv")
             return from_paper_csv(pd.read_csv(cfg.schema_csv))
         raise KeyError(name)
 
@@ -362,7 +361,7 @@ class Runner:
         """(results, keys, tasks): one result per task (a chunk of keys), in key order."""
         params = self.params(stage)
         if "raw" in stage.inputs:
-            from pipeline import raw
+            raw = graph.hook("raw")
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
             chunks = self._chunks(raw.discover(self.cfg.raw))
@@ -437,7 +436,7 @@ class Runner:
         planned = self.plan(targets)
         inputs = {i for s in planned for i in s.inputs}
         if "raw" in inputs:
-            from pipeline import raw
+            raw = graph.hook("raw")
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
             if not any(s["source"] != "unrecognised" for s in raw.discover(self.cfg.raw)):

@@ -215,14 +215,16 @@ class Stage:
 
     def code_hash(self) -> str:
         """Hash of the stage's code: its module, every project module it uses (transitively), the data files next to
-        those modules (*.toml, *.json, *.csv), and for a stage reading "raw" the readers in pipeline.raw."""
+        those modules (*.toml, *.json, *.csv), and for a stage reading "raw" the raw readers (the stage package's
+        "raw" hook and its modules), and the versions of the libraries that decide its numbers."""
         names = _project_modules(sys.modules[self.module])
         if "raw" in self.inputs:
-            import pipeline.raw as raw_pkg
-            for info in pkgutil.iter_modules(raw_pkg.__path__, "pipeline.raw."):
+            from pipeline import graph
+            raw_pkg = graph.hook("raw")
+            for info in pkgutil.iter_modules(raw_pkg.__path__, f"{raw_pkg.__name__}."):
                 importlib.import_module(info.name)
                 names.add(info.name)
-            names.add("pipeline.raw")
+            names.add(raw_pkg.__name__)
         h = hashlib.sha256()
         data_files = set()
         for name in sorted(names):

@@ -56,7 +56,7 @@ def require(start: Path | None = None, what: str = "this command") -> Path:
 def init(root: Path) -> list[Path]:
     """Make `root` a workspace: the marker, data/, manifests/ with the paper's manual exclusion list, reports/.
     Existing files are never overwritten. Returns the paths created."""
-    from stages import reference  # the packaged paper data (domain data the engine only copies)
+    from pipeline import graph
     root = Path(root)
     created = []
     root.mkdir(parents=True, exist_ok=True)
@@ -70,6 +70,6 @@ def init(root: Path) -> list[Path]:
         created.append(marker)
     manual = root / "manifests" / "manual_exclusions.csv"
     if not manual.exists():
-        shutil.copyfile(reference.path("manual_exclusions.csv"), manual)
+        shutil.copyfile(graph.hook("manual_exclusions")(), manual)  # the paper's list, shipped with its data
         created.append(manual)
     return created

@@ -23,3 +23,16 @@ SHARED = {
     "robot_torque": {"default": 4.0, "doc": "approach and extraction torque thresholds of every medoid (N*m)"},
     "robot_ext_force": {"default": 50.0, "doc": "extraction force threshold of every medoid (N)"},
 }
+
+# What the engine (pipeline/) takes from the domain, named as strings, so that pipeline/ imports nothing from stages/
+# (an import-linter contract checks it). "module" or "module:attribute".
+ENGINE_HOOKS = {
+    # the "raw" source: discover(dir) -> trials on disk, input_files(dir) -> what they read, read(source, params)
+    "raw": "stages.common.raw",
+    # `--schema-csv`: a paper-format CSV -> the schema_points table
+    "schema_csv": "stages.common.schema:from_paper_csv",
+    # the manual exclusion list shipped with the paper's data (workspaces start from a copy)
+    "manual_exclusions": "stages.reference:manual_exclusions_file",
+    # `acqlib synth`
+    "synthesize": "stages.common.synth:synthesize",
+}

@@ -218,6 +218,7 @@ def first_frame_of_trial(tid, images, camera, trials, masks, p):
 
 def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame]:
     p = params
+    vision.single_threaded()  # k-means draws from thread-local RNGs: the thread count must not vary
     parts = {n: by_trial(tables.get(n)) for n in ("images", "camera", "trials", "instance_masks")}
     none = pd.DataFrame()
     surfaces, items, excl = [], [], []

@@ -1,4 +1,4 @@
-"""Ingest: one trial's raw tables (from pipeline.raw, either layout) -> validated Parquet-ready tables.
+"""Ingest: one trial's raw tables (from stages.common.raw, either layout) -> validated Parquet-ready tables.
 
 Readers only parse; this stage decides. A trial with any fatal problem is excluded with the file, the rule and the value;
 otherwise its poses are turned into the robot's fork-tip convention and every table gets the trial key. Every
@@ -9,7 +9,7 @@ offending value.
 Rules, in order (the first that fires is the trial's one exclusion row):
   duplicate_trial       a second recording of a kept (participant, food, trial); value: the kept copy's file
   (reader rules)        unrecognised_layout, not_regular_file, missing_file, bad_header (naming the column), ...
-                        (pipeline/raw/csv_layout.py, mcap_layout.py)
+                        (stages/common/raw/csv_layout.py, mcap_layout.py)
   nan_value, non_finite a NaN / an infinite sample in poses or wrenches
   repeated_timestamp    two consecutive samples with the same time but different values (which one is right is not
                         knowable). Consecutive samples repeated exactly (same time, same values: a row written twice)
@@ -49,7 +49,7 @@ STAGE = {
     "inputs": ["raw"],
     "outputs": ["trials", "poses", "wrenches", "static_transforms", "camera", "images", "image_index"],
     "params": {
-        "topics": {},  # MCAP topic mapping overrides (defaults: pipeline/raw/topics.toml)
+        "topics": {},  # MCAP topic mapping overrides (defaults: stages/common/raw/topics.toml)
         # physical ranges: a sample outside them excludes the trial (see the module docstring for the defaults)
         "max_force_n": 1000.0,            # |F| per wrench sample (F/T sensor range)
         "max_torque_nm": 10.0,            # |tau| per wrench sample

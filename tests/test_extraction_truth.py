@@ -1,6 +1,6 @@
 """Extraction against the synthetic ground truth, over the whole seeded default dataset (30 trials, seed 0).
 
-The truth (pipeline/synth/truth.py) is the documented rules applied to the noise-free recording and its noise-free
+The truth (stages/common/synth/truth.py) is the documented rules applied to the noise-free recording and its noise-free
 depth image; the pipeline sees 1 mm / 0.5 deg pose noise and the rendered, noisy depth image. So the tolerances below
 are those of the rules under noise, stated per test; `test_extraction_units.py` shows separately that the vectorised
 rules reproduce a per-sample transcription of the reference script exactly on the same input.

@@ -23,7 +23,8 @@ import pandas as pd
 import pytest
 
 from conftest import copy_trials
-from pipeline import catalog, cli, raw, store
+from pipeline import catalog, cli, store
+from stages.common import raw
 from pipeline.runner import RunConfig, Runner
 
 TABLES = ["trials", "poses", "wrenches", "static_transforms", "camera", "images", "image_index", "smoothed_poses",
@@ -164,7 +165,7 @@ def damaged(synth_raw, tmp_path_factory):
     for f in (rawdir / sub).glob(f"{trial}_*.csv"):
         shutil.copy(f, other / f.name)
     shutil.copytree(rawdir / sub / trial, other / trial)
-    from pipeline.synth import generate_trials, mcap_writer
+    from stages.common.synth import generate_trials, mcap_writer
     camera, trials = generate_trials("default", seed=0, limit=1)
     first = next(trials)
     assert first.trial_id == dup
@@ -296,7 +297,7 @@ def test_every_exclusion_row_names_an_existing_file_and_a_readable_value(damaged
 
 # ---------------------------------------------------------------------------------------- reports (class 7)
 def test_names_with_nul_and_250_characters_do_not_crash_the_extraction_report(synth_raw, tmp_path):
-    from pipeline.synth import generate_trials, mcap_writer
+    from stages.common.synth import generate_trials, mcap_writer
     rawdir = tmp_path / "raw"
     copy_trials(synth_raw, rawdir, n=2)
     camera, trials = generate_trials("default", seed=0, limit=3)

@@ -20,8 +20,8 @@ TABLES = ["trials", "poses", "wrenches", "static_transforms", "camera", "images"
 
 
 def ingest_dir(raw_dir) -> dict[str, pd.DataFrame]:
-    """Every trial of a raw dir through pipeline.raw + stages.ingest, tables concatenated."""
-    from pipeline import raw
+    """Every trial of a raw dir through stages.common.raw + stages.ingest, tables concatenated."""
+    from stages.common import raw
     from stages import ingest
     parts: dict[str, list] = {n: [] for n in TABLES}
     for source in raw.discover(raw_dir):

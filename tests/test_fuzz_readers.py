@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from conftest import copy_trials, run_stage
-from pipeline import raw
+from stages.common import raw
 from stages import ingest
 
 PARAMS = dict(ingest.STAGE["params"])
@@ -135,7 +135,7 @@ def test_csv_reader_fuzz_large_budget(csv_trial, target, op):
 @pytest.fixture(scope="module")
 def mcap_bytes(tmp_path_factory):
     from test_mcap import CAM, make_trial
-    from pipeline.synth.mcap_writer import write_trial
+    from stages.common.synth.mcap_writer import write_trial
     root = tmp_path_factory.mktemp("fuzz_mcap")
     path = write_trial(root, make_trial(n_pose=120, n_wrench=480, n_img=3), CAM, chunk_size=8 * 1024)
     return path.relative_to(root).as_posix(), path.read_bytes()

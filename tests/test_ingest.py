@@ -116,7 +116,7 @@ def test_a_run_where_every_trial_is_excluded_still_finishes(synth_raw, tmp_path)
 
 
 def test_zero_norm_quaternion_is_an_exclusion_not_a_crash(synth_raw, tmp_path):
-    from pipeline import raw
+    from stages.common import raw
     from stages import ingest
     copy_trials(synth_raw, tmp_path / "raw", n=1)
     source = raw.discover(tmp_path / "raw")[0]
@@ -130,8 +130,8 @@ def test_fast_and_careful_csv_paths_read_the_same_tables(synth_raw, tmp_path, mo
     """A clean CSV is parsed in one go straight to floats; anything unusual takes the careful cell-by-cell path that
     names the problem. On clean files (here also with CRLF line ends and spaces after commas) both give the same
     tables, value for value and dtype for dtype."""
-    from pipeline import raw
-    from pipeline.raw import csv_layout
+    from stages.common import raw
+    from stages.common.raw import csv_layout
     ids = copy_trials(synth_raw, tmp_path / "raw", n=2)
     sub, trial = ids[1].split("/")
     for f in (tmp_path / "raw" / sub).glob(f"{trial}_*.csv"):
@@ -160,7 +160,7 @@ def test_fast_and_careful_csv_paths_read_the_same_tables(synth_raw, tmp_path, mo
 
 def test_camera_intrinsics_edited_in_place_are_read_anew(synth_raw, tmp_path):
     """The intrinsics file is parsed once per content, not once per path: an edit of the same size is seen."""
-    from pipeline import raw
+    from stages.common import raw
     copy_trials(synth_raw, tmp_path / "raw", n=1)
     source = raw.discover(tmp_path / "raw")[0]
     cam = tmp_path / "raw" / "camera_intrinsics.csv"
@@ -179,7 +179,7 @@ def test_camera_intrinsics_edited_in_place_are_read_anew(synth_raw, tmp_path):
 
 
 def test_infinite_intrinsics_are_an_exclusion(synth_raw, tmp_path):
-    from pipeline import raw
+    from stages.common import raw
     from stages import ingest
     copy_trials(synth_raw, tmp_path / "raw", n=1)
     cam = tmp_path / "raw" / "camera_intrinsics.csv"
@@ -193,8 +193,8 @@ def test_infinite_intrinsics_are_an_exclusion(synth_raw, tmp_path):
 
 def test_discovery_looks_only_at_the_documented_places(synth_raw, tmp_path):
     """Issue 10: never an unbounded walk (`--raw /tmp` must not read other programs' MCAP files)."""
-    from pipeline import raw
-    from pipeline.raw import input_files
+    from stages.common import raw
+    from stages.common.raw import input_files
     rawdir = tmp_path / "raw"
     ids = copy_trials(synth_raw, rawdir, n=2)
     for rel in ("other_program/session/rec.mcap", "cache/x.mcap", "ground_truth/y.mcap", ".hidden/z.mcap"):

@@ -11,10 +11,10 @@ from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_ros2._dynamic import generate_dynamic
 
-from pipeline.raw import mcap_layout, ros2_msgdefs
-from pipeline.synth import mcap_writer
-from pipeline.synth.mcap_writer import jpeg_pixels, write_trial
-from pipeline.synth.model import Camera, SynthTrial
+from stages.common.raw import mcap_layout, ros2_msgdefs
+from stages.common.synth import mcap_writer
+from stages.common.synth.mcap_writer import jpeg_pixels, write_trial
+from stages.common.synth.model import Camera, SynthTrial
 from stages.common import frames
 from conftest import run_stage
 

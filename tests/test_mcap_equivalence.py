@@ -21,12 +21,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import raw
-from pipeline.raw import csv_layout, mcap_layout
+from stages.common import raw
+from stages.common.raw import csv_layout, mcap_layout
 from stages import ingest
 
-generate = pytest.importorskip("pipeline.synth.generate")
-from pipeline.synth import csv_writer, mcap_writer  # noqa: E402
+generate = pytest.importorskip("stages.common.synth.generate")
+from stages.common.synth import csv_writer, mcap_writer  # noqa: E402
 from conftest import run_stage
 
 N_TRIALS = 3

@@ -246,7 +246,7 @@ def test_synthetic_every_item_found(synth_frames):
 @pytest.mark.slow
 def test_synthetic_fast_agrees_with_reference_transcription(tmp_path):
     """The released script's colour pipeline (fast) against its slow transcription, on clean synthetic trials."""
-    from pipeline.synth import synthesize
+    from stages.common.synth import synthesize
     from test_first_frame import ingest_dir
     synthesize(tmp_path / "raw", seed=0, scene="clean", limit=19)
     tables = ingest_dir(tmp_path / "raw")

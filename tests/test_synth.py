@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from scipy.ndimage import median_filter
 
-from pipeline.synth import generate, synthesize
+from stages.common.synth import generate, synthesize
 from stages import reference
 from stages.common import frames, schema
 

@@ -21,7 +21,10 @@ import numpy as np
 
 # One OpenCV thread: k-means draws from thread-local RNGs, so a different thread count (a dask.distributed worker
 # sets OMP_NUM_THREADS=1, a local process does not) would change results. Parallelism comes from the per-trial fan-out.
-cv2.setNumThreads(1)
+def single_threaded() -> None:
+    """Called by the image stages when they run (not at import): one OpenCV thread for this process."""
+    if cv2.getNumThreads() != 1:
+        cv2.setNumThreads(1)
 
 # Documented defaults (RGB where colours); every stage exposes them as params.
 VISION_DEFAULTS = {

@@ -24,3 +24,7 @@ def path(name: str) -> Path:
     if not p.is_file():
         raise FileNotFoundError(f"reference file {p} is missing from this acqlib installation; reinstall acqlib")
     return p
+
+
+def manual_exclusions_file() -> Path:
+    return path("manual_exclusions.csv")

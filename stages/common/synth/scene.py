@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.synth.model import Camera
+from stages.common.synth.model import Camera
 from stages.common import frames
 
 TABLE_Y = 0.010            # table surface height (m)

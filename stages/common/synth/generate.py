@@ -45,8 +45,8 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from pipeline.synth import motion, scene, truth
-from pipeline.synth.model import Camera, SynthTrial
+from stages.common.synth import motion, scene, truth
+from stages.common.synth.model import Camera, SynthTrial
 from stages import reference
 from stages.common import frames, schema
 
@@ -347,13 +347,13 @@ def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
     scene: "realistic" (default: depth holes on the plate, a hand on the rim, the marker fork and its cable, tape,
     a mat, far background, a napkin, irregular touching chunks, poses at 110 Hz) or "clean" (the earlier scene, 50 Hz
     poses, byte-identical to what earlier versions wrote); pose_hz overrides the scene's pose rate."""
-    from pipeline.synth import csv_writer
+    from stages.common.synth import csv_writer
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if fmt not in ("csv", "mcap"):
         raise ValueError(f"unknown fmt {fmt!r} (csv | mcap)")
     if fmt == "mcap":
-        from pipeline.synth import mcap_writer
+        from stages.common.synth import mcap_writer
     tic = _time.perf_counter()
     cfg = scene_config(scene, pose_hz)
     cam, trials = generate_trials(size, seed, reference_csv, limit, cfg)

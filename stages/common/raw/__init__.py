@@ -165,7 +165,7 @@ def input_files(raw_dir) -> list[str]:
 
 def discover(raw_dir) -> list[dict]:
     """Every trial on disk (and every unrecognised entry), sorted by trial_id then source and path."""
-    from pipeline.raw import mcap_layout
+    from stages.common.raw import mcap_layout
     from stages.common.schema import normalise_food
     raw_dir = Path(raw_dir)
     layout = scan(raw_dir)
@@ -195,7 +195,7 @@ TRIAL_KEYS = ("trial_id", "participant", "food_raw", "trial", "source", "path", 
 
 
 def _empty_tables(source: dict, problems: list[dict]) -> dict[str, pd.DataFrame]:
-    from pipeline.raw.mcap_layout import COLS
+    from stages.common.raw.mcap_layout import COLS
     tables = {name: pd.DataFrame(columns=cols) for name, cols in COLS.items()}
     tables["raw_problems"] = pd.DataFrame(problems, columns=COLS["raw_problems"])
     return tables
@@ -209,9 +209,9 @@ def read(source: dict, params: dict | None = None):
         tables = _empty_tables(source, [])
     else:
         if source["source"] == "mcap":
-            from pipeline.raw import mcap_layout as layout
+            from stages.common.raw import mcap_layout as layout
         else:
-            from pipeline.raw import csv_layout as layout
+            from stages.common.raw import csv_layout as layout
         tables = layout.read(source, params or {})
     info = {k: source.get(k, "") for k in TRIAL_KEYS}
     tables["raw_trial"] = pd.DataFrame([info])

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.synth.model import Camera, SynthTrial
+from stages.common.synth.model import Camera, SynthTrial
 
 WRENCH_POSE_HEADER = [
     "Time (sec)", "Force X (N)", "Force Y (N)", "Force Z (N)", "Torque X (Nm)", "Torque Y (Nm)", "Torque Z (Nm)",

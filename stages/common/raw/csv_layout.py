@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from pipeline.raw import IMAGE_FILE, TRIAL_FILE, is_regular, not_regular_kind, scan  # noqa: F401
+from stages.common.raw import IMAGE_FILE, TRIAL_FILE, is_regular, not_regular_kind, scan  # noqa: F401
 from stages.common import frames
 
 WRENCH_POSE_HEADER = "Time (sec)"
@@ -48,7 +48,7 @@ POSE_COLS = ["x", "y", "z", "roll", "pitch", "yaw"]
 
 
 def discover(raw_dir: Path) -> list[dict]:
-    """Every trial of the CSV layout (see pipeline.raw.scan): an integer trial folder or per-trial CSV in a
+    """Every trial of the CSV layout (see stages.common.raw.scan): an integer trial folder or per-trial CSV in a
     subject{N}_{food} folder."""
     return scan(Path(raw_dir))["csv"]
 

@@ -3,7 +3,7 @@
 A schema's data is the type's own .msg text followed by every type it depends on, each section introduced by a line of
 80 "=" and a "MSG: pkg/Type" line (rosbag2's concatenated format). `MSG_TEXTS` holds the .msg texts of ROS 2 Humble
 (comments dropped, fields and defaults unchanged); `msgdef(name)` builds the concatenated text with its dependencies.
-Used by the MCAP writer (pipeline/synth/mcap_writer.py) and, for the image prefix, by the reader.
+Used by the MCAP writer (stages/common/synth/mcap_writer.py) and, for the image prefix, by the reader.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
 """Synthetic recordings: the published CSV/PNG/JPG layout (or MCAP) plus ground truth, see generate.py."""
-from pipeline.synth.generate import generate_trials, synthesize
+from stages.common.synth.generate import generate_trials, synthesize
 
 __all__ = ["generate_trials", "synthesize"]

@@ -1,7 +1,7 @@
-"""Reader for ROS 2 MCAP recordings: RAW/*.mcap and RAW/subject{N}_{food}/*.mcap (pipeline.raw.scan finds them), one
+"""Reader for ROS 2 MCAP recordings: RAW/*.mcap and RAW/subject{N}_{food}/*.mcap (stages.common.raw.scan finds them), one
 trial per file.
 
-Topics come from pipeline/raw/topics.toml, overridable by params["topics"]. Participant, food and trial come from the
+Topics come from stages/common/raw/topics.toml, overridable by params["topics"]. Participant, food and trial come from the
 metadata record "acqlib_trial" (keys participant, food, trial), else from the file name subject{N}_{food}/{trial}.mcap.
 
 Reading streams: the indexed reader (mcap.reader.make_reader, chunk CRCs validated) yields raw messages in log-time
@@ -43,8 +43,8 @@ from mcap.stream_reader import StreamReader
 from mcap_ros2._dynamic import generate_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
-from pipeline.raw import ros2_msgdefs
-from pipeline.raw.csv_layout import encode_png
+from stages.common.raw import ros2_msgdefs
+from stages.common.raw.csv_layout import encode_png
 
 TOPICS_FILE = Path(__file__).with_name("topics.toml")
 METADATA_NAME = "acqlib_trial"
@@ -104,7 +104,7 @@ def _metadata(path: Path) -> dict | None:
 def _identity(path: Path, rel: str) -> dict:
     """participant, food_raw, trial: from the metadata record, else the file name, else trial -1 (unidentified).
     A path that is not a regular file is never opened (a FIFO would block): its name alone identifies it."""
-    from pipeline.raw import is_regular
+    from stages.common.raw import is_regular
     meta = _metadata(path) if is_regular(path) else None
     try:
         if meta is not None:
@@ -121,7 +121,7 @@ def _identity(path: Path, rel: str) -> dict:
 
 
 def sources(raw_dir, rels: list[str]) -> list[dict]:
-    """One source per MCAP file (paths relative to raw_dir, as pipeline.raw.scan lists them)."""
+    """One source per MCAP file (paths relative to raw_dir, as stages.common.raw.scan lists them)."""
     raw_dir = Path(raw_dir).resolve()
     found = []
     for rel in rels:
@@ -136,8 +136,8 @@ def sources(raw_dir, rels: list[str]) -> list[dict]:
 
 
 def discover(raw_dir) -> list[dict]:
-    """The MCAP trials of raw_dir (the documented places only, see pipeline.raw.scan)."""
-    from pipeline.raw import scan
+    """The MCAP trials of raw_dir (the documented places only, see stages.common.raw.scan)."""
+    from stages.common.raw import scan
     return sources(raw_dir, scan(raw_dir)["mcap"])
 
 
@@ -416,7 +416,7 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     problems = _Problems()
     col = _Collector(tp, file, problems)
     tables = None
-    from pipeline.raw import is_regular, not_regular_kind
+    from stages.common.raw import is_regular, not_regular_kind
     try:
         if not is_regular(path):  # a FIFO would block open() forever
             raise _NotRegular(path)

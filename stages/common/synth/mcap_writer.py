@@ -28,9 +28,9 @@ import numpy as np
 from mcap.writer import CompressionType
 from mcap_ros2.writer import Writer
 
-from pipeline.raw import ros2_msgdefs
-from pipeline.synth import csv_writer
-from pipeline.synth.model import Camera, SynthTrial
+from stages.common.raw import ros2_msgdefs
+from stages.common.synth import csv_writer
+from stages.common.synth.model import Camera, SynthTrial
 from stages.common.frames import rotation_from_file_euler
 
 METADATA_NAME = "acqlib_trial"   # keys: participant, food, trial, trial_id (all strings)
@@ -88,7 +88,7 @@ def write_trial(path, trial: SynthTrial, camera: Camera, topics: dict | None = N
                 colour_encoding: str = "rgb8", jpeg_quality: int | None = JPEG_QUALITY,
                 chunk_size: int = 1024 * 1024, compression: str = "zstd") -> Path:
     """Write `trial` as one .mcap. `path` is the file (ending .mcap) or the raw dir (then subject{N}_{food}/{trial}.mcap
-    under it). `topics` overrides pipeline/raw/topics.toml; a topic set to None or "" is not recorded (a rig without
+    under it). `topics` overrides stages/common/raw/topics.toml; a topic set to None or "" is not recorded (a rig without
     that sensor). chunk_size: bytes of messages per chunk (the mcap default);
     compression: "zstd" (default), "lz4" or "none". Returns the file written."""
     path = Path(path)
