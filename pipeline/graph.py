@@ -22,6 +22,7 @@ STAGE_MODULES = [
     "stages.report_library",
     # simulated validation (Experiment 1)
     "stages.food_models",
+    "stages.rollout_plan",
     "stages.rollouts",
     "stages.coverage",
     "stages.report_validation",

@@ -1,8 +1,14 @@
 """Stage rollouts: every action of the library (plus baselines) on every food, in PyBullet (paper's Experiment 1).
 
-Fans out one task per food (partition_by "food"); each task has its own PyBullet client, settles particle foods
-once, and runs actions x trials. Trial k of a food is the same perturbed food instance for every action (seeded
-by seed, food and k), so results do not depend on the worker count or on which other foods run.
+Fans out over rollout_plan's keys, one (food, action) pair per call, `trials` rollouts each; a worker settles a
+particle food's pile once (executor.settled_pile). Trial k of a food is the same perturbed food instance for every
+action (seeded by seed, food and k), so results depend neither on the worker count nor on how pairs are grouped.
+
+contact_trace: the force/torque reading of the first trace_time (0.3 s) after the fork first touches the food, as the
+fork-mounted sensor reports it (tared, low-passed, in the utensil frame: +Z out of the tip, X across the tines),
+flattened row by row into one list per rollout: [t, fx, fy, fz, tx, ty, tz, t, fx, ...] with t in s since first
+contact (first sample t = 0), forces in N, torques in N*m about the tip, one row per simulation step; empty when
+the fork never touched the food. Reshape with np.reshape(trace, (-1, 7)).
 """
 from __future__ import annotations
 
@@ -12,57 +18,60 @@ from dataclasses import asdict
 import numpy as np
 import pandas as pd
 
-from stages.common import schema
 from stages.common.sim import executor
 
 _SIM = asdict(executor.SimParams())
 STAGE = {
     "name": "rollouts",
-    "inputs": ["actions", "food_models"],
+    "inputs": ["rollout_plan", "actions", "food_models"],
     "outputs": ["rollouts"],
-    "partition_by": "food",
-    "trials_from": "food_models",
+    "partition_by": "plan_key",
+    "trials_from": "rollout_plan",
     "params": {"trials": 3, "seed": 0, **_SIM},
 }
 
 PERTURBATION_COLUMNS = ["piece_dx", "piece_dy", "piece_yaw", "size_scale", "friction_scale", "frame_dx", "frame_dy",
                         "frame_dyaw"]
+TRACE_FIELDS = ["t", "fx", "fy", "fz", "tx", "ty", "tz"]
 COLUMNS = (["action", "kind", "food", "trial", "seed", "success", "failure", "mass_acquired_g", "item_mass_g",
             "peak_force", "peak_torque", "peak_plate_force", "threshold_phase", "cut_approach", "cut_grasp",
-            "cut_extraction", "sim_duration", "pierced", "broken"] + PERTURBATION_COLUMNS)
-NEEDED = [c for c in schema.SCHEMA_COLUMNS if c not in schema.TARGET_OFFSET + schema.APPROACH_ROTATION
-          and c not in ("Grasp_Force_Threshold", "Grasp_Torque_Threshold")]
+            "cut_extraction", "sim_duration", "pierced", "broken"] + PERTURBATION_COLUMNS + ["contact_trace"])
 
 
-def _valid_actions(actions: pd.DataFrame):
-    good, excl = [], []
-    for rec in actions.to_dict("records"):
-        bad = [c for c in NEEDED if c not in rec or not np.isfinite(pd.to_numeric(rec[c], errors="coerce"))]
-        if bad:
-            excl.append({"trial_id": str(rec.get("action", "")), "rule": "action_columns", "file": "",
-                         "value": np.nan, "threshold": np.nan, "reason": "missing or non-finite: " + ", ".join(bad)})
-        else:
-            good.append(rec)
-    return good, excl
+def _plan(tables, acts):
+    if "rollout_plan" in tables:
+        return tables["rollout_plan"].sort_values("plan_key")
+    # called directly (tests, benchmarks): every valid action on every food
+    return pd.DataFrame([{"plan_key": f"{f}/{i:03d}", "food": f, "action": a["action"], "action_order": i}
+                         for f in sorted(tables["food_models"]["food"]) for i, a in enumerate(acts)])
 
 
 def run(tables, params):
     prm = executor.params_from(params)
-    acts, excl = _valid_actions(tables["actions"])
+    acts, excl = executor.valid_actions(tables["actions"])
+    by_name = {a["action"]: a for a in acts}
     kinds = {a["action"]: a.get("kind", "") for a in acts}
+    models = {fm["food"]: json.loads(fm["params_json"]) for fm in tables["food_models"].to_dict("records")}
+    plan = _plan(tables, acts)
+    if "rollout_plan" in tables:
+        excl = []   # the plan stage reported the bad actions once
     rows = []
-    for fm in tables["food_models"].sort_values("food").to_dict("records"):
-        model = json.loads(fm["params_json"])
+    for key, food, action in plan[["plan_key", "food", "action"]].itertuples(index=False):
+        if food not in models or action not in by_name:
+            continue
         try:
-            rows += executor.run_food(fm["food"], model, acts, int(params["trials"]), int(params["seed"]), prm)
+            rows += executor.run_food(food, models[food], [by_name[action]], int(params["trials"]),
+                                      int(params["seed"]), prm)
         except Exception as e:  # a broken food model must not stop the grid
-            excl.append({"trial_id": fm["food"], "rule": "simulation", "file": "", "value": np.nan,
-                         "threshold": np.nan, "reason": f"{type(e).__name__}: {e}"})
+            excl.append({"trial_id": key, "rule": "simulation", "file": "", "value": np.nan,
+                         "threshold": np.nan, "reason": f"{food}, {action}: {type(e).__name__}: {e}"})
     df = pd.DataFrame(rows)
     if len(df):
         df["kind"] = df["action"].map(kinds)
         order = {a["action"]: i for i, a in enumerate(acts)}
-        df = df.assign(_o=df["action"].map(order)).sort_values(["food", "_o", "trial"]).drop(columns="_o")
+        df = df.assign(_o=df["action"].map(order)).sort_values(["food", "_o", "trial"], kind="stable").drop(
+            columns="_o")
+        df["contact_trace"] = [np.asarray(t, dtype=float).tolist() for t in df["contact_trace"]]
     out = {"rollouts": df.reindex(columns=COLUMNS).reset_index(drop=True)}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)

@@ -26,7 +26,7 @@ import zlib
 from dataclasses import dataclass, asdict
 
 import numpy as np
-import pybullet as p
+from stages.common.sim._pb import p
 
 from stages.common import frames, schema
 from stages.common.sim import foods as foods_mod
@@ -72,6 +72,19 @@ class SimParams:
     frame_yaw_noise: float = math.radians(10)  # error of the annotated major axis (uniform +-)
     particle_settle_time: float = 0.6
     release_margin: float = 0.002     # m: a grip lets go when no tine point is within this of the piece
+    trace_time: float = 0.3           # s of F/T reading kept after the fork's first contact with the food
+    # early end of the hold: once the scene is at rest (every food body slower than rest_speed m/s, no grip or bond
+    # near its limit) at rest_checks checks rest_check s apart, after at least min_hold s, the outcome is decided
+    rest_stop: bool = True
+    rest_speed: float = 0.002
+    rest_spin: float = 1.0
+    rest_check: float = 0.05
+    rest_checks: int = 4
+    min_hold: float = 0.5
+    # skip the approach's free-space part (utensil farther than skip_clearance m from food and plate)
+    approach_skip: bool = False
+    skip_clearance: float = 0.01
+    skip_every: int = 6
 
 
 def stable_seed(*parts) -> np.random.SeedSequence:
@@ -143,6 +156,10 @@ class _Trial:
         self.t = 0.0
         self.max_lifted = 0.0
         self.criterion_met_once = False
+        self.t_hold = 0.0
+        self.t_contact = None                # sim time of the fork's first contact with the food
+        self.trace: list[list[float]] = []   # (t since contact, fx, fy, fz, tx, ty, tz) in the fork frame
+        self.R_fork = np.eye(3)
 
     # --- driving and sensing -------------------------------------------------------------------------
     def command(self, T, q=None):
@@ -159,6 +176,10 @@ class _Trial:
         f, tq = float(np.linalg.norm(self.w[:3])), float(np.linalg.norm(self.w[3:]))
         self.peak_force, self.peak_torque = max(self.peak_force, f), max(self.peak_torque, tq)
         self._mechanisms()
+        if self.t_contact is not None and self.t - self.t_contact <= self.prm.trace_time + 1e-9:
+            # the reading as the fork-mounted sensor gives it: the tared wrench in the fork (tip) frame
+            R = self.R_fork
+            self.trace.append([self.t - self.t_contact, *(self.w[:3] @ R), *(self.w[3:] @ R)])
         return f, tq
 
     def _fork_pose(self):
@@ -168,11 +189,14 @@ class _Trial:
     def _mechanisms(self):
         cid, fork = self.cid, self.fork
         pf, Rf, qf, pf_t = self._fork_pose()
+        self.R_fork = Rf
         axis = Rf[:, 2]
         per_body: dict[int, list] = {}
         plate_force = 0.0
         for c in p.getContactPoints(bodyA=fork, physicsClientId=cid):
             b, link, n, fn = c[2], c[3], np.array(c[7]), c[9]
+            if self.t_contact is None and b in self.by_id:
+                self.t_contact = self.t
             if b in self.static:
                 plate_force += fn
             elif b in self.by_id and link >= 0 and b not in self.grips:
@@ -291,22 +315,98 @@ class _Trial:
         self.max_lifted = max(self.max_lifted, mass)
         self.criterion_met_once |= self.criterion(mass, flags)
 
+    def at_rest(self) -> bool:
+        """The outcome is decided with the utensil held still: every food body lies on the plate (touching it, slower
+        than 10 x rest_speed: it will not rise onto a still fork) or is still (below rest_speed and rest_spin), no
+        grip is near its limit (a grip slips only when its load reaches it) and no cohesion bond is near breaking."""
+        cid, v_max, w_max = self.cid, self.prm.rest_speed, self.prm.rest_spin
+        for b in self.food.bodies:
+            v, w = p.getBaseVelocity(b.id, physicsClientId=cid)
+            v2, w2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2], w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+            if v2 <= v_max * v_max and w2 <= w_max * w_max:
+                continue
+            if v2 <= 100.0 * v_max * v_max and any(p.getContactPoints(b.id, s, physicsClientId=cid)
+                                                   for s in self.static):
+                continue
+            return False
+        for g in self.grips.values():
+            f = p.getConstraintState(g["c"], physicsClientId=cid)[:3]
+            if g["cap"] <= 0 or max(abs(x) for x in f) >= 0.8 * g["cap"]:
+                return False
+        for c, _, strength in self.food.cohesion:
+            if c is not None and max(abs(x) for x in p.getConstraintState(c, physicsClientId=cid)[:3]) >= 0.8 * strength:
+                return False
+        return True
+
+
+def _food_still(tr: _Trial) -> bool:
+    v_max, w_max = tr.prm.rest_speed, tr.prm.rest_spin
+    for b in tr.food.bodies:
+        v, w = p.getBaseVelocity(b.id, physicsClientId=tr.cid)
+        if np.dot(v, v) > v_max * v_max or np.dot(w, w) > w_max * w_max:
+            return False
+    return True
+
+
+def _free_steps(tr: _Trial, approach: np.ndarray, line: np.ndarray, fr: np.ndarray, dt: float) -> int:
+    """Steps at the start of the approach in which the utensil is in free space (more than skip_clearance from the
+    food and the plate at the next check): they move only the utensil, so the utensil is put at the last of them,
+    moving at the commanded velocity, and the simulation goes on from there (its clock advanced by the skipped
+    time). Checked by placing the utensil along the path every skip_every steps, without stepping."""
+    cid, prm, fork = tr.cid, tr.prm, tr.fork
+    pos0, orn0 = p.getBasePositionAndOrientation(fork, physicsClientId=cid)
+    others = [b.id for b in tr.food.bodies] + sorted(tr.static)
+    every = max(1, int(prm.skip_every))
+    quats = frames.rotation_of(approach[::every]).as_quat().reshape(-1, 4)
+    free = 0
+    for j, (T, q) in enumerate(zip(approach[::every], quats)):
+        p.resetBasePositionAndOrientation(fork, T[:3, 3].tolist(), q.tolist(), physicsClientId=cid)
+        if any(p.getClosestPoints(fork, b, prm.skip_clearance, physicsClientId=cid) for b in others):
+            break
+        free = j * every
+    else:
+        free = max(0, len(approach) - every)
+    free = max(0, free - every)   # one check interval of margin
+    if free <= 0:
+        p.resetBasePositionAndOrientation(fork, pos0, orn0, physicsClientId=cid)
+        return 0
+    T, q = approach[free - 1], frames.rotation_of(approach[free - 1]).as_quat().reshape(4)
+    p.resetBasePositionAndOrientation(fork, T[:3, 3].tolist(), q.tolist(), physicsClientId=cid)
+    v = line * (fr[free] - fr[free - 1]) / dt
+    p.resetBaseVelocity(fork, v.tolist(), [0.0, 0.0, 0.0], physicsClientId=cid)
+    tr.command(T, q)
+    tr.t += free * dt
+    return free
+
+
+def build_scene(cid: int, food_name: str, model: dict, seed: int, prm: SimParams,
+                settled: np.ndarray | None = None, visual: bool = False):
+    """A fresh world with one perturbed food instance on the plate, as a rollout with this seed starts.
+
+    Returns (static bodies, Food, T_world_food: the annotated food frame, perturbation). Entry point for anything
+    that needs the scene of a rollout without running it (e.g. rendering a camera image before acting); particle
+    foods need their settled pile (settled_pile)."""
+    world.reset(cid, prm.time_step)
+    static = world.build_static(cid, visual=visual, plate_stiffness=prm.plate_stiffness)
+    particles = model["form"] == "particles"
+    if particles and settled is None:
+        raise ValueError(f"{food_name}: a particle food needs its settled pile (executor.settled_pile)")
+    rng = np.random.default_rng(stable_seed(seed))
+    pert = sample_perturbation(rng, prm, particles)
+    food = foods_mod.build_food(cid, food_name, model, (pert["piece_dx"], pert["piece_dy"], pert["piece_yaw"]),
+                                pert["size_scale"], pert["friction_scale"], settled=settled, visual=visual)
+    # the annotated food frame: centre of the footprint on the plate floor, +Z up, X along the major axis
+    yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
+    T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"], pert["piece_dy"] + pert["frame_dy"],
+                                           world.PLATE_TOP], frames.z_rotation(yaw_f))[0]
+    return static, food, T_world_food, pert
+
 
 def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, prm: SimParams,
               settled: np.ndarray | None = None, render_frames: bool = False, frame_size=(160, 120)) -> dict:
     """One rollout of `action` (a mapping with the schema columns and thresholds) on one food instance."""
     dt = prm.time_step
-    world.reset(cid, dt)
-    static = world.build_static(cid, visual=render_frames, plate_stiffness=prm.plate_stiffness)
-    particles = model["form"] == "particles"
-    rng = np.random.default_rng(stable_seed(seed))
-    pert = sample_perturbation(rng, prm, particles)
-    food = foods_mod.build_food(cid, food_name, model, (pert["piece_dx"], pert["piece_dy"], pert["piece_yaw"]),
-                                pert["size_scale"], pert["friction_scale"], settled=settled, visual=render_frames)
-    # the annotated food frame: centre of the footprint on the plate floor, +Z up, X along the major axis
-    yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
-    T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"], pert["piece_dy"] + pert["frame_dy"],
-                                           world.PLATE_TOP], frames.z_rotation(yaw_f))[0]
+    static, food, T_world_food, pert = build_scene(cid, food_name, model, seed, prm, settled, render_frames)
     a = effective_action(action, prm.threshold_profile, prm.start_distance, prm.direction_above)
     vec = lambda cols: np.array([float(a[c]) for c in cols])  # noqa: E731
     init = vec(schema.INITIAL_TRANSLATION)
@@ -361,7 +461,20 @@ def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, pr
     fr = _ramp_fractions(dist / prm.approach_speed, dt, prm.ramp_time)
     approach = np.repeat(T_start[None], len(fr), axis=0)
     approach[:, :3, 3] = T_start[:3, 3] + fr[:, None] * (target - T_start[:3, 3])
-    run_phase("approach", approach)
+    skip = prm.approach_skip
+    if skip:   # while the food is still settling, the approach runs in full until it rests
+        k = 0
+        every = max(1, int(prm.skip_every))
+        while k < len(approach) and not _food_still(tr):
+            run_phase("approach", approach[k:k + every])
+            k += every
+            if cut.get("approach"):
+                break
+        if k < len(approach) and not cut.get("approach"):
+            k += _free_steps(tr, approach[k:], target - T_start[:3, 3], fr[k:], dt)
+            run_phase("approach", approach[k:])
+    else:
+        run_phase("approach", approach)
     snap("contact")
     for name, lin, ang, dur in (("grasp", schema.GRASP_LINEAR, schema.GRASP_ANGULAR, "Grasp_Duration"),
                                 ("extraction", schema.EXTRACTION_LINEAR, schema.EXTRACTION_ANGULAR,
@@ -375,12 +488,20 @@ def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, pr
         run_phase(name, poses)
         snap(name)
     tr.check_lifted()
+    tr.t_hold = tr.t
     n_hold = int(round(prm.hold_time / dt))
     tr.command(T_cur)
+    every, still = max(1, int(round(prm.rest_check / dt))), 0
     for k in range(n_hold):
         tr.step()
         if (k + 1) % int(round(0.5 / dt)) == 0:
             tr.check_lifted()
+        if prm.rest_stop and (k + 1) % every == 0:
+            # the outcome is decided once the scene is at rest: a still scene stays still under a still utensil
+            still = still + 1 if tr.at_rest() else 0
+            if still >= prm.rest_checks and tr.t - tr.t_hold >= prm.min_hold:
+                tr.check_lifted()
+                break
     snap("hold")
     mass, flags, fell = tr.on_utensil()
     success = tr.criterion(mass, flags)
@@ -402,10 +523,38 @@ def run_trial(cid: int, action: dict, food_name: str, model: dict, seed: int, pr
            "peak_plate_force": tr.peak_plate, "threshold_phase": "+".join(phases) if phases else "none",
            "cut_approach": bool(cut.get("approach")), "cut_grasp": bool(cut.get("grasp")),
            "cut_extraction": bool(cut.get("extraction")), "sim_duration": tr.t, "pierced": len(tr.pierced),
-           "broken": bool(tr.broken), **pert}
+           "broken": bool(tr.broken),
+           "contact_trace": np.asarray(tr.trace, dtype=float).reshape(-1), **pert}
     if render_frames:
         out["frames"] = frames_out
     return out
+
+
+_PILES: dict[str, np.ndarray] = {}
+
+
+def settled_pile(food_name: str, model: dict, prm: SimParams) -> np.ndarray | None:
+    """A particle food's pile, dropped once and settled in a fresh client (rest poses (n, 7)); None for other foods.
+    Cached per process: the same food, model and step always give the same pile, whichever task asks first."""
+    if model["form"] != "particles":
+        return None
+    key = repr((food_name, sorted(model.items()), prm.time_step, prm.plate_stiffness, prm.particle_settle_time))
+    if key not in _PILES:
+        cid = world.connect()
+        try:
+            world.reset(cid, prm.time_step)
+            world.build_static(cid, plate_stiffness=prm.plate_stiffness)
+            _PILES[key] = foods_mod.settle_particles(
+                cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]), prm.time_step,
+                prm.particle_settle_time)
+        finally:
+            p.disconnect(cid)
+    return _PILES[key].copy()
+
+
+def trial_seed(seed: int, food_name: str, k: int) -> int:
+    """The seed of trial k of a food: the same food instance for every action."""
+    return int(stable_seed(seed, food_name, k).generate_state(1)[0])
 
 
 def run_food(food_name: str, model: dict, actions: list[dict], trials: int, seed: int, prm: SimParams,
@@ -413,22 +562,15 @@ def run_food(food_name: str, model: dict, actions: list[dict], trials: int, seed
              frame_size=(160, 120)) -> list[dict]:
     """Every action x trial on one food in its own PyBullet client. Trial k uses the same food instance
     (perturbation) for every action, so actions are compared on the same pieces."""
+    settled = settled_pile(food_name, model, prm)   # every trial starts from these rest poses
     cid = world.connect()
     try:
-        settled = None
-        if model["form"] == "particles":   # settle the pile once; every trial starts from these rest poses
-            world.reset(cid, prm.time_step)
-            world.build_static(cid, plate_stiffness=prm.plate_stiffness)
-            settled = foods_mod.settle_particles(cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]),
-                                                 prm.time_step, prm.particle_settle_time)
         rows = []
         for act in actions:
             for k in range(trials):
                 if render_trial is not None and (act["action"], k) != render_trial:
                     continue
-                tseed = int(stable_seed(seed, food_name, k).generate_state(1)[0])
-                if seed_override is not None:
-                    tseed = int(seed_override)
+                tseed = trial_seed(seed, food_name, k) if seed_override is None else int(seed_override)
                 r = run_trial(cid, act, food_name, model, tseed, prm, settled=settled,
                               render_frames=render_trial is not None, frame_size=frame_size)
                 rows.append({"action": act["action"], "food": food_name, "trial": k, "seed": tseed, **r})
@@ -437,9 +579,29 @@ def run_food(food_name: str, model: dict, actions: list[dict], trials: int, seed
         p.disconnect(cid)
 
 
+# schema columns a rollout needs (target offsets and approach-frame bookkeeping are not read; grasp thresholds may
+# be NaN: no threshold)
+NEEDED = [c for c in schema.SCHEMA_COLUMNS if c not in schema.TARGET_OFFSET + schema.APPROACH_ROTATION
+          and c not in ("Grasp_Force_Threshold", "Grasp_Torque_Threshold")]
+
+
+def valid_actions(actions) -> tuple[list[dict], list[dict]]:
+    """(action records the simulator can run, exclusion rows for the others)."""
+    import pandas as pd
+    good, excl = [], []
+    for rec in actions.to_dict("records"):
+        bad = [c for c in NEEDED if c not in rec or not np.isfinite(pd.to_numeric(rec[c], errors="coerce"))]
+        if bad:
+            excl.append({"trial_id": str(rec.get("action", "")), "rule": "action_columns", "file": "",
+                         "value": np.nan, "threshold": np.nan, "reason": "missing or non-finite: " + ", ".join(bad)})
+        else:
+            good.append(rec)
+    return good, excl
+
+
 def params_from(d: dict) -> SimParams:
     names = set(SimParams.__dataclass_fields__)
     return SimParams(**{k: v for k, v in d.items() if k in names})
 
 
-__all__ = ["SimParams", "run_trial", "run_food", "params_from", "asdict"]
+__all__ = ["SimParams", "build_scene", "settled_pile", "trial_seed", "run_trial", "run_food", "params_from", "asdict"]

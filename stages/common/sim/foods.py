@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
+from stages.common.sim._pb import p
 
 from stages.common.sim import world
 

@@ -7,7 +7,7 @@ driving constraint's pivot, and the torque it reports, are at the tip.
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
+from stages.common.sim._pb import p
 
 # A dinner fork at real dimensions (m).
 TINE_LENGTH = 0.021

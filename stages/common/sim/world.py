@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
-import pybullet as p
+from stages.common.sim._pb import p
 
 PLATE_TOP = 0.012        # plate floor height above the table (m); the food frame's z = 0 is here
 PLATE_RADIUS = 0.11      # flat floor radius (m)
