@@ -1,11 +1,16 @@
-"""Benchmark the simulated Experiment 1: rollouts per second per core and full-grid wall time with 1 and 2 workers.
+"""Benchmark the simulated Experiment 1 through the runner: the full grid's wall time, before and after the speed
+work, in one run, and whether the outcomes changed.
 
-    python benchmarks/bench_rollouts.py                 # full grid: 14 actions x 14 foods x 10 trials, 1 and 2 workers
-    python benchmarks/bench_rollouts.py --trials 3      # the default grid
-    python benchmarks/bench_rollouts.py --profile rice  # where one food's time goes (cProfile, top functions)
+    python benchmarks/bench_rollouts.py                  # full grid (14 actions x 14 foods x 10 trials), 2 workers
+    python benchmarks/bench_rollouts.py --trials 3       # the default grid
+    python benchmarks/bench_rollouts.py --workers 1,2    # several worker counts (rows must be identical)
+    python benchmarks/bench_rollouts.py --profile rice   # where one food's time goes (cProfile, top functions)
 
-One dask task per food (local processes, one thread each), as the runner fans out the rollouts stage. Prints per-food
-seconds per rollout from the 1-worker run, and checks that the 2-worker grid gives identical rows.
+"before" runs the rollouts stage with the speed work switched off (rollouts.rest_stop=false: the full 3 s hold;
+rollouts.approach_skip=false: every free-space step of the approach simulated), "after" with the defaults. Each is a
+fresh artifact root (the paper's schema points through the regression entry point), so each timing is the rollouts
+stage alone, as the runner fans it out (rollout_plan keys, local dask processes). It then counts the rollouts whose
+outcome (success, failure class) differs, and compares the success rates per (action, food).
 """
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ import argparse
 import cProfile
 import pstats
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,82 +29,82 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline import catalog  # noqa: E402
 from pipeline.runner import RunConfig, Runner  # noqa: E402
-from stages import food_models, reference, rollouts  # noqa: E402
+from stages import reference  # noqa: E402
 
-REF = reference.path("action_schema_data.csv").parent
+SCHEMA = reference.path("action_schema_data.csv")
+SLOW = {"rest_stop": False, "approach_skip": False}
 
 
-def paper_actions() -> pd.DataFrame:
-    """The actions the pipeline builds from the paper's schema points (its regression entry point)."""
-    import tempfile
+def run_grid(trials: int, workers: int, extra: dict, tag: str) -> tuple[pd.DataFrame, float]:
+    root = Path(tempfile.mkdtemp(prefix=f"acqlib-bench-rollouts-{tag}-"))
+    cfg = dict(data=root / "data", raw=root / "raw", reports=root / "reports", manifests=root / "man",
+               schema_csv=SCHEMA)
+    Runner(RunConfig(**cfg, workers=1), log=lambda *a: None).run(["rollout_plan"])   # inputs, not timed
+    over = {"rollouts": {"trials": trials, **extra}}
+    t = time.perf_counter()
+    Runner(RunConfig(**cfg, workers=workers, overrides=over), log=lambda *a: None).run(["rollouts"])
+    wall = time.perf_counter() - t
+    return catalog.load("rollouts", cfg["data"]), wall
+
+
+def profile(food: str) -> None:
+    from stages.common.sim import executor, foods
     root = Path(tempfile.mkdtemp(prefix="acqlib-bench-actions-"))
-    cfg = RunConfig(data=root / "data", raw=root / "raw", reports=root / "reports", manifests=root / "man", workers=1,
-                    schema_csv=REF / "action_schema_data.csv")
+    cfg = RunConfig(data=root / "data", raw=root / "raw", reports=root / "r", manifests=root / "m", workers=1,
+                    schema_csv=SCHEMA)
     Runner(cfg, log=lambda *a: None).run(["actions"])
-    return catalog.load("actions", cfg.data)
-
-
-def _task(acts: pd.DataFrame, fm_row: pd.DataFrame, params: dict):
-    t, c = time.perf_counter(), time.process_time()
-    out = rollouts.run({"actions": acts, "food_models": fm_row}, params)["rollouts"]
-    return out, time.perf_counter() - t, time.process_time() - c
-
-
-def grid(acts, fm, params, workers: int):
-    from dask.distributed import Client, LocalCluster
-
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cl, \
-            Client(cl) as client:
-        t = time.perf_counter()
-        futs = [client.submit(_task, acts, fm.iloc[[i]], params, pure=False) for i in range(len(fm))]
-        res = client.gather(futs)
-        wall = time.perf_counter() - t
-    rows = pd.concat([r[0] for r in res], ignore_index=True)
-    return rows, wall, {fm["food"].iloc[i]: r[1:] for i, r in enumerate(res)}
+    acts = catalog.load("actions", cfg.data).to_dict("records")
+    model = foods.load_foods()[food]
+    prof = cProfile.Profile()
+    prof.enable()
+    executor.run_food(food, model, acts, 1, 0, executor.SimParams())
+    prof.disable()
+    pstats.Stats(prof).sort_stats("tottime").print_stats(15)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--workers", default="1,2")
-    ap.add_argument("--foods", default="")
+    ap.add_argument("--workers", default="2")
+    ap.add_argument("--no-before", action="store_true", help="skip the run with the speed work switched off")
     ap.add_argument("--profile", default="")
-    ap.add_argument("--save", default="", help="write the first run's rollouts table here (Parquet)")
+    ap.add_argument("--save", default="", help="write the 'after' rollouts table here (Parquet)")
     a = ap.parse_args(argv)
-    acts = paper_actions()
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
-    if a.foods:
-        fm = fm[fm["food"].isin(a.foods.split(","))]
-    params = {**rollouts.STAGE["params"], "trials": a.trials}
     if a.profile:
-        prof = cProfile.Profile()
-        prof.enable()
-        _task(acts, fm[fm["food"] == a.profile], {**params, "trials": 1})
-        prof.disable()
-        pstats.Stats(prof).sort_stats("tottime").print_stats(15)
-        return
-    n = len(acts) * len(fm) * a.trials
-    print(f"grid: {len(acts)} actions x {len(fm)} foods x {a.trials} trials = {n} rollouts")
-    results = {}
-    worker_list = [int(x) for x in a.workers.split(",")]
-    ws_first = worker_list[0]
-    for w in worker_list:
-        rows, wall, per_food = grid(acts, fm, params, w)
-        results[w] = rows
-        if a.save and w == ws_first:
-            rows.to_parquet(a.save)
-        cpu = sum(c for _, c in per_food.values())
-        print(f"workers={w}: wall {wall:.1f} s, {n / wall:.2f} rollouts/s, {n / wall / w:.2f} rollouts/s per core; "
-              f"task CPU {cpu:.1f} s = {n / cpu:.2f} rollouts per CPU-second (independent of other load)")
-        if w == ws_first:
-            per = len(acts) * a.trials
-            for f, (s, c) in sorted(per_food.items(), key=lambda kv: -kv[1][1]):
-                print(f"  {f:16s} wall {s:6.1f} s  CPU {c:6.1f} s  {c / per:.3f} CPU s/rollout")
-    ws = sorted(results)
+        return profile(a.profile)
+    ws = [int(x) for x in a.workers.split(",")]
+    res = {}
+    for w in ws:
+        for tag, extra in ((("before", SLOW),) if not a.no_before else ()) + (("after", {}),):
+            rows, wall = run_grid(a.trials, w, extra, tag)
+            res[(tag, w)] = rows
+            n = len(rows)
+            print(f"{tag:6s} workers={w}: {n} rollouts, wall {wall:.1f} s ({n / wall:.2f} rollouts/s), "
+                  f"mean simulated time {rows['sim_duration'].mean():.2f} s per rollout", flush=True)
+    key = ["food", "action", "trial"]
+    w0 = ws[0]
+    after = res[("after", w0)]
+    if a.save:
+        after.to_parquet(a.save)
     for w in ws[1:]:
-        same = results[ws[0]].sort_values(["food", "action", "trial"]).reset_index(drop=True).equals(
-            results[w].sort_values(["food", "action", "trial"]).reset_index(drop=True))
-        print(f"rows identical with {ws[0]} and {w} workers: {same}")
+        print(f"after: rows identical with {w0} and {w} workers: {after.equals(res[('after', w)])}")
+    if ("before", w0) in res:
+        before = res[("before", w0)]
+        m = before[key + ["success", "failure", "mass_acquired_g"]].merge(
+            after[key + ["success", "failure", "mass_acquired_g"]], on=key, suffixes=("_before", "_after"))
+        flip = m["success_before"] != m["success_after"]
+        cls = m["failure_before"] != m["failure_after"]
+        print(f"outcome changed in {int(flip.sum())} of {len(m)} rollouts (failure class in {int(cls.sum())})")
+        if flip.any():
+            print(m[flip].to_string(index=False))
+        rb = before.groupby(["food"])["success"].mean()
+        ra = after.groupby(["food"])["success"].mean()
+        print("success rate per food, before -> after:")
+        print(pd.concat([rb.rename("before"), ra.rename("after")], axis=1).round(3).to_string())
+        pb = before.groupby(["action", "food"])["success"].mean()
+        pa = after.groupby(["action", "food"])["success"].mean()
+        print(f"(action, food) pairs whose rate changed: {int((pb != pa).sum())} of {len(pb)}; "
+              f"largest change {float((pb - pa).abs().max()):.2f}")
 
 
 if __name__ == "__main__":

@@ -3,11 +3,14 @@
 - coverage: per (action, food) n, successes, rate, Wilson interval, mean mass, failure counts;
 - coverage_foods: per food the best action, whether it reaches the benchmark, the best baseline next to the best
   library action; a last row "(all)" pools the best-per-food trials (the paper's 94.6%, n = 140);
-- coverage_actions: per action its best food and whether it reaches the benchmark / acceptable rate on any food;
+- coverage_actions: per action its best rate and every food at that rate (best_foods), how many foods reach the
+  benchmark / acceptable rate;
 - coverage_by_k: best-per-food coverage as the library shrinks from all medoids to k_min. Medoids are kept by
   cluster size (largest first) when the actions table has a "cluster_size" (or "size") column, else in table
   order (A0 first);
   the rule used is in the "k_rule" column.
+- validation_findings: the paper's nine Experiment 1 findings (Sec. 5.2) against the grid (stages.common.sim.paper);
+  the paper's medoids carry its Cluster IDs (paper_action), the action numbers its text uses.
 Ties for "best" go to the higher rate, then the higher Wilson lower bound, then the earlier action.
 """
 from __future__ import annotations
@@ -16,10 +19,12 @@ import numpy as np
 from scipy.stats import binomtest, norm
 import pandas as pd
 
+from stages.common.sim import paper
+
 STAGE = {
     "name": "coverage",
     "inputs": ["rollouts", "actions"],
-    "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k"],
+    "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "validation_findings"],
     "params": {"z": 1.959963984540054, "benchmark": 0.8, "acceptable": 0.7, "k_min": 4},
 }
 FAILURES = ["spill", "insufficient food", "failed attempt", "collision", "other"]
@@ -57,6 +62,8 @@ def run(tables, params):
     cov["rate"] = cov["successes"] / cov["n"]
     cov["wilson_low"], cov["wilson_high"] = wilson(cov["successes"], cov["n"], z)
     cov.insert(1, "kind", cov["action"].map(kind))
+    ids = paper.paper_ids(acts)
+    cov.insert(2, "paper_action", cov["action"].map(ids).astype("Int64"))
     cov["_order"] = cov["action"].map(order)
     cov = cov.sort_values(["food", "_order"]).reset_index(drop=True)
 
@@ -97,15 +104,18 @@ def run(tables, params):
         b = _best(g)
         best_for = (cf[(cf["food"] != "(all)") & (cf["library_action"] == a) & (cf["library_rate"] > 0)]["food"]
                     .tolist() if len(cf) else [])
-        acts_rows.append({"action": a, "kind": kind.get(a, ""), "best_food": b["food"], "best_rate": b["rate"],
-                          "best_low": b["wilson_low"], "best_high": b["wilson_high"],
+        at_best = g.loc[g["rate"] == b["rate"], "food"].sort_values().tolist()
+        acts_rows.append({"action": a, "kind": kind.get(a, ""), "paper_action": ids.get(a),
+                          "best_rate": b["rate"], "best_foods": ",".join(at_best),
                           "n_foods_benchmark": int((g["rate"] >= params["benchmark"]).sum()),
+                          "n_foods_acceptable": int((g["rate"] >= params["acceptable"]).sum()),
                           "reaches_benchmark": bool((g["rate"] >= params["benchmark"]).any()),
                           "reaches_acceptable": bool((g["rate"] >= params["acceptable"]).any()),
                           "best_library_action_for": ",".join(best_for)})
     ca = pd.DataFrame(acts_rows)
     if len(ca):
         ca = ca.assign(_o=ca["action"].map(order)).sort_values("_o").drop(columns="_o").reset_index(drop=True)
+        ca["paper_action"] = ca["paper_action"].astype("Int64")
 
     # coverage as the library shrinks
     med = acts[acts["kind"] != "baseline"].reset_index(drop=True)
@@ -131,5 +141,7 @@ def run(tables, params):
                      "foods_covered": int((best["rate"] >= params["benchmark"]).sum()),
                      "coverage": bool(not low_foods), "foods_below_benchmark": ",".join(low_foods),
                      "best_rate_pooled": kk / nn, "pooled_low": lo[0], "pooled_high": hi[0]})
+    bk = pd.DataFrame(by_k)
+    fnd = paper.findings(cov, cf, bk, ids, float(params["benchmark"]), float(params["acceptable"]))
     return {"coverage": cov.drop(columns="_order"), "coverage_foods": cf, "coverage_actions": ca,
-            "coverage_by_k": pd.DataFrame(by_k)}
+            "coverage_by_k": bk, "validation_findings": fnd}

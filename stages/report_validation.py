@@ -1,6 +1,7 @@
 """Stage report_validation: reports/validation.html, the simulated Experiment 1.
 
-Heat map of success per action x food, best-action bars with Wilson 95% intervals (library vs baselines, like the
+It opens with the paper's nine findings (validation_findings): the paper's value, the simulated one with its Wilson
+interval, whether it is reproduced, and which part the food models were calibrated on. Then the heat map of success per action x food, best-action bars with Wilson 95% intervals (library vs baselines, like the
 paper's Fig. 3 left), coverage as k shrinks, the tables, and rendered frames (PyBullet TINY renderer) of one
 rollout per food: its best library action, trial 0, re-simulated with the rollouts' seed.
 """
@@ -19,19 +20,25 @@ from stages.common.sim import executor
 
 STAGE = {
     "name": "report_validation",
-    "inputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "rollouts", "actions", "food_models"],
+    "inputs": ["validation_findings", "coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "rollouts",
+               "actions", "food_models"],
     "outputs": [],
     "files": ["reports/validation.html"],
-    "params": {"frames": True, "frame_width": 160, "frame_height": 120, "benchmark": 0.8,
+    "params": {"frames": True, "frame_width": 160, "frame_height": 120, "benchmark": 0.8, "acceptable": 0.7,
                "sim": {"time_step": executor.SimParams().time_step, "hold_time": executor.SimParams().hold_time}},
 }
 
 
-def _heatmap(cov: pd.DataFrame, actions: list[str]) -> bytes:
+def _label(a: str, ids: dict) -> str:
+    """An action's name, with the paper's Cluster ID (its action number) for the paper's medoids."""
+    return f"{a} (paper {ids[a]})" if a in ids else a
+
+
+def _heatmap(cov: pd.DataFrame, actions: list[str], ids: dict) -> bytes:
     m = cov.pivot(index="food", columns="action", values="rate").reindex(columns=actions)
-    fig, ax = plt.subplots(figsize=(1 + 0.55 * len(actions), 1 + 0.4 * len(m)))
+    fig, ax = plt.subplots(figsize=(1 + 0.6 * len(actions), 1 + 0.4 * len(m)))
     im = ax.imshow(m.values, vmin=0, vmax=1, cmap="viridis", aspect="auto")
-    ax.set_xticks(range(len(actions)), actions)
+    ax.set_xticks(range(len(actions)), [a if a not in ids else f"{a}\n({ids[a]})" for a in actions], fontsize=8)
     ax.set_yticks(range(len(m)), m.index)
     for i in range(m.shape[0]):
         for j in range(m.shape[1]):
@@ -66,6 +73,7 @@ def _by_k(bk: pd.DataFrame, benchmark: float) -> bytes:
                 fmt="s-", capsize=2, label="best-per-food success (pooled)")
     ax.axhline(benchmark, color="r", ls="--", lw=1)
     ax.set_xlabel("k (library size)")
+    ax.set_xticks(sorted(int(k) for k in bk["k"]))   # whole actions only
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=8)
     return report.figure_png(fig)
@@ -100,9 +108,59 @@ def _frames(tables, params) -> str:
     return "\n".join(out)
 
 
+def _scroll(inner: str) -> str:
+    return f'<div style="overflow-x:auto">{inner}</div>'
+
+
+def _ci(rate, lo, hi) -> str:
+    return "" if not np.isfinite(rate) else f"{rate:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def _findings(fnd: pd.DataFrame) -> str:
+    if not len(fnd):
+        return "<p>No findings (no rollouts).</p>"
+    yes = fnd["reproduced"] == "yes"
+    applicable = fnd["reproduced"] != "n/a"
+    cal = fnd["basis"].str.contains("calibrated on")
+    pred_only = fnd["basis"] == "prediction"
+    intro = (f"<p><b>{int(yes.sum())} of {int(applicable.sum())}</b> findings of the paper's Experiment 1 "
+             f"(Sec. 5.2) reproduced. Of the {int(pred_only.sum())} that are predictions only (never an input to the "
+             f"food models), {int((yes & pred_only).sum())} reproduced; of the {int(cal.sum())} that rest partly on "
+             f"the baseline outcomes the food models were calibrated on (3, 4, 5; their library parts are "
+             f"predictions), {int((yes & cal).sum())}. A rate is the best action's successes out of its trials, "
+             f"with a Wilson 95% interval.</p>")
+    t = fnd.rename(columns={"why_not": "why not"})
+    style = t.style.hide(axis="index").map(
+        lambda v: {"yes": "background:#cfc", "no": "background:#fcc"}.get(v, ""), subset=["reproduced"])
+    return intro + _scroll(style.to_html(table_attributes='class="tbl"'))
+
+
+def _foods_table(cf: pd.DataFrame, ids: dict) -> str:
+    t = pd.DataFrame({
+        "food": cf["food"],
+        "best library action": [_label(a, ids) if a else "" for a in cf["library_action"]],
+        "library success": [_ci(*v) for v in zip(cf["library_rate"], cf["library_low"], cf["library_high"])],
+        "best baseline": cf["baseline_action"],
+        "baseline success": [_ci(*v) for v in zip(cf["baseline_rate"], cf["baseline_low"], cf["baseline_high"])],
+        "library >= 80%": cf["library_reaches_benchmark"],
+        "library >= baseline": cf["library_at_least_baseline"]})
+    return _scroll(report.table_html(t))
+
+
+def _actions_table(ca: pd.DataFrame, ids: dict, bench: float, acceptable: float) -> str:
+    t = pd.DataFrame({"action": [_label(a, ids) for a in ca["action"]], "kind": ca["kind"],
+                      "best rate": [f"{v:.0%}" for v in ca["best_rate"]],
+                      "foods at the best rate": [s.replace(",", ", ") for s in ca["best_foods"]],
+                      f"foods >= {bench:.0%}": ca["n_foods_benchmark"],
+                      f"foods >= {acceptable:.0%}": ca["n_foods_acceptable"],
+                      "best library action for": [s.replace(",", ", ") for s in ca["best_library_action_for"]]})
+    return _scroll(report.table_html(t))
+
+
 def run(tables, params):
     cov, cf, ca, bk = (tables[k] for k in ("coverage", "coverage_foods", "coverage_actions", "coverage_by_k"))
     actions = tables["actions"]["action"].tolist()
+    ids = {a: int(i) for a, i in zip(ca["action"], ca["paper_action"]) if pd.notna(i)} if len(ca) else {}
     bench = float(params["benchmark"])
     foods_only = cf[cf["food"] != "(all)"]
     allrow = cf[cf["food"] == "(all)"]
@@ -119,17 +177,19 @@ def run(tables, params):
     r = tables["rollouts"]
     fail = r[~r["success"].astype(bool)].groupby(["food", "failure"]).size().unstack(fill_value=0).reset_index()
     sections = [
+        ("Findings: the paper's Experiment 1 against the simulation", _findings(tables["validation_findings"])),
         ("Summary", summary + "<p>Simulated (PyBullet) Experiment 1: every action on every food, "
                               f"{int(r.groupby(['action', 'food']).size().max()) if len(r) else 0} trials each.</p>"),
-        ("Success per action x food", report.img_tag(_heatmap(cov, actions), "heat map")),
+        ("Success per action x food", "<p>Columns: action (the paper's action number for its medoids).</p>"
+         + report.img_tag(_heatmap(cov, actions, ids), "heat map")),
         ("Best action per food: library vs baselines", report.img_tag(_bars(cf, bench), "best bars")
-         + report.table_html(cf)),
-        ("Actions", report.table_html(ca)),
+         + _foods_table(cf, ids)),
+        ("Actions", _actions_table(ca, ids, bench, float(params.get("acceptable", 0.7)))),
         ("Coverage as the library shrinks", (report.img_tag(_by_k(bk, bench), "by k") if len(bk) else "")
-         + report.table_html(bk)),
-        ("Failures (SCONE classes)", report.table_html(fail)),
+         + _scroll(report.table_html(bk.drop(columns=["actions"], errors="ignore")))),
+        ("Failures (SCONE classes)", _scroll(report.table_html(fail))),
     ]
     if params.get("frames", True):
         sections.append(("Rendered rollouts (start | contact | grasp | extraction | after hold)", _frames(tables, params)))
-    sections.append(("Coverage table", report.table_html(cov)))
+    sections.append(("Coverage table", _scroll(report.table_html(cov))))
     return {"files": {"reports/validation.html": report.page("Validation in simulation", sections)}}

@@ -107,3 +107,53 @@ def test_spoon_runs_and_never_pierces(cid, vs):
     a = vertical_skewer(vs, 20.0) | {"utensil": "spoon"}
     r = executor.run_trial(cid, a, "firm", firm_piece(pierce_force=0.5), 1, PRM)
     assert r["pierced"] == 0
+
+
+# --- the causes the paper names (Sec. 5.2): each test runs two actions that differ only in that cause, on the
+# shipped food model, with the same seeded food instances ---------------------------------------------------------
+
+G, E = "Grasp_In_Food_Twist_", "Extraction_Out_Of_Food_Twist_"
+
+
+def _outcomes(cid, action, food, trials=3, prm=None):
+    model = foods.load_foods()[food]
+    prm = prm or executor.SimParams()
+    settled = executor.settled_pile(food, model, prm)
+    return [executor.run_trial(cid, action, food, model, executor.trial_seed(0, food, k), prm, settled=settled)
+            for k in range(trials)]
+
+
+def test_jello_slides_off_a_straight_pull_and_stays_when_the_extraction_rotates(cid, vs):
+    straight = dict(vs)
+    rotated = vs | {E + "Angular_X": 1.5}   # about 86 degrees over the 1 s extraction: the load goes across the tines
+    s = _outcomes(cid, straight, "jello")
+    r = _outcomes(cid, rotated, "jello")
+    assert all(x["pierced"] for x in s + r)            # both skewer it
+    assert not any(x["success"] for x in s)            # the heavy, slippery chunk slides off straight tines
+    assert all(x["success"] for x in r)                 # the rotation carries it
+
+
+def test_spinach_is_acquired_only_by_wedging_with_lateral_force(cid, vs):
+    down = _outcomes(cid, dict(vs), "spinach")
+    wedge = _outcomes(cid, vs | {G + "Linear_X": 0.03, "Grasp_Duration": 1.0}, "spinach")   # drag across the plate
+    assert not any(x["success"] for x in down) and not any(x["pierced"] for x in down)
+    assert all(x["success"] for x in wedge)
+
+
+def test_a_round_firm_piece_is_pierced_from_above(cid, vs):
+    # the grape rests on its lowest point: tines coming straight down pierce it, on every food instance
+    r = _outcomes(cid, dict(vs), "grape")
+    assert all(x["pierced"] == 1 and x["success"] for x in r)
+
+
+def test_touching_the_food_with_the_side_of_the_fork_rarely_acquires_it(cid, vs):
+    from scipy.spatial.transform import Rotation
+    rot = [c for c in schema.INITIAL_ROTATION]
+    r_vs = Rotation.from_euler("XYZ", [vs[c] for c in rot])
+    # the same path, the fork turned 90 degrees about its face normal: the side of a tine meets the food, as in the
+    # paper's action 9 (cutting)
+    side = vs | dict(zip(rot, (r_vs * Rotation.from_euler("Y", np.pi / 2)).as_euler("XYZ")))
+    tips = _outcomes(cid, dict(vs), "strawberry")
+    edge = _outcomes(cid, side, "strawberry")
+    assert all(x["success"] for x in tips)
+    assert not any(x["pierced"] for x in edge) and not any(x["success"] for x in edge)

@@ -11,8 +11,11 @@ step; the force and torque the constraint applies (tared at the start, torque ab
 the thresholds compare against, and a phase ends the step a threshold is exceeded.
 
 Mechanisms (never per-action outcomes):
-- piercing: when the mean axial force per tine touching a piece exceeds pierce_force / 4, the tines break in:
+- piercing: when the mean axial force per tine touching a piece, at the tips and head-on (a tine's side pressing
+  on the food cuts it, never pierces it), exceeds pierce_force / 4, the tines break in:
   tine/piece collisions are switched off and a grip constraint joins piece and utensil;
+- slow slip: a gel's grip also resists slipping in proportion to the slip speed (slip_damping), so a heavy
+  slippery piece slides off over seconds, and a rotation that takes the load across the tines in time keeps it;
 - holding: the grip's strength is hold_per_cm (along the tines) and lateral_per_cm (across) times the tine length
   inside the piece; it gives way when either component of the load (along / across the tines) exceeds its limit; a saturated grip slips (its anchor is
   moved to where the piece is), and when no tine is inside any more the piece is released;
@@ -72,6 +75,8 @@ class SimParams:
     frame_yaw_noise: float = math.radians(10)  # error of the annotated major axis (uniform +-)
     particle_settle_time: float = 0.6
     release_margin: float = 0.002     # m: a grip lets go when no tine point is within this of the piece
+    tip_zone: float = 0.003           # m behind a tine's tip in which a contact can pierce
+    pierce_cone: float = math.radians(60)  # largest angle between contact normal and tine axis that pierces
     trace_time: float = 0.3           # s of F/T reading kept after the fork's first contact with the food
     # early end of the hold: once the scene is at rest (every food body slower than rest_speed m/s, no grip or bond
     # near its limit) at rest_checks checks rest_check s apart, after at least min_hold s, the outcome is decided
@@ -82,9 +87,10 @@ class SimParams:
     rest_checks: int = 4
     min_hold: float = 0.5
     # skip the approach's free-space part (utensil farther than skip_clearance m from food and plate)
-    approach_skip: bool = False
+    approach_skip: bool = True
     skip_clearance: float = 0.01
     skip_every: int = 6
+    skip_still: float = 1e-4
 
 
 def stable_seed(*parts) -> np.random.SeedSequence:
@@ -160,6 +166,7 @@ class _Trial:
         self.t_contact = None                # sim time of the fork's first contact with the food
         self.trace: list[list[float]] = []   # (t since contact, fx, fy, fz, tx, ty, tz) in the fork frame
         self.R_fork = np.eye(3)
+        self._cos_cone = math.cos(prm.pierce_cone)
 
     # --- driving and sensing -------------------------------------------------------------------------
     def command(self, T, q=None):
@@ -201,9 +208,14 @@ class _Trial:
                 plate_force += fn
             elif b in self.by_id and link >= 0 and b not in self.grips:
                 lat = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
-                # force against the tine's axial motion: normal and friction (a sharp tip catches)
-                per_body.setdefault(b, []).append((link, abs(float((fn * n + lat) @ axis)),
-                                                   float(np.linalg.norm(lat - (lat @ n) * n))))
+                # force against the tine's axial motion: normal and friction (a sharp tip catches), counted only
+                # where a tip meets the food head-on: a contact behind the tip zone, or one whose normal is more
+                # than pierce_cone off the tine axis, is the side of a tine pressing on the food, which cuts,
+                # not pierces
+                tip = float((np.array(c[5]) - pf) @ axis) >= -self.prm.tip_zone
+                head_on = abs(float(n @ axis)) >= self._cos_cone
+                ax = abs(float((fn * n + lat) @ axis)) if tip and head_on else 0.0
+                per_body.setdefault(b, []).append((link, ax, float(np.linalg.norm(lat - (lat @ n) * n))))
         self.peak_plate = max(self.peak_plate, plate_force)
         for b in set(per_body) | set(self.axial):
             cs = per_body.get(b, [])
@@ -231,7 +243,8 @@ class _Trial:
         for k, (c, _, strength) in enumerate(self.food.cohesion):
             if c is None:
                 continue
-            if np.max(np.abs(p.getConstraintState(c, physicsClientId=cid)[:3])) >= 0.97 * strength:
+            fx, fy, fz = p.getConstraintState(c, physicsClientId=cid)[:3]
+            if max(abs(fx), abs(fy), abs(fz)) >= 0.97 * strength:
                 p.removeConstraint(c, physicsClientId=cid)
                 self.food.cohesion[k] = (None, 0, strength)
                 self.broken |= self.food.form == "piece"   # grains parting is not damage to an item
@@ -286,6 +299,12 @@ class _Trial:
             c = abs(float(f @ axis)) / fn
             s = math.sqrt(max(0.0, 1.0 - c * c))
             cap = min(axial / max(c, 1e-9), lateral / max(s, 1e-9))
+        if body.slip_damping > 0 and cm > 0:
+            # a gel (jello) slides along the tines against viscous drag: the grip's limit grows with slip speed
+            vb = np.array(p.getBaseVelocity(b, physicsClientId=cid)[0])
+            vf, wf = (np.array(v) for v in p.getBaseVelocity(self.fork, physicsClientId=cid))
+            v_rel = float(np.linalg.norm(vb - vf - np.cross(wf, np.array(pb) - pf)))
+            cap += body.slip_damping * cm * v_rel
         g["cap"] = cap
         p.changeConstraint(g["c"], maxForce=cap, physicsClientId=cid)
 
@@ -340,7 +359,8 @@ class _Trial:
 
 
 def _food_still(tr: _Trial) -> bool:
-    v_max, w_max = tr.prm.rest_speed, tr.prm.rest_spin
+    """Every food body at rest to skip_still (m/s; x 10 rad/s): stepping it longer would not move it."""
+    v_max, w_max = tr.prm.skip_still, 10.0 * tr.prm.skip_still
     for b in tr.food.bodies:
         v, w = p.getBaseVelocity(b.id, physicsClientId=tr.cid)
         if np.dot(v, v) > v_max * v_max or np.dot(w, w) > w_max * w_max:

@@ -33,6 +33,7 @@ class Body:
     sheet: bool = False
     wedge_force: float = 0.0
     sheet_fold: float = 0.0
+    slip_damping: float = 0.0   # N*s/m per cm of tine: viscous resistance to slipping along the tines (gels)
 
 
 @dataclass
@@ -123,7 +124,7 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
     roll = float(m.get("rolling_friction", 0.003))
     color = COLORS[m["form"]]
     mat = lambda src: dict(pierce_force=src["pierce_force"], hold_per_cm=src["hold_per_cm"],  # noqa: E731
-                           lateral_per_cm=src["lateral_per_cm"])
+                           lateral_per_cm=src["lateral_per_cm"], slip_damping=float(src.get("slip_damping", 0.0)))
     bodies: list[Body] = []
     cohesion = []
     if m["form"] == "particles":
