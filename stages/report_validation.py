@@ -135,6 +135,28 @@ def _findings(fnd: pd.DataFrame) -> str:
     return intro + _scroll(style.to_html(table_attributes='class="tbl"'))
 
 
+def _calibration(fm: pd.DataFrame) -> str:
+    rows = []
+    for r in fm.sort_values("food").to_dict("records"):
+        c = json.loads(r["params_json"]).get("calibration")
+        if c:
+            rows.append({"food": r["food"], "observed (baselines)": c.get("observed", ""),
+                         "hold factor": c.get("hold"), "pierce factor": c.get("pierce"),
+                         "simulated, hand-set": c.get("simulated_prior"),
+                         "simulated, fitted": c.get("simulated_fitted"), "residual": c.get("residual")})
+    if not rows:
+        return "<p>The food models are the hand-set values of foods.toml (no calibration applied).</p>"
+    fitted = {r["food"] for r in rows}
+    rest = sorted(set(fm["food"]) - fitted)
+    return ("<p>Fitted by <code>python3 -m stages.calibrate</code> to the paper's baseline outcomes only (Sec. 5.2: "
+            "the best of VS, TV, TA per food): per food a factor on the hand-set hold strength (hold_per_cm, "
+            "lateral_per_cm) and one on the break-in force (pierce_force, a sheet's wedge_force), within a factor of "
+            "3 of the hand-set values; simulated = the best baseline's rate over the same seeded trials. Nothing the "
+            "paper says about its human-informed actions was an input: every library result is a prediction."
+            + (f" Not observed, so hand-set: {', '.join(rest)}." if rest else "") + "</p>"
+            + _scroll(report.table_html(pd.DataFrame(rows))))
+
+
 def _foods_table(cf: pd.DataFrame, ids: dict) -> str:
     t = pd.DataFrame({
         "food": cf["food"],
@@ -178,6 +200,7 @@ def run(tables, params):
     fail = r[~r["success"].astype(bool)].groupby(["food", "failure"]).size().unstack(fill_value=0).reset_index()
     sections = [
         ("Findings: the paper's Experiment 1 against the simulation", _findings(tables["validation_findings"])),
+        ("Calibration: what the food models were fitted to", _calibration(tables["food_models"])),
         ("Summary", summary + "<p>Simulated (PyBullet) Experiment 1: every action on every food, "
                               f"{int(r.groupby(['action', 'food']).size().max()) if len(r) else 0} trials each.</p>"),
         ("Success per action x food", "<p>Columns: action (the paper's action number for its medoids).</p>"

@@ -119,3 +119,70 @@ def test_a_food_value_of_the_wrong_kind_is_an_exclusion():
     out = food_models.run({}, params)
     assert "kiwi" not in set(out["food_models"]["food"]) and len(out["food_models"]) == len(params["foods"]) - 1
     assert list(out["exclusions"]["trial_id"]) == ["kiwi"] and "ValueError" in out["exclusions"]["reason"].iloc[0]
+
+
+def test_paper_cluster_ids_for_the_papers_medoids(acts):
+    from stages.common.sim import paper
+    ids = paper.paper_ids(acts)
+    assert sorted(ids.values()) == list(range(11)) and not {"VS", "TV", "TA"} & set(ids)
+    # the pipeline's A-numbers are its own; the paper's cutting action 9 and jello action 8 are found by value
+    assert ids["A2"] == 9 and ids["A6"] == 8 and ids["A9"] == 0
+
+
+def test_best_foods_lists_every_food_at_the_best_rate_and_findings_have_nine_rows(acts):
+    rates = {("A0", "banana"): 1.0, ("A0", "carrot"): 1.0, ("A0", "jello"): 0.2, ("VS", "banana"): 0.9,
+             ("VS", "carrot"): 0.8, ("VS", "jello"): 0.0}
+    sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
+    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, coverage.STAGE["params"])
+    ca = out["coverage_actions"].set_index("action")
+    assert ca.loc["A0", "best_foods"] == "banana,carrot" and ca.loc["A0", "paper_action"] == 2
+    assert ca.loc["A0", "n_foods_benchmark"] == 2 and ca.loc["VS", "n_foods_acceptable"] == 2
+    f = out["validation_findings"].set_index("finding")
+    assert list(f.index) == list(range(1, 10)) and set(f["reproduced"]) <= {"yes", "no", "n/a"}
+    assert f.loc[5, "reproduced"] == "no"                    # only jello observed, and VS is 0 there: spinach missing
+    assert f.loc[5, "basis"] == "calibrated on" and f.loc[2, "basis"] == "prediction"
+
+
+def test_contact_trace_layout(acts):
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = fm[fm["food"] == "kiwi"].reset_index(drop=True)
+    sub = acts[acts["action"].isin(["VS"])].reset_index(drop=True)
+    ro = rollouts.run({"actions": sub, "food_models": fm}, {**rollouts.STAGE["params"], "trials": 1})["rollouts"]
+    tr = np.asarray(ro["contact_trace"].iloc[0], dtype=float)
+    assert tr.size and tr.size % len(rollouts.TRACE_FIELDS) == 0
+    tr = tr.reshape(-1, len(rollouts.TRACE_FIELDS))
+    dt = executor.SimParams().time_step
+    assert tr[0, 0] == 0 and np.allclose(np.diff(tr[:, 0]), dt) and tr[-1, 0] <= 0.3 + 1e-9
+    # pressing the tines into the kiwi: the force along the tines (+Z of the fork) rises from first touch until it
+    # breaks in (1.5 N over four tines), the other components stay small
+    assert tr[:, 3].max() > max(0.3, tr[0, 3]) and np.abs(tr[:, 1:3]).max() < tr[:, 3].max()
+
+
+def test_speed_work_leaves_outcomes_alone(acts):
+    """The hold ends once the scene is at rest and the free-space part of the approach is skipped: the same
+    outcomes and masses as the full simulation, on these rollouts."""
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = fm[fm["food"].isin(["banana", "kiwi", "jello"])].reset_index(drop=True)
+    sub = acts[acts["action"].isin(["VS", "TA", "A6"])].reset_index(drop=True)
+    base = {**rollouts.STAGE["params"], "trials": 2}
+    fast = rollouts.run({"actions": sub, "food_models": fm}, base)["rollouts"]
+    full = rollouts.run({"actions": sub, "food_models": fm}, {**base, "rest_stop": False,
+                                                              "approach_skip": False})["rollouts"]
+    assert fast["success"].tolist() == full["success"].tolist()
+    assert fast["failure"].tolist() == full["failure"].tolist()
+    assert np.allclose(fast["mass_acquired_g"], full["mass_acquired_g"], atol=1e-6)
+    assert fast["sim_duration"].sum() < 0.8 * full["sim_duration"].sum()
+
+
+def test_rollouts_split_by_plan_key_equal_one_call(acts):
+    from stages import rollout_plan
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = fm[fm["food"].isin(["kiwi", "banana"])].reset_index(drop=True)
+    sub = acts[acts["action"].isin(["TV", "A3"])].reset_index(drop=True)
+    plan = rollout_plan.run({"actions": sub, "food_models": fm}, {})["rollout_plan"]
+    assert plan["plan_key"].tolist() == ["banana/000", "banana/001", "kiwi/000", "kiwi/001"]
+    params = {**rollouts.STAGE["params"], "trials": 1, "hold_time": 1.0}
+    whole = rollouts.run({"actions": sub, "food_models": fm}, params)["rollouts"]
+    parts = pd.concat([rollouts.run({"rollout_plan": plan.iloc[[i]], "actions": sub, "food_models": fm},
+                                    params)["rollouts"] for i in range(len(plan))], ignore_index=True)
+    pd.testing.assert_frame_equal(whole, parts)

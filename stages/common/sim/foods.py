@@ -1,6 +1,7 @@
 """Food models: the parameters in foods.toml built as PyBullet bodies, and the geometry the mechanisms need."""
 from __future__ import annotations
 
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,12 +12,37 @@ from stages.common.sim._pb import p
 from stages.common.sim import world
 
 FOODS_TOML = Path(__file__).with_name("foods.toml")
+# Fitted factors (stages/calibrate.py) on the hand-set hold strength and pierce force; applied by default.
+CALIBRATION_TOML = Path(__file__).with_name("calibration.toml")
 COLORS = {"piece": [0.9, 0.6, 0.2, 1], "layers": [0.95, 0.85, 0.6, 1], "particles": [0.97, 0.97, 0.9, 1]}
 
 
-def load_foods(path: Path | str = FOODS_TOML) -> dict:
+def load_foods(path: Path | str = FOODS_TOML, calibration: Path | str | None = CALIBRATION_TOML) -> dict:
+    """The food models: foods.toml, with the calibrated factors applied (calibration=None: the hand-set values).
+    A calibrated food carries {"calibration": {"hold": h, "pierce": p, ...}}."""
     with open(path, "rb") as f:
-        return tomllib.load(f)
+        foods = tomllib.load(f)
+    if calibration is not None and Path(calibration).is_file():
+        with open(calibration, "rb") as f:
+            cal = tomllib.load(f)
+        for name, c in sorted(cal.items()):
+            if name in foods:
+                foods[name] = apply_factors(foods[name], float(c["hold"]), float(c["pierce"]))
+                foods[name]["calibration"] = dict(c)
+    return foods
+
+
+def apply_factors(model: dict, hold: float, pierce: float) -> dict:
+    """A copy of a food model with its hold strength (hold_per_cm, lateral_per_cm) times hold and its break-in
+    force (pierce_force; a sheet's wedge_force) times pierce, in every layer of a layered food."""
+    m = json.loads(json.dumps(model))
+    for src in (m["layers"] if m.get("form") == "layers" else [m]):
+        for k in ("hold_per_cm", "lateral_per_cm"):
+            src[k] = float(src[k]) * hold
+        src["pierce_force"] = float(src["pierce_force"]) * pierce
+        if "wedge_force" in src:
+            src["wedge_force"] = float(src["wedge_force"]) * pierce
+    return m
 
 
 @dataclass

@@ -124,8 +124,12 @@ def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, b
         add(6, "Ten of the 11 actions >= 70% on some food; action 9 (cutting) on none",
             "10 of 11; not action 9", f"{len(good)} of {len(per)}: actions {good}; action 9 best "
             + _pct(per.get(CUTTING, np.nan)), "every paper action but 9 >= 70% on some food, 9 on none", ok6,
-            "prediction", "below 70% everywhere: " + ", ".join(str(i) for i in others if i not in good)
-            + ("; action 9 reaches 70%" if CUTTING in good else ""))
+            "prediction", "; ".join(x for x in (
+                ("below 70% everywhere: actions " + ", ".join(str(i) for i in others if i not in good))
+                if any(i not in good for i in others) else "",
+                "action 9 reaches 70% on " + ", ".join(sorted(lib.loc[(lib["action"].map(ids) == CUTTING)
+                                                                       & (lib["rate"] >= acceptable), "food"]))
+                if CUTTING in good else "") if x))
     else:
         add(6, "Ten of the 11 actions >= 70% on some food; action 9 on none", "10 of 11", "n/a", "needs the "
             "paper's medoids", None, "prediction", "the library's medoids are not the paper's")

@@ -1,0 +1,77 @@
+"""Calibration of food parameters to observed robot outcomes (stages/calibrate.py)."""
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from stages import calibrate, food_models
+from stages.common.sim import foods
+
+
+def test_shipped_observed_table_is_the_papers_baselines_only():
+    obs = calibrate.read_observed()
+    assert set(obs["actions"]) == {"VS|TV|TA"} and (obs["aggregate"] == "best").all()
+    rng = obs.set_index("food")[["success_low", "success_high"]]
+    assert rng.loc["jello"].tolist() == [0.0, 0.0] and rng.loc["spinach"].tolist() == [0.0, 0.0]
+    assert rng.loc["rice"].tolist() == [0.6, 0.7] and rng.loc["carrot"].tolist() == [0.8, 1.0]
+    assert len(obs) == 11 and obs["source"].str.contains("Sec. 5.2").all()
+
+
+def test_bad_observed_table_is_a_clear_error(tmp_path):
+    p = tmp_path / "obs.csv"
+    p.write_text("food,actions,n,success_low\ncarrot,VS,10,0.8\n")
+    with pytest.raises(ValueError, match="lacks column"):
+        calibrate.read_observed(p)
+    p.write_text("food,actions,aggregate,n,success_low,success_high,source\ncarrot,VS,best,10,0.9,0.5,me\n")
+    with pytest.raises(ValueError, match="success_low <= success_high"):
+        calibrate.read_observed(p)
+
+
+def test_residual_and_factors():
+    assert calibrate.residual(0.65, 0.6, 0.7) == 0 and calibrate.residual(0.3, 0.6, 0.7) == pytest.approx(0.3)
+    assert calibrate.residual(1.0, 0.0, 0.0) == 1.0
+    m = foods.load_foods(calibration=None)
+    s = foods.apply_factors(m["sandwich"], 2.0, 0.5)
+    assert [x["hold_per_cm"] for x in s["layers"]] == [2 * x["hold_per_cm"] for x in m["sandwich"]["layers"]]
+    assert [x["pierce_force"] for x in s["layers"]] == [0.5 * x["pierce_force"] for x in m["sandwich"]["layers"]]
+    sp = foods.apply_factors(m["spinach"], 1.0, 2.0)
+    assert sp["wedge_force"] == 2 * m["spinach"]["wedge_force"] and m["spinach"]["wedge_force"] == 0.12
+    # sizes, masses, friction are measured quantities: never touched
+    assert s["size"] == m["sandwich"]["size"] and sp["friction"] == m["spinach"]["friction"]
+
+
+def test_shipped_calibration_is_applied_by_default():
+    cal = foods.CALIBRATION_TOML
+    if not cal.is_file():
+        pytest.skip("no shipped calibration")
+    hand, calibrated = foods.load_foods(calibration=None), foods.load_foods()
+    fitted = [f for f in calibrated if "calibration" in calibrated[f]]
+    assert fitted and set(fitted) <= set(calibrate.read_observed()["food"])
+    for f in fitted:
+        c = calibrated[f]["calibration"]
+        assert 1 / 3 - 1e-9 <= c["hold"] <= 3 + 1e-9 and 1 / 3 - 1e-9 <= c["pierce"] <= 3 + 1e-9
+        src = calibrated[f]["layers"][0] if calibrated[f]["form"] == "layers" else calibrated[f]
+        ref = hand[f]["layers"][0] if hand[f]["form"] == "layers" else hand[f]
+        assert src["hold_per_cm"] == pytest.approx(ref["hold_per_cm"] * c["hold"])
+    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    assert "calibration" in json.loads(fm.set_index("food").loc[fitted[0], "params_json"])
+
+
+def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):
+    """Jello, whose hand-set grip holds it on TV's pull, observed never to come up: the fit weakens the grip, and
+    the same inputs and seed give the same parameters."""
+    acts = paper_actions[paper_actions["action"] == "TV"].reset_index(drop=True)
+    fm = food_models.run({}, {"foods": {"jello": foods.load_foods(calibration=None)["jello"]}})["food_models"]
+    obs = pd.DataFrame([{"food": "jello", "actions": "TV", "aggregate": "best", "n": 2, "success_low": 0.0,
+                         "success_high": 0.0, "source": "test"}])
+    params = {**calibrate.STAGE["params"], "grid": 3, "sim": {"hold_time": 1.0}}
+    tables = {"actions": acts, "food_models": fm, "observed_outcomes": obs}
+    a = calibrate.run(tables, params)["calibration"]
+    b = calibrate.run(tables, params)["calibration"]
+    r = a.iloc[0]
+    assert r["rate_prior"] > 0 and r["residual_fitted"] == 0.0 and r["rate_fitted"] == 0.0
+    assert r["hold"] < 1.0 or r["pierce"] > 1.0
+    assert r["evaluations"] >= 2 and json.loads(r["grid_json"])   # the residual at every point tried is kept
+    pd.testing.assert_frame_equal(a.drop(columns="seconds"), b.drop(columns="seconds"))
