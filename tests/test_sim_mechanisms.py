@@ -157,3 +157,26 @@ def test_touching_the_food_with_the_side_of_the_fork_rarely_acquires_it(cid, vs)
     edge = _outcomes(cid, side, "strawberry")
     assert all(x["success"] for x in tips)
     assert not any(x["pierced"] for x in edge) and not any(x["success"] for x in edge)
+
+
+def test_robot_profile_is_idempotent_on_robot_adjusted_actions(paper_actions):
+    """library.profile=robot exports the authors' adjustments already applied; threshold_profile=robot applied
+    again must change nothing."""
+    for row in paper_actions.to_dict("records"):
+        once = executor.effective_action(row, "robot")
+        twice = executor.effective_action(once, "robot")
+        assert twice == once, row["action"]
+
+
+def test_every_sandwich_layer_needs_tine_depth(cid, vs):
+    # the same skewer, cut short by its approach force threshold on the top layers, or pushing on in the grasp
+    shallow = _outcomes(cid, vs | {"Pre_Grasp_Force_Threshold": 2.0}, "sandwich", trials=4)
+    deep = _outcomes(cid, vs | {G + "Linear_Z": -0.01, "Grasp_Duration": 1.0}, "sandwich", trials=4)
+    assert all(x["pierced"] < 4 and x["failure"] == "insufficient food" for x in shallow)
+    assert all(x["pierced"] == 4 and x["success"] for x in deep)
+
+
+def test_a_fry_needs_tine_depth(cid, vs):
+    shallow = _outcomes(cid, vs | {"Pre_Grasp_Force_Threshold": 1.0}, "fries", trials=4)
+    deep = _outcomes(cid, dict(vs), "fries", trials=4)
+    assert sum(x["success"] for x in shallow) <= 1 and all(x["success"] for x in deep)
