@@ -33,6 +33,7 @@ from stages import reference  # noqa: E402
 
 SCHEMA = reference.path("action_schema_data.csv")
 SLOW = {"rest_stop": False, "approach_skip": False}
+REST_ONLY = {"approach_skip": False}
 
 
 def run_grid(trials: int, workers: int, extra: dict, tag: str) -> tuple[pd.DataFrame, float]:
@@ -67,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--workers", default="2")
     ap.add_argument("--no-before", action="store_true", help="skip the run with the speed work switched off")
+    ap.add_argument("--rest-only", action="store_true",
+                    help="also run with only the early end of the hold (approach_skip=false)")
     ap.add_argument("--profile", default="")
     ap.add_argument("--save", default="", help="write the 'after' rollouts table here (Parquet)")
     a = ap.parse_args(argv)
@@ -75,7 +78,9 @@ def main(argv=None):
     ws = [int(x) for x in a.workers.split(",")]
     res = {}
     for w in ws:
-        for tag, extra in ((("before", SLOW),) if not a.no_before else ()) + (("after", {}),):
+        configs = ((("before", SLOW),) if not a.no_before else ()) + ((("rest", REST_ONLY),) if a.rest_only else ()) \
+            + (("after", {}),)
+        for tag, extra in configs:
             rows, wall = run_grid(a.trials, w, extra, tag)
             res[(tag, w)] = rows
             n = len(rows)
@@ -88,8 +93,11 @@ def main(argv=None):
         after.to_parquet(a.save)
     for w in ws[1:]:
         print(f"after: rows identical with {w0} and {w} workers: {after.equals(res[('after', w)])}")
-    if ("before", w0) in res:
-        before = res[("before", w0)]
+    for tag in ("before", "rest"):
+        if (tag, w0) not in res:
+            continue
+        before = res[(tag, w0)]
+        print(f"--- {tag} against after:")
         m = before[key + ["success", "failure", "mass_acquired_g"]].merge(
             after[key + ["success", "failure", "mass_acquired_g"]], on=key, suffixes=("_before", "_after"))
         flip = m["success_before"] != m["success_after"]

@@ -38,6 +38,17 @@ def paper_ids(actions: pd.DataFrame, tol: float = 1e-9) -> dict:
     return out
 
 
+def _jello_drop(cov: pd.DataFrame, bk: pd.DataFrame) -> str:
+    """Where jello's last acquiring library action leaves as k shrinks (the paper's reason for losing coverage)."""
+    jel = cov[(cov["food"] == "jello") & (cov["kind"] != "baseline") & (cov["successes"] > 0)]
+    if not len(jel) or not len(bk):
+        return ""
+    gone = [int(k) for k, acts in zip(bk["k"], bk["actions"]) if not set(jel["action"]) & set(str(acts).split(","))]
+    best = float(jel["rate"].max())
+    return (f"; jello's only acquiring action(s) {', '.join(jel['action'])} (best {best:.0%}) leave at k = {max(gone)}"
+            if gone else "")
+
+
 def _pct(x) -> str:
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.0%}"
 
@@ -149,7 +160,7 @@ def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, b
             + (", ".join(f"k={k}: {','.join(sorted(full & lost[k]))}" for k in kept if full & lost[k]) or "none")
             + "; jello lost at k = " + (", ".join(map(str, sorted(jello_below))) or "never"),
             "foods covered at full k stay covered for k >= 8; jello lost from k = 7 (" + str(b["k_rule"].iloc[0])
-            + ")", ok7, "prediction", "coverage changes at another k than the paper's")
+            + ")", ok7, "prediction", "coverage changes at another k than the paper's" + _jello_drop(cov, bk))
     # 8
     parts, ok8 = [], True
     for f in ("rice", "mashed_potatoes"):
@@ -175,12 +186,12 @@ def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, b
                 continue
             best = sub["rate"].max()
             r_a = float(sub.loc[sub["action"] == a, "rate"].max())
-            hit = bool(r_a >= best)
+            hit = bool(r_a >= best and best > 0)   # a tie at 0% (nothing acquires it) is no hit
             hits += hit
             parts.append(f"{f} {pid}: {r_a:.0%}{'' if hit else f' (best {best:.0%})'}")
         add(9, "Optimal actions: 0 spinach, 1 carrot, 2 banana, 3 strawberry, 6 potato, 8 jello, 10 sandwich",
             "7 of 7", f"{hits} of {len(OPTIMAL)} at their food's best rate: " + "; ".join(parts),
-            "the paper's optimal action at its food's best library rate (ties count), all 7", hits == len(OPTIMAL),
+            "the paper's optimal action at its food's best library rate (ties count, not at 0%), all 7", hits == len(OPTIMAL),
             "prediction", f"{len(OPTIMAL) - hits} of 7 are not the best")
     else:
         add(9, "The paper's optimal actions per food", "7 of 7", "n/a", "needs the paper's medoids", None,
