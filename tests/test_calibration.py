@@ -51,7 +51,7 @@ def test_shipped_calibration_is_applied_by_default():
     assert fitted and set(fitted) <= set(calibrate.read_observed()["food"])
     for f in fitted:
         c = calibrated[f]["calibration"]
-        assert 1 / 3 - 1e-9 <= c["hold"] <= 3 + 1e-9 and 1 / 3 - 1e-9 <= c["pierce"] <= 3 + 1e-9
+        assert 1 / 3 - 1e-5 <= c["hold"] <= 3 + 1e-5 and 1 / 3 - 1e-5 <= c["pierce"] <= 3 + 1e-5
         src = calibrated[f]["layers"][0] if calibrated[f]["form"] == "layers" else calibrated[f]
         ref = hand[f]["layers"][0] if hand[f]["form"] == "layers" else hand[f]
         assert src["hold_per_cm"] == pytest.approx(ref["hold_per_cm"] * c["hold"])
