@@ -1,4 +1,4 @@
-"""Stage calibrate: fit the food parameters no datasheet gives to observed robot outcomes, within physical bounds.
+"""Calibration: fit the food parameters no datasheet gives to observed robot outcomes, within physical bounds.
 
 Not part of the default run: the project ships its result (stages/common/sim/calibration.toml, which load_foods
 applies), and this module refits it on demand:
@@ -43,12 +43,13 @@ from stages.common.sim import foods as sim_foods
 
 OBSERVED_CSV = Path(sim_foods.__file__).with_name("observed_baselines_corl23.csv")
 OBSERVED_COLUMNS = ["food", "actions", "aggregate", "n", "success_low", "success_high", "source"]
-STAGE = {
+# Shaped like a stage (pure run(tables, params) over actions, food_models and an observed-outcomes table), but named
+# SPEC, not STAGE, on purpose: the graph takes every stages/ module with a STAGE as part of `acqlib run`, and
+# calibration is on demand only (minutes of rollouts; the default run uses the shipped calibration.toml).
+SPEC = {
     "name": "calibrate",
     "inputs": ["actions", "food_models", "observed_outcomes"],
     "outputs": ["calibration"],
-    "partition_by": "food",
-    "trials_from": "observed_outcomes",
     "params": {"seed": 0, "bound": 3.0, "grid": 5, "prior": 0.01, "sim": {}},
 }
 COLUMNS = ["food", "actions", "aggregate", "n", "observed_low", "observed_high", "source", "hold", "pierce",
@@ -173,7 +174,7 @@ def _fit_task(item):
 
 
 def calibrate_all(observed: Path | str = OBSERVED_CSV, foods_subset: list[str] | None = None, workers: int = 2,
-                  grid: int = STAGE["params"]["grid"], seed: int = 0) -> tuple[pd.DataFrame, float]:
+                  grid: int = SPEC["params"]["grid"], seed: int = 0) -> tuple[pd.DataFrame, float]:
     """Fit every observed food (a process per food at a time); (calibration table, wall seconds)."""
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
@@ -192,7 +193,7 @@ def calibrate_all(observed: Path | str = OBSERVED_CSV, foods_subset: list[str] |
     good, _ = executor.valid_actions(catalog.load("actions", cfg.data))
     by_name = {x["action"]: x for x in good}
     foods = sim_foods.load_foods(calibration=None)       # fit from the hand-set values
-    params = {**STAGE["params"], "grid": grid, "seed": seed}
+    params = {**SPEC["params"], "grid": grid, "seed": seed}
     items = [(o["food"], foods[o["food"]], [by_name[n] for n in o["actions"].split("|")], o, params)
              for o in obs.to_dict("records") if o["food"] in foods]
     items.sort(key=lambda it: it[1]["form"] != "particles")   # the slowest (particle foods) first
@@ -207,7 +208,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m stages.calibrate", description=__doc__.split("\n")[0])
     ap.add_argument("--observed", default=str(OBSERVED_CSV), help="observed-outcomes CSV (default: the paper's baselines)")
     ap.add_argument("--workers", type=int, default=2, help="processes, one food each at a time")
-    ap.add_argument("--grid", type=int, default=STAGE["params"]["grid"], help="grid points per parameter")
+    ap.add_argument("--grid", type=int, default=SPEC["params"]["grid"], help="grid points per parameter")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--foods", default="", help="comma-separated subset of the observed foods")
     ap.add_argument("--out", default="", help="write the calibration table here (Parquet)")

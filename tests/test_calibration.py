@@ -66,7 +66,7 @@ def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):
     fm = food_models.run({}, {"foods": {"jello": foods.load_foods(calibration=None)["jello"]}})["food_models"]
     obs = pd.DataFrame([{"food": "jello", "actions": "TV", "aggregate": "best", "n": 2, "success_low": 0.0,
                          "success_high": 0.0, "source": "test"}])
-    params = {**calibrate.STAGE["params"], "grid": 3, "sim": {"hold_time": 1.0}}
+    params = {**calibrate.SPEC["params"], "grid": 3, "sim": {"hold_time": 1.0}}
     tables = {"actions": acts, "food_models": fm, "observed_outcomes": obs}
     a = calibrate.run(tables, params)["calibration"]
     b = calibrate.run(tables, params)["calibration"]
