@@ -1,7 +1,7 @@
 """The paper's Experiment 1 (Sec. 5.2) as checkable findings, and its Cluster IDs for its medoids.
 
-paper_ids: an action whose 23 clustering features equal a row of the paper's medoid file (kmedoids_centers_k_11.csv)
-gets that row's Cluster ID, the action number the paper's text uses ("action 9, the cutting motion").
+paper_ids: an action whose clustering features (those the robot profile does not adjust) equal a row of the paper's
+medoid file (kmedoids_centers_k_11.csv) gets that row's Cluster ID, the action number the paper's text uses ("action 9, the cutting motion").
 
 findings: the nine findings, each with the paper's value, the simulated value (Wilson 95% where it is a rate), the
 test applied and whether it holds. Where a finding rests on baseline outcomes, that part is what calibration fits
@@ -14,6 +14,8 @@ import numpy as np
 import pandas as pd
 
 from stages import reference
+from stages.common import schema
+from stages.common.sim.executor import ROBOT_PROFILE
 
 FIRM = ["carrot", "grape", "strawberry", "banana", "broccoli"]
 CONTACT = ["sandwich", "fries", "noodles", "rice"]
@@ -25,7 +27,10 @@ CUTTING = 9
 def paper_ids(actions: pd.DataFrame, tol: float = 1e-9) -> dict:
     """action name -> the paper's Cluster ID, for the actions that are the paper's medoids."""
     med = pd.read_csv(reference.path("kmedoids_centers_k_11.csv"), index_col=0)
-    feats = [c for c in med.columns if c != "Cluster ID"]
+    # the features the robot profile leaves alone (it sets torque thresholds and zeroes small grasp rotations), so a
+    # library exported with library.profile=robot is matched too
+    altered = set(ROBOT_PROFILE) | set(schema.GRASP_ANGULAR)
+    feats = [c for c in med.columns if c != "Cluster ID" and c not in altered]
     if not set(feats) <= set(actions.columns):
         return {}
     ref = med[feats].to_numpy(float)
