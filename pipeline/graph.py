@@ -25,6 +25,13 @@ STAGE_MODULES = [
     "stages.rollouts",
     "stages.coverage",
     "stages.report_validation",
+    # SCONE's per-food template library, simulated on the same food instances
+    "stages.templates",
+    "stages.template_rollouts",
+    # online action selection (Experiment 2)
+    "stages.online_pool",
+    "stages.online_runs",
+    "stages.online",
 ]
 
 # Inputs no stage produces: the runner supplies them (see runner.Sources).

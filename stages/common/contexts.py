@@ -1,0 +1,225 @@
+"""Context features for online action selection (the paper's Experiment 2), and the bandit policies' linear algebra.
+
+Visual context (before acting), from a top-down RGB-D image of the plate rendered in PyBullet:
+  The paper crops a manually annotated bounding box and runs SPANet; no pretrained weights can be downloaded here, so
+  the features are computed from the image directly. The food mask is the renderer's segmentation buffer restricted to
+  the food's bodies (the simulated counterpart of the paper's manual annotation). Features, in this order:
+    mean_r, mean_g, mean_b  mean colour of the mask, 0..255 (ada_feeding's ColorContext, method "mean")
+    area_cm2                mask area on the plate, from the pixel footprint at the plate's depth
+    elongation              1 - minor/major axis of the mask's second moments (0 round .. 1 a line; cv2.moments)
+    height_mm               95th percentile of the food's height above the plate floor, from the depth buffer
+    height_spread_mm        standard deviation of that height over the mask (granular piles and layers are rough)
+    blobs                   connected components of the mask (cv2), a pile of grains is many
+  A food's appearance (its colour) is not physics, so it lives here (APPEARANCE), not in the food models; a model
+  that carries a "color" [r, g, b] (0..1) uses its own.
+
+Haptic post hoc context (after acting), from the F/T trace right after first contact during the approach:
+  rollouts carry `contact_trace`, rows (t, fx, fy, fz, tx, ty, tz) flattened, t in s since first contact. As the paper
+  does (after HapticNet's crop: a z-force threshold), the window starts where |fz| first exceeds z_threshold N, and
+  lasts `window` s. Features, in this order:
+    peak_force      max |F| in the window (N)
+    rise_slope      (|F| at its peak - |F| at the window start) / time to the peak (N/s)
+    torque_ratio    max |T| / max |F| in the window (m), how off-axis the load is
+    mean_fz         mean |fz| in the window (N)
+    fz_fraction     mean |fz| / mean |F|: a load along the tines (piercing) against a sideways one (sliding)
+    duration        how long the window actually is (s): a trace cut short by a threshold is short
+  A trace with no contact, or never above the threshold, gives zeros and `contact` False.
+
+Policies (ada_feeding_action_select's LinearPolicy family, in numpy): loss = 1 - success, modelled linearly per
+action, loss_a ~ theta_a . x. Without post hoc context theta_a is ridge regression with lambda. With it, the post hoc
+features z of every trial join through ada_feeding's closed form (loss ~ theta_a . x = phi_a . z, solved jointly):
+    D_a = Z_a'Z_a + lambda_p I,  P = sum_a D_a,  C = sum_t x_t z_t'
+    theta_a = (X_a'X_a + lambda I + C P^-1 D_a P^-1 C')^-1 (X_a'l_a + C P^-1 Z_a'l_a)
+LinUCB picks the lowest lower confidence bound theta_a . x - alpha sqrt(x' S_a x), S_a the inverse of the matrix
+above (times 2 with post hoc, as ada_feeding does); epsilon-greedy the lowest theta_a . x with probability 1 - eps.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+VISUAL_FEATURES = ["mean_r", "mean_g", "mean_b", "area_cm2", "elongation", "height_mm", "height_spread_mm", "blobs"]
+HAPTIC_FEATURES = ["peak_force", "rise_slope", "torque_ratio", "mean_fz", "fz_fraction", "duration"]
+TRACE_COLUMNS = ["t", "fx", "fy", "fz", "tx", "ty", "tz"]
+
+# Typical colours (RGB, 0..1) of the paper's 14 test foods; rendering only.
+APPEARANCE = {
+    "fries": [0.93, 0.78, 0.38], "broccoli": [0.25, 0.50, 0.18], "mashed_potatoes": [0.95, 0.91, 0.76],
+    "spinach": [0.18, 0.40, 0.14], "jello": [0.85, 0.12, 0.18], "donut_holes": [0.96, 0.95, 0.93],
+    "rice": [0.97, 0.97, 0.94], "sandwich": [0.90, 0.78, 0.55], "noodles": [0.94, 0.86, 0.60],
+    "carrot": [0.95, 0.50, 0.10], "grape": [0.55, 0.75, 0.30], "strawberry": [0.85, 0.15, 0.15],
+    "banana": [0.97, 0.92, 0.70], "kiwi": [0.55, 0.70, 0.20],
+}
+DEFAULT_COLOR = [0.8, 0.6, 0.3]
+
+
+# ---------------------------------------------------------------- visual features
+
+def depth_to_metres(depth_buffer: np.ndarray, near: float, far: float) -> np.ndarray:
+    """PyBullet's nonlinear depth buffer (0..1) as distance along the optical axis (m)."""
+    d = np.asarray(depth_buffer, dtype=float)
+    return far * near / (far - (far - near) * d)
+
+
+def visual_features(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, plate_depth_m: float,
+                    pixel_m: float) -> np.ndarray:
+    """The visual feature vector (VISUAL_FEATURES order) of one top-down RGB-D image.
+
+    rgb (H, W, 3) uint8; depth_m (H, W) metres along the optical axis; mask (H, W) bool, the food's pixels;
+    plate_depth_m: depth of the plate floor; pixel_m: a pixel's footprint at that depth (m).
+    """
+    import cv2
+
+    m = np.asarray(mask, dtype=bool)
+    n = int(m.sum())
+    if n == 0:
+        return np.zeros(len(VISUAL_FEATURES))
+    colour = rgb[m].astype(float).mean(axis=0)
+    area_cm2 = n * (pixel_m * 100.0) ** 2
+    mom = cv2.moments(m.astype(np.uint8), binaryImage=True)
+    mu20, mu02, mu11 = mom["mu20"] / n, mom["mu02"] / n, mom["mu11"] / n
+    common = np.sqrt(max(0.0, ((mu20 - mu02) / 2) ** 2 + mu11 ** 2))
+    lam1, lam2 = (mu20 + mu02) / 2 + common, max(0.0, (mu20 + mu02) / 2 - common)
+    elongation = 1.0 - np.sqrt(lam2 / lam1) if lam1 > 0 else 0.0
+    h = np.clip(plate_depth_m - depth_m[m], 0.0, None) * 1000.0
+    blobs, _ = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    # rounded: the last bits of a float sum are noise, not information, and must not change the artifact's bytes
+    return np.round(np.array([*colour, area_cm2, elongation, float(np.percentile(h, 95)), float(h.std()),
+                              float(blobs - 1)]), 6)
+
+
+# ---------------------------------------------------------------- haptic post hoc features
+
+def trace_array(flat) -> np.ndarray:
+    """A contact_trace cell (flattened rows of TRACE_COLUMNS) as an (N, 7) array; (0, 7) when empty or missing."""
+    if flat is None:
+        return np.zeros((0, 7))
+    a = np.asarray(flat, dtype=float).ravel()
+    if a.size == 0 or a.size % 7:
+        return np.zeros((0, 7))
+    return a.reshape(-1, 7)
+
+
+def haptic_features(trace: np.ndarray, z_threshold: float = 0.5, window: float = 0.2) -> tuple[np.ndarray, bool]:
+    """The post hoc feature vector (HAPTIC_FEATURES order) of one (N, 7) F/T trace, and whether contact was found.
+
+    The window starts at the first sample with |fz| > z_threshold (the paper's z-force cut) and lasts `window` s.
+    """
+    tr = np.asarray(trace, dtype=float)
+    if tr.ndim != 2 or tr.shape[0] == 0 or tr.shape[1] != 7 or not np.isfinite(tr).all():
+        return np.zeros(len(HAPTIC_FEATURES)), False
+    above = np.flatnonzero(np.abs(tr[:, 3]) > z_threshold)
+    if not len(above):
+        return np.zeros(len(HAPTIC_FEATURES)), False
+    t0 = tr[above[0], 0]
+    w = tr[(tr[:, 0] >= t0) & (tr[:, 0] <= t0 + window)]
+    f = np.linalg.norm(w[:, 1:4], axis=1)
+    tq = np.linalg.norm(w[:, 4:7], axis=1)
+    k = int(np.argmax(f))
+    dt = w[k, 0] - w[0, 0]
+    slope = (f[k] - f[0]) / dt if dt > 0 else 0.0
+    fz = np.abs(w[:, 3])
+    mean_f = float(f.mean())
+    return np.array([float(f[k]), float(slope), float(tq.max() / f[k]) if f[k] > 0 else 0.0, float(fz.mean()),
+                     float(fz.mean() / mean_f) if mean_f > 0 else 0.0, float(w[-1, 0] - w[0, 0])]), True
+
+
+# ---------------------------------------------------------------- scaling
+
+def standardiser(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column means and scales for z-scores; a constant column gets scale 1 (it becomes 0)."""
+    v = np.asarray(values, dtype=float)
+    mu = v.mean(axis=0) if len(v) else np.zeros(v.shape[1])
+    sd = v.std(axis=0) if len(v) else np.ones(v.shape[1])
+    return mu, np.where(sd > 1e-12, sd, 1.0)
+
+
+# ---------------------------------------------------------------- linear bandit state (ada_feeding's LinearPolicy)
+
+class LinearModel:
+    """Per-action ridge regression of the loss on the context, optionally joined by post hoc context."""
+
+    def __init__(self, n_actions: int, dim: int, posthoc_dim: int = 0, lam: float = 1000.0, lam_posthoc: float = 1.0,
+                 use_posthoc: bool = False):
+        self.k, self.d, self.p = n_actions, dim, posthoc_dim
+        self.lam, self.lam_p, self.use_posthoc = float(lam), float(lam_posthoc), bool(use_posthoc and posthoc_dim)
+        self.A = np.zeros((n_actions, dim, dim))
+        self.b = np.zeros((n_actions, dim))
+        self.Ap = np.zeros((n_actions, posthoc_dim, posthoc_dim))
+        self.bp = np.zeros((n_actions, posthoc_dim))
+        self.C = np.zeros((dim, posthoc_dim))
+        self.theta = np.zeros((n_actions, dim))
+        self.cov = np.repeat(np.eye(dim)[None] / self.lam, n_actions, axis=0)
+
+    def update(self, arm: int, x: np.ndarray, loss: float, z: np.ndarray | None = None, prob: float = 1.0) -> None:
+        """Record one trial (context x, post hoc z, loss of the chosen arm, probability it was chosen) and re-solve."""
+        x = np.asarray(x, dtype=float)
+        self.A[arm] += np.outer(x, x) / prob
+        self.b[arm] += loss * x / prob
+        if self.p:
+            z = np.zeros(self.p) if z is None else np.asarray(z, dtype=float)
+            self.Ap[arm] += np.outer(z, z) / prob
+            self.bp[arm] += loss * z / prob
+            self.C += np.outer(x, z)
+        self._solve(arm)
+
+    def _solve(self, arm: int) -> None:
+        eye = np.eye(self.d) * self.lam
+        if not self.use_posthoc:
+            M = self.A[arm] + eye
+            self.theta[arm] = np.linalg.solve(M, self.b[arm])
+            self.cov[arm] = np.linalg.inv(M)
+            return
+        # post hoc data of any arm changes every arm's solution (through P and C): solve them all
+        D = self.Ap + self.lam_p * np.eye(self.p)[None]
+        Pinv = np.linalg.pinv(D.sum(axis=0))
+        CP = self.C @ Pinv
+        M = self.A + eye[None] + CP[None] @ D @ CP.T[None]
+        rhs = self.b + (CP @ self.bp.T).T
+        self.theta = np.linalg.solve(M, rhs[..., None])[..., 0]
+        self.cov = 2.0 * np.linalg.inv(M)
+
+    def predicted_loss(self, x: np.ndarray) -> np.ndarray:
+        return self.theta @ np.asarray(x, dtype=float)
+
+    def lcb(self, x: np.ndarray, alpha: float) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        width = np.sqrt(np.maximum(np.einsum("i,aij,j->a", x, self.cov, x), 0.0))
+        return self.predicted_loss(x) - alpha * width
+
+
+def choose(policy: str, model: LinearModel, x: np.ndarray, rng: np.random.Generator, alpha: float = 0.01,
+           epsilon: float = 0.1) -> tuple[int, float]:
+    """(arm, probability it had) of a linear policy: "linucb" / "linucb_posthoc" (lowest LCB of the loss),
+    "epsilon_greedy" (lowest predicted loss, uniform with probability epsilon) or "random"."""
+    K = model.k
+    if policy in ("linucb", "linucb_posthoc"):
+        return argmin_random(model.lcb(x, alpha), rng), 1.0
+    if policy == "epsilon_greedy":
+        g = argmin_random(model.predicted_loss(x), rng)
+        j = int(rng.integers(K)) if rng.random() < epsilon else g
+        return j, epsilon / K + (1.0 - epsilon) * (j == g)
+    if policy == "random":
+        return int(rng.integers(K)), 1.0 / K
+    raise ValueError(f"not a linear policy: {policy!r}")
+
+
+def argmin_random(values: np.ndarray, rng: np.random.Generator, tol: float = 1e-12) -> int:
+    """Index of the minimum, ties broken uniformly at random (a fresh model ties every arm)."""
+    v = np.asarray(values, dtype=float)
+    best = np.flatnonzero(v <= v.min() + tol)
+    return int(best[0] if len(best) == 1 else rng.choice(best))
+
+
+# ---------------------------------------------------------------- intervals
+
+def wilson(successes, n, z: float = 1.959963984540054):
+    """Wilson score interval (low, high), vectorised; NaN where n = 0 (the same numbers as scipy's binomtest)."""
+    k = np.asarray(successes, dtype=float)
+    n = np.asarray(n, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = k / n
+        denom = 1 + z * z / n
+        centre = (p + z * z / (2 * n)) / denom
+        half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo, hi = np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
+    return np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)

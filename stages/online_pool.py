@@ -1,0 +1,143 @@
+"""Stage online_pool: the contexts the online experiment (Experiment 2) sees, for every food instance of Experiment 1.
+
+Experiment 1 ran every action (baselines, medoids, templates) on the same seeded food instances: trial k of a food is
+one perturbed piece (pose, size, friction) that every action met. That makes it a full-information pool: for each
+(food, trial) the outcome of every arm is known. This stage adds the contexts:
+
+- `visual_contexts`, one row per (food, trial): the features of stages.common.contexts.VISUAL_FEATURES, from a
+  top-down RGB-D image rendered in PyBullet (TINY renderer) from a camera above the plate, of that trial's food
+  instance before the utensil moves (the same perturbation columns the rollout recorded); `view_png` holds the image
+  of trial 0 (for the report);
+- `online_pool`, one row per (food, action, trial): success, failure, and the haptic post hoc features
+  (stages.common.contexts.HAPTIC_FEATURES) of that rollout's `contact_trace` (the F/T trace after first contact).
+  `contact` is False when the trace is empty (the fork never touched the food) or absent (a rollouts table from a
+  simulator without contact traces: then every post hoc feature is 0 and `haptic_source` says "missing").
+
+One task per food (partition_by "food").
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import cv2
+import numpy as np
+import pandas as pd
+import pybullet as p
+
+from stages.common import contexts
+from stages.common.sim import executor, foods as sim_foods, world
+
+_SIM = asdict(executor.SimParams())
+STAGE = {
+    "name": "online_pool",
+    "inputs": ["rollouts", "template_rollouts", "food_models"],
+    "outputs": ["visual_contexts", "online_pool"],
+    "partition_by": "food",
+    "trials_from": "food_models",
+    "params": {
+        "image_size": 200,          # px, square
+        "camera_height": 0.35,      # m above the table, looking straight down at the plate centre
+        "fov_deg": 40.0,
+        "z_threshold": 0.5,         # N of |fz| that marks contact (the paper's z-force cut)
+        "window": 0.2,              # s of trace after the cut
+        "time_step": _SIM["time_step"], "plate_stiffness": _SIM["plate_stiffness"],
+        "particle_settle_time": _SIM["particle_settle_time"],
+    },
+}
+NEAR, FAR = 0.01, 1.0
+PERTURBATION = ["piece_dx", "piece_dy", "piece_yaw", "size_scale", "friction_scale"]
+POOL_COLUMNS = (["food", "action", "kind", "trial", "seed", "success", "failure", "contact", "haptic_source"]
+                + contexts.HAPTIC_FEATURES)
+VISUAL_COLUMNS = ["food", "trial", "seed"] + contexts.VISUAL_FEATURES + ["mask_pixels", "view_png"]
+
+
+def render_top(cid: int, size: int, height: float, fov_deg: float):
+    """RGB (H, W, 3), depth (m), segmentation buffer, and a pixel's footprint on the plate floor (m)."""
+    view = p.computeViewMatrix([0, 0, height], [0, 0, 0], [0, 1, 0], physicsClientId=cid)
+    proj = p.computeProjectionMatrixFOV(fov_deg, 1.0, NEAR, FAR, physicsClientId=cid)
+    _, _, rgba, depth, seg = p.getCameraImage(size, size, view, proj, renderer=p.ER_TINY_RENDERER,
+                                              physicsClientId=cid)
+    rgb = np.asarray(rgba, dtype=np.uint8).reshape(size, size, 4)[:, :, :3]
+    depth_m = contexts.depth_to_metres(np.asarray(depth).reshape(size, size), NEAR, FAR)
+    plate_depth = height - world.PLATE_TOP
+    pixel_m = 2 * plate_depth * np.tan(np.radians(fov_deg) / 2) / size
+    return rgb, depth_m, np.asarray(seg).reshape(size, size), plate_depth, pixel_m
+
+
+def visual_rows(food: str, model: dict, trials: pd.DataFrame, prm: dict) -> list[dict]:
+    """Render each trial's food instance and compute its visual context."""
+    dt = float(prm["time_step"])
+    colour = list(model.get("color", contexts.APPEARANCE.get(food, contexts.DEFAULT_COLOR)))[:3] + [1.0]
+    cid = world.connect()
+    try:
+        settled = None
+        if model["form"] == "particles":   # the same settled pile the simulator's run_food starts every trial from
+            world.reset(cid, dt)
+            world.build_static(cid, plate_stiffness=float(prm["plate_stiffness"]))
+            settled = sim_foods.settle_particles(cid, model, int(executor.stable_seed(food, "pile").generate_state(1)[0]),
+                                                 dt, float(prm["particle_settle_time"]))
+        rows = []
+        for t in trials.to_dict("records"):
+            world.reset(cid, dt)
+            world.build_static(cid, visual=True, plate_stiffness=float(prm["plate_stiffness"]))
+            fd = sim_foods.build_food(cid, food, model, (float(t["piece_dx"]), float(t["piece_dy"]),
+                                                         float(t["piece_yaw"])),
+                                      float(t["size_scale"]), float(t["friction_scale"]), settled=settled, visual=True)
+            for b in fd.bodies:
+                p.changeVisualShape(b.id, -1, rgbaColor=colour, physicsClientId=cid)
+            world.add_plate_visual(cid)
+            rgb, depth_m, seg, plate_depth, pixel_m = render_top(cid, int(prm["image_size"]),
+                                                                 float(prm["camera_height"]), float(prm["fov_deg"]))
+            mask = np.isin(seg & ((1 << 24) - 1), [b.id for b in fd.bodies])
+            feats = contexts.visual_features(rgb, depth_m, mask, plate_depth, pixel_m)
+            png = b""
+            if int(t["trial"]) == int(trials["trial"].min()):
+                ok, enc = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                png = enc.tobytes() if ok else b""
+            rows.append({"food": food, "trial": int(t["trial"]), "seed": int(t["seed"]),
+                         **dict(zip(contexts.VISUAL_FEATURES, feats)), "mask_pixels": int(mask.sum()),
+                         "view_png": png})
+        return rows
+    finally:
+        p.disconnect(cid)
+
+
+def pool_rows(r: pd.DataFrame, prm: dict) -> pd.DataFrame:
+    has_trace = "contact_trace" in r.columns
+    feats, contact = [], []
+    for cell in (r["contact_trace"] if has_trace else [None] * len(r)):
+        f, c = contexts.haptic_features(contexts.trace_array(cell), float(prm["z_threshold"]), float(prm["window"]))
+        feats.append(f)
+        contact.append(c)
+    out = r[["food", "action", "kind", "trial", "seed", "success", "failure"]].copy()
+    out["success"] = out["success"].astype(bool)
+    out["contact"] = contact
+    out["haptic_source"] = "contact_trace" if has_trace else "missing"
+    out[contexts.HAPTIC_FEATURES] = np.array(feats).reshape(len(r), len(contexts.HAPTIC_FEATURES))
+    return out
+
+
+def run(tables, params):
+    prm = {**STAGE["params"], **(params or {})}
+    r = pd.concat([t for t in (tables["rollouts"], tables["template_rollouts"]) if len(t)], ignore_index=True) \
+        if len(tables["template_rollouts"]) else tables["rollouts"]
+    vis, pools, excl = [], [], []
+    for fm in tables["food_models"].sort_values("food").to_dict("records"):
+        food = fm["food"]
+        mine = r[r["food"] == food]
+        if not len(mine):
+            continue
+        trials = mine.drop_duplicates("trial").sort_values("trial")
+        try:
+            vis += visual_rows(food, json.loads(fm["params_json"]), trials, prm)
+        except Exception as e:  # a food that cannot be rendered has no context: it leaves the online experiment
+            excl.append({"trial_id": food, "rule": "render", "file": "", "value": np.nan, "threshold": np.nan,
+                         "reason": f"{type(e).__name__}: {e}"})
+            continue
+        pools.append(pool_rows(mine, prm))
+    pool = pd.concat(pools, ignore_index=True) if pools else pd.DataFrame(columns=POOL_COLUMNS)
+    out = {"visual_contexts": pd.DataFrame(vis, columns=VISUAL_COLUMNS), "online_pool": pool[POOL_COLUMNS]}
+    if excl:
+        out["exclusions"] = pd.DataFrame(excl)
+    return out
