@@ -32,6 +32,8 @@ STAGE_MODULES = [
     "stages.online_pool",
     "stages.online_runs",
     "stages.online",
+    "stages.online_summary",
+    "stages.report_online",
 ]
 
 # Inputs no stage produces: the runner supplies them (see runner.Sources).

@@ -222,4 +222,5 @@ def wilson(successes, n, z: float = 1.959963984540054):
         centre = (p + z * z / (2 * n)) / denom
         half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     lo, hi = np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
-    return np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+    # rounded so that 0 and 1 print as such (the closed form leaves 1e-17 where k = 0)
+    return np.clip(np.round(lo, 12), 0.0, 1.0), np.clip(np.round(hi, 12), 0.0, 1.0)

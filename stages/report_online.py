@@ -1,0 +1,190 @@
+"""Stage report_online: reports/online.html, the simulated Experiment 2 and SCONE's template baselines.
+
+Learning curves (success per round with Wilson 95% intervals for every policy, the user benchmark and the oracle),
+the round each policy reaches the benchmark and stops, per food the round it converged, templates against medoids
+against baselines in Experiment 1, the classified template's mapping, the visual contexts, and the learned weights;
+with the paper's Experiment 2 numbers side by side.
+"""
+from __future__ import annotations
+
+import html
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from stages.common import contexts, report
+
+STAGE = {
+    "name": "report_online",
+    "inputs": ["online_rounds", "online_policies", "online_foods", "library_comparison", "online_template_map",
+               "visual_contexts", "online_weights", "online_pool"],
+    "outputs": [],
+    "files": ["reports/online.html"],
+    "params": {
+        "benchmark": 0.8,
+        # The paper's Experiment 2 (Sec. 6.2, LinUCB with visual + post hoc context on the robot, one run, n = 14)
+        "paper": {"round1": 0.5, "benchmark_round": 8, "near_optimum_round": 13, "optimum": 0.946,
+                  "food_convergence_rounds": 5, "slowest_foods": ["jello", "rice", "noodles", "mashed_potatoes"]},
+        "main_policy": "linucb_posthoc",
+    },
+}
+COLOURS = {"linucb": "tab:blue", "linucb_posthoc": "tab:purple", "epsilon_greedy": "tab:green", "random": "tab:gray",
+           "oracle": "black", "random_template": "tab:orange", "classified_template": "tab:brown"}
+
+
+def _curves(rounds: pd.DataFrame, policies: pd.DataFrame, bench: float) -> bytes:
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    for pol in policies["policy"]:
+        r = rounds[rounds["policy"] == pol].sort_values("round")
+        c = COLOURS.get(pol)
+        ax.plot(r["round"], r["rate"], "o-" if pol != "oracle" else "s--", ms=3, color=c, label=pol)
+        ax.fill_between(r["round"], r["wilson_low"], r["wilson_high"], color=c, alpha=0.12, lw=0)
+    ax.axhline(bench, color="r", ls="--", lw=1, label=f"user benchmark {bench:.0%}")
+    opt = policies["optimum"].iloc[0] if len(policies) else np.nan
+    if np.isfinite(opt):
+        ax.axhline(opt, color="k", ls=":", lw=1, label=f"optimum (oracle mean) {opt:.0%}")
+    ax.set_xlabel("round (one trial of every food)")
+    ax.set_ylabel("success per round (Wilson 95%)")
+    ax.set_ylim(0, 1.02)
+    ax.set_xticks(sorted(rounds["round"].unique()))
+    ax.legend(fontsize=8, loc="lower right", ncol=2)
+    ax.set_title("Online action selection, replayed in simulation (mean over runs)")
+    return report.figure_png(fig)
+
+
+def _families(cmp: pd.DataFrame, bench: float) -> bytes:
+    per = cmp[(cmp["food"] != "(all)") & cmp["family"].isin(["baselines", "medoids", "templates"])]
+    foods = sorted(per["food"].unique())
+    fams = [f for f in ("medoids", "templates", "baselines") if f in set(per["family"])]
+    fig, ax = plt.subplots(figsize=(max(7, 0.75 * len(foods)), 3.8))
+    x = np.arange(len(foods))
+    w = 0.8 / max(len(fams), 1)
+    for i, (fam, col) in enumerate(zip(fams, ("tab:blue", "tab:orange", "tab:gray"))):
+        s = per[per["family"] == fam].set_index("food").reindex(foods)
+        rate = s["rate"].to_numpy(float)
+        err = np.clip(np.nan_to_num(np.vstack([rate - s["wilson_low"], s["wilson_high"] - rate])), 0, None)
+        ax.bar(x + (i - (len(fams) - 1) / 2) * w, rate, w, yerr=err, capsize=2, color=col, label=f"best of {fam}")
+    ax.axhline(bench, color="r", ls="--", lw=1)
+    ax.set_xticks(x, foods, rotation=45, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("best action's success (Wilson 95%)")
+    ax.legend(fontsize=8, loc="lower left")
+    ax.set_title("Experiment 1: best action per food, by family")
+    return report.figure_png(fig)
+
+
+def _weights(w: pd.DataFrame, policy: str) -> bytes | None:
+    sub = w[w["policy"] == policy]
+    if not len(sub):
+        return None
+    m = sub.groupby(["action", "feature"], sort=False)["weight"].mean().unstack()
+    m = m.reindex(columns=list(dict.fromkeys(sub["feature"])))
+    fig, ax = plt.subplots(figsize=(1.5 + 0.7 * m.shape[1], 1 + 0.35 * m.shape[0]))
+    lim = float(np.nanmax(np.abs(m.values))) or 1.0
+    im = ax.imshow(m.values, cmap="coolwarm", vmin=-lim, vmax=lim, aspect="auto")
+    ax.set_xticks(range(m.shape[1]), m.columns, rotation=45, ha="right")
+    ax.set_yticks(range(m.shape[0]), m.index)
+    fig.colorbar(im, ax=ax, label="weight on predicted loss (mean over runs)")
+    ax.set_title(f"{policy}: learned loss model, action x feature")
+    return report.figure_png(fig)
+
+
+def _fmt_round(v) -> str:
+    return "never" if not v or not np.isfinite(v) else f"{v:g}"
+
+
+def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -> pd.DataFrame:
+    paper = prm["paper"]
+    rows = []
+    m = pol.set_index("policy")
+    if main not in m.index:
+        main = m.index[0]
+    r = m.loc[main]
+    rows.append({"claim": "success in round 1", "paper": f"about {paper['round1']:.0%}",
+                 "here": f"{r['first_round_rate']:.0%} [{r['first_round_low']:.0%}, {r['first_round_high']:.0%}]"})
+    rows.append({"claim": "round the 80% benchmark is reached (mean curve)", "paper": f"by round {paper['benchmark_round']}",
+                 "here": _fmt_round(r["benchmark_round"]) + f" (median run: {_fmt_round(r['median_run_benchmark_round'])})"})
+    rows.append({"claim": "near the optimum", "paper": f"by round {paper['near_optimum_round']} (optimum {paper['optimum']:.1%})",
+                 "here": f"final round {int(r['rounds'])}: {r['final_rate']:.0%} [{r['final_low']:.0%}, "
+                         f"{r['final_high']:.0%}], optimum {r['optimum']:.0%}"})
+    f = foods[foods["policy"] == main]
+    if len(f):
+        within = int(((f["convergence_round"] <= paper["food_convergence_rounds"]) & (f["converged_share"] >= 0.5)).sum())
+        slow = f.assign(cr=f["convergence_round"].fillna(np.inf)).sort_values(["cr", "converged_share"],
+                                                                             ascending=[False, True])
+        rows.append({"claim": f"foods converging within {paper['food_convergence_rounds']} rounds", "paper": "most",
+                     "here": f"{within} of {len(f)} (median run)"})
+        rows.append({"claim": "slowest foods", "paper": ", ".join(paper["slowest_foods"]),
+                     "here": ", ".join(slow["food"].head(4))})
+    out = pd.DataFrame(rows)
+    out.insert(0, "policy", main)
+    return out
+
+
+def _views(vis: pd.DataFrame) -> str:
+    cells = []
+    for _, r in vis[vis["view_png"].map(len) > 0].sort_values("food").iterrows():
+        cells.append(f'<figure style="display:inline-block;margin:4px;text-align:center">'
+                     f'{report.img_tag(bytes(r["view_png"]), r["food"])}<figcaption>{html.escape(r["food"])}'
+                     f'</figcaption></figure>')
+    return "".join(cells)
+
+
+def run(tables, params):
+    bench = float(params["benchmark"])
+    rounds, pol, foods = tables["online_rounds"], tables["online_policies"], tables["online_foods"]
+    cmp, tm, vis = tables["library_comparison"], tables["online_template_map"], tables["visual_contexts"]
+    w, pool = tables["online_weights"], tables["online_pool"]
+    main = str(params["main_policy"])
+    sections = []
+    if not len(rounds):
+        sections.append(("No online runs", "<p>The online experiment produced no trials (see the exclusions).</p>"))
+        return {"files": {"reports/online.html": report.page("acqlib: online action selection", sections)}}
+    src = sorted(set(pool["haptic_source"])) if len(pool) else []
+    runs = int(pol["runs"].max())
+    n_inst = int(vis.groupby("food")["trial"].nunique().min()) if len(vis) else 0
+    intro = (f"<p>{runs} seeded runs of up to {int(pol['rounds'].max())} rounds, one trial of each of "
+             f"{foods['food'].nunique()} foods per round, replayed from the Experiment 1 pool ({n_inst} food "
+             f"instances per food, every action simulated on each). Arms: the library's medoids. Intervals are "
+             f"Wilson 95% over all runs' trials of a round (n = runs x foods); one run (n = foods, as in the paper's "
+             f"figure) would have the wider interval of the `one_run_*` columns. Haptic post hoc context from: "
+             f"{', '.join(src) or 'none'}.</p>")
+    sections.append(("Compared with the paper (Experiment 2)",
+                     intro + report.table_html(_paper_table(pol, foods, params, main))))
+    sections.append(("Learning curves", report.img_tag(_curves(rounds, pol, bench), "learning curves")))
+    cols = ["policy", "first_round_rate", "benchmark_round", "median_run_benchmark_round",
+            "runs_reaching_benchmark", "median_stop_round", "runs_stopping", "final_rate", "final_low", "final_high",
+            "overall_rate", "optimum"]
+    sections.append(("Policies: benchmark round, stop round, final success",
+                     "<p>benchmark_round: first round whose mean success reaches the benchmark (0 = never); "
+                     "median_run_*: median over the runs that got there; stop: a round above 90% (the paper's "
+                     "stop rule).</p>" + report.table_html(pol[cols])))
+    conv = foods.pivot(index="food", columns="policy", values="convergence_round")
+    share = foods.pivot(index="food", columns="policy", values="converged_share")
+    order = [p for p in pol["policy"] if p in conv.columns]
+    tab = conv[order].map(_fmt_round) + " (" + share[order].map(lambda v: f"{v:.0%}") + ")"
+    tab = tab.reset_index()
+    tab.columns.name = None
+    sections.append(("Per food: the round it converged",
+                     "<p>Median over runs of the first round from which every later choice for the food is a "
+                     "sufficiently good action (pool success at least min(benchmark, the food's best medoid)); in "
+                     "brackets the share of runs that converged within the rounds played.</p>"
+                     + report.table_html(tab)))
+    allrows = cmp[cmp["food"] == "(all)"][["family", "actions", "foods_covered", "foods", "n", "successes", "rate",
+                                            "wilson_low", "wilson_high"]]
+    sections.append(("Does clustering buy anything over one averaged action per food?",
+                     "<p>Experiment 1 by family: per food its best action; '(all)' pools the best-per-food trials "
+                     "(the paper's 94.6% row) and counts the foods whose best action reaches the benchmark "
+                     "(coverage). Templates are SCONE's: the mean of each training food's schema points.</p>"
+                     + report.table_html(allrows) + report.img_tag(_families(cmp, bench), "families")))
+    sections.append(("Classified template: which template each test food gets",
+                     report.table_html(tm)))
+    vtab = vis.groupby("food")[contexts.VISUAL_FEATURES].mean().reset_index()
+    sections.append(("Visual context (top-down RGB-D, rendered before acting)",
+                     _views(vis) + "<p>Mean over the food's instances:</p>" + report.table_html(vtab)))
+    for policy in (main, "linucb"):
+        png = _weights(w, policy)
+        if png:
+            sections.append((f"Learned linear model: {policy}", report.img_tag(png, policy)))
+    return {"files": {"reports/online.html": report.page("acqlib: online action selection (Experiment 2)", sections)}}
