@@ -220,3 +220,45 @@ def test_online_stage_excludes_a_food_with_an_incomplete_pool():
     assert set(out["online_trials"]["food"]) == {"a_food", "b_food"}
     ex = out["exclusions"]
     assert ex["trial_id"].tolist() == ["c_food"] and ex["rule"].iloc[0] == "pool_incomplete"
+
+
+# ---------------------------------------------------------------- through the runner
+
+def test_small_online_run_through_the_runner(tmp_path):
+    """The paper's schema points, two foods, two templates, one trial each: Experiment 1 with templates, contexts, the online
+    runs, the summary and the report page, through the runner; a second run does nothing."""
+    from pipeline import catalog
+    from pipeline.runner import RunConfig, Runner
+    from stages import food_models, reference
+    foods = food_models.STAGE["params"]["foods"]
+    ov = {"food_models": {"foods": {f: foods[f] for f in ("carrot", "jello")}},
+          "rollouts": {"trials": 1, "hold_time": 0.5}, "template_rollouts": {"hold_time": 0.5},
+          "templates": {"min_points": 34},   # broccoli (35 points) and riceandbeans (34) only: a small grid
+          "online_runs": {"runs": 3}, "online": {"max_rounds": 4}}
+    cfg = RunConfig(data=tmp_path / "data", raw=tmp_path / "no-raw", reports=tmp_path / "reports",
+                    manifests=tmp_path / "man", workers=1, schema_csv=reference.path("action_schema_data.csv"),
+                    overrides=json.loads(json.dumps(ov)))
+    m = Runner(cfg, log=lambda *a: None).run(["report_online"])
+    assert {"templates", "template_rollouts", "online_pool", "online", "online_summary", "report_online"} <= set(
+        m["executed"])
+    tmpl = catalog.load("template_actions", cfg.data)
+    assert sorted(tmpl["source_trial_id"]) == ["broccoli", "riceandbeans"]
+    tr = catalog.load("template_rollouts", cfg.data)
+    ro = catalog.load("rollouts", cfg.data)
+    assert len(tr) == 2 * 2 * 1
+    # the templates met the same food instances as the medoids
+    assert set(zip(tr["food"], tr["trial"], tr["seed"])) == set(zip(ro["food"], ro["trial"], ro["seed"]))
+    vis = catalog.load("visual_contexts", cfg.data)
+    assert len(vis) == 2 and (vis["mask_pixels"] > 50).all()
+    trials = catalog.load("online_trials", cfg.data)
+    assert len(trials) == 3 * 7 * 4 * 2
+    assert set(trials.loc[trials["policy"] == "linucb", "action"]) <= {f"A{i}" for i in range(11)}
+    rounds = catalog.load("online_rounds", cfg.data)
+    assert ((rounds["wilson_low"] <= rounds["rate"]) & (rounds["rate"] <= rounds["wilson_high"])).all()
+    cmp = catalog.load("library_comparison", cfg.data)
+    assert {"medoids", "templates", "baselines"} <= set(cmp["family"])
+    page = (cfg.reports / "online.html").read_bytes()
+    assert page.count(b"data:image/png") >= 4 and b"Compared with the paper" in page
+    assert (cfg.data / "library" / "template_library.yaml").exists()
+    again = Runner(cfg, log=lambda *a: None).run(["report_online"])
+    assert set(again["executed"]) <= {"schema_csv"}   # the CSV is always read; no stage reran
