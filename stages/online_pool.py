@@ -6,7 +6,7 @@ one perturbed piece (pose, size, friction) that every action met. That makes it 
 
 - `visual_contexts`, one row per (food, trial): the features of stages.common.contexts.VISUAL_FEATURES, from a
   top-down RGB-D image rendered in PyBullet (TINY renderer) from a camera above the plate, of that trial's food
-  instance before the utensil moves (the same perturbation columns the rollout recorded); `view_png` holds the image
+  instance before the utensil moves (the simulator's build_scene for the rollout's seed); `view_png` holds the image
   of trial 0 (for the report);
 - `online_pool`, one row per (food, action, trial): success, failure, and the haptic post hoc features
   (stages.common.contexts.HAPTIC_FEATURES) of that rollout's `contact_trace` (the F/T trace after first contact).
@@ -23,10 +23,10 @@ from dataclasses import asdict
 import cv2
 import numpy as np
 import pandas as pd
-import pybullet as p
+from stages.common.sim._pb import p   # pybullet, its start-up banner silenced
 
 from stages.common import contexts
-from stages.common.sim import executor, foods as sim_foods, world
+from stages.common.sim import executor, world
 
 _SIM = asdict(executor.SimParams())
 STAGE = {
@@ -41,12 +41,10 @@ STAGE = {
         "fov_deg": 40.0,
         "z_threshold": 0.5,         # N of |fz| that marks contact (the paper's z-force cut)
         "window": 0.2,              # s of trace after the cut
-        "time_step": _SIM["time_step"], "plate_stiffness": _SIM["plate_stiffness"],
-        "particle_settle_time": _SIM["particle_settle_time"],
+        **_SIM,                     # the simulator's, to rebuild each rollout's scene (must equal rollouts')
     },
 }
 NEAR, FAR = 0.01, 1.0
-PERTURBATION = ["piece_dx", "piece_dy", "piece_yaw", "size_scale", "friction_scale"]
 POOL_COLUMNS = (["food", "action", "kind", "trial", "seed", "success", "failure", "contact", "haptic_source"]
                 + contexts.HAPTIC_FEATURES)
 VISUAL_COLUMNS = ["food", "trial", "seed"] + contexts.VISUAL_FEATURES + ["mask_pixels", "view_png"]
@@ -66,24 +64,15 @@ def render_top(cid: int, size: int, height: float, fov_deg: float):
 
 
 def visual_rows(food: str, model: dict, trials: pd.DataFrame, prm: dict) -> list[dict]:
-    """Render each trial's food instance and compute its visual context."""
-    dt = float(prm["time_step"])
+    """Render each trial's food instance (the simulator's scene for that rollout seed) and compute its visual context."""
+    sim = executor.params_from(prm)
     colour = list(model.get("color", contexts.APPEARANCE.get(food, contexts.DEFAULT_COLOR)))[:3] + [1.0]
+    settled = executor.settled_pile(food, model, sim)   # the pile every rollout of a particle food starts from
     cid = world.connect()
     try:
-        settled = None
-        if model["form"] == "particles":   # the same settled pile the simulator's run_food starts every trial from
-            world.reset(cid, dt)
-            world.build_static(cid, plate_stiffness=float(prm["plate_stiffness"]))
-            settled = sim_foods.settle_particles(cid, model, int(executor.stable_seed(food, "pile").generate_state(1)[0]),
-                                                 dt, float(prm["particle_settle_time"]))
         rows = []
         for t in trials.to_dict("records"):
-            world.reset(cid, dt)
-            world.build_static(cid, visual=True, plate_stiffness=float(prm["plate_stiffness"]))
-            fd = sim_foods.build_food(cid, food, model, (float(t["piece_dx"]), float(t["piece_dy"]),
-                                                         float(t["piece_yaw"])),
-                                      float(t["size_scale"]), float(t["friction_scale"]), settled=settled, visual=True)
+            _, fd, _, _ = executor.build_scene(cid, food, model, int(t["seed"]), sim, settled=settled, visual=True)
             for b in fd.bodies:
                 p.changeVisualShape(b.id, -1, rgbaColor=colour, physicsClientId=cid)
             world.add_plate_visual(cid)

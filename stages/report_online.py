@@ -183,6 +183,13 @@ def run(tables, params):
     vtab = vis.groupby("food")[contexts.VISUAL_FEATURES].mean().reset_index()
     sections.append(("Visual context (top-down RGB-D, rendered before acting)",
                      _views(vis) + "<p>Mean over the food's instances:</p>" + report.table_html(vtab)))
+    if len(pool):
+        med = pool[pool["kind"] == "medoid"]
+        htab = med.groupby("food").agg(contact=("contact", "mean"), **{c: (c, "mean") for c in
+                                                                      contexts.HAPTIC_FEATURES}).reset_index()
+        sections.append(("Haptic post hoc context (F/T just after first contact, medoid actions)",
+                         "<p>Mean over every medoid rollout of the food; contact: share of rollouts whose trace "
+                         "crossed the z-force threshold.</p>" + report.table_html(htab)))
     for policy in (main, "linucb"):
         png = _weights(w, policy)
         if png:

@@ -250,6 +250,10 @@ def test_small_online_run_through_the_runner(tmp_path):
     assert set(zip(tr["food"], tr["trial"], tr["seed"])) == set(zip(ro["food"], ro["trial"], ro["seed"]))
     vis = catalog.load("visual_contexts", cfg.data)
     assert len(vis) == 2 and (vis["mask_pixels"] > 50).all()
+    pool = catalog.load("online_pool", cfg.data)
+    assert (pool["haptic_source"] == "contact_trace").all() and pool["contact"].any()
+    touched = pool[pool["contact"]]
+    assert (touched["peak_force"] > 0.5).all() and (touched["duration"] > 0).all()   # cut at |fz| > 0.5 N
     trials = catalog.load("online_trials", cfg.data)
     assert len(trials) == 3 * 7 * 4 * 2
     assert set(trials.loc[trials["policy"] == "linucb", "action"]) <= {f"A{i}" for i in range(11)}
