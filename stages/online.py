@@ -65,7 +65,7 @@ STAGE = {
     "params": {
         "policies": POLICIES,
         "arms": "medoids",             # "medoids" (the paper) | "medoids+baselines"
-        "max_rounds": 10,
+        "max_rounds": 15,              # long enough for the paper's "near the optimum by round 13"
         "stop_success": 0.9,           # the paper's stop rule: a round above this
         "stop": False,                 # true: end the run at the stop rule; false: record it and go on
         "benchmark": 0.8,
