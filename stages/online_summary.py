@@ -5,10 +5,12 @@
   would have at that rate (`one_run_low`, `one_run_high`);
 - online_policies: per policy the first round whose pooled success reaches the benchmark (0 = never), the median over
   runs of each run's first such round and of its stop round (first round above stop_success), the share of runs that
-  got there, the final round's success with interval, and the oracle's (the optimum) for reference;
+  got there, the first round reaching near_optimum x the oracle's success (near_optimum_round), the final round's
+  success with interval, and the oracle's (the optimum) for reference;
 - online_foods: per (policy, food) the convergence round: the first round from which every later choice for that food
   is a sufficiently good action (pool success >= min(benchmark, the food's best arm)); median over the runs that
-  converged, and the share that did;
+  converged, and the share that did; `learnable` is False for a food no arm ever succeeds on (it "converges" in
+  round 1 trivially);
 - library_comparison: Experiment 1 by family (baselines VS/TV/TA, medoids, templates, and medoids + baselines): per
   food the family's best action with Wilson interval, and a row "(all)" pooling the best-per-food trials (the
   paper's 94.6% row), with how many foods reach the benchmark (coverage).
@@ -24,7 +26,8 @@ STAGE = {
     "name": "online_summary",
     "inputs": ["online_trials", "online_stops", "online_pool", "actions"],
     "outputs": ["online_rounds", "online_policies", "online_foods", "library_comparison"],
-    "params": {"benchmark": 0.8, "z": 1.959963984540054},
+    "params": {"benchmark": 0.8, "z": 1.959963984540054,
+               "near_optimum": 0.9},   # near_optimum_round: first round reaching this fraction of the oracle's success
 }
 FAMILIES = {"baselines": ("baseline",), "medoids": ("medoid",), "templates": ("template",),
             "medoids+baselines": ("medoid", "baseline")}
@@ -47,7 +50,7 @@ def _median_positive(v) -> float:
     return float(np.median(v)) if len(v) else np.nan
 
 
-def _policies(rounds: pd.DataFrame, stops: pd.DataFrame, bench: float, order: list[str]) -> pd.DataFrame:
+def _policies(rounds: pd.DataFrame, stops: pd.DataFrame, bench: float, order: list[str], near: float) -> pd.DataFrame:
     rows = []
     oracle = rounds[rounds["policy"] == "oracle"]
     opt = float(oracle["successes"].sum() / oracle["n"].sum()) if len(oracle) else np.nan
@@ -55,11 +58,13 @@ def _policies(rounds: pd.DataFrame, stops: pd.DataFrame, bench: float, order: li
         r = rounds[rounds["policy"] == pol].sort_values("round")
         s = stops[stops["policy"] == pol]
         hit = r.loc[r["rate"] >= bench, "round"]
+        close = r.loc[r["rate"] >= near * opt, "round"] if np.isfinite(opt) else r["round"].iloc[:0]
         last = r.iloc[-1]
         rows.append({"policy": pol, "rounds": int(r["round"].max()), "runs": int(s["run"].nunique()),
                      "first_round_rate": float(r.iloc[0]["rate"]), "first_round_low": float(r.iloc[0]["wilson_low"]),
                      "first_round_high": float(r.iloc[0]["wilson_high"]),
                      "benchmark_round": int(hit.iloc[0]) if len(hit) else 0,
+                     "near_optimum_round": int(close.iloc[0]) if len(close) else 0,
                      "median_run_benchmark_round": _median_positive(s["first_benchmark_round"]),
                      "runs_reaching_benchmark": float((s["first_benchmark_round"] > 0).mean()) if len(s) else np.nan,
                      "median_stop_round": _median_positive(s["stop_round"]),
@@ -86,7 +91,8 @@ def _foods(tr: pd.DataFrame, pool: pd.DataFrame, arms: list[str], bench: float) 
             conv.append(1 if not len(bad) else (int(bad[-1]) + 2 if bad[-1] + 1 < len(okr) else 0))
         conv = np.array(conv)
         rows.append({"policy": pol, "food": food, "good_level": float(good_level.get(food, bench)),
-                     "best_rate": float(best.get(food, np.nan)), "success": float(g["success"].mean()),
+                     "best_rate": float(best.get(food, np.nan)), "learnable": bool(best.get(food, 0.0) > 0),
+                     "success": float(g["success"].mean()),
                      "converged_share": float((conv > 0).mean()), "convergence_round": _median_positive(conv),
                      "rounds": rounds})
     return pd.DataFrame(rows)
@@ -127,6 +133,6 @@ def run(tables, params):
     rounds = _rounds(tr, z) if len(tr) else pd.DataFrame()
     arms = sorted(set(tr.loc[tr["policy"] == "linucb", "action"]) | set(acts.loc[acts["kind"] == "medoid", "action"]))
     return {"online_rounds": rounds,
-            "online_policies": _policies(rounds, stops, bench, order) if len(tr) else pd.DataFrame(),
+            "online_policies": _policies(rounds, stops, bench, order, float(params["near_optimum"])) if len(tr) else pd.DataFrame(),
             "online_foods": _foods(tr, pool, arms, bench) if len(tr) else pd.DataFrame(),
             "library_comparison": _comparison(pool, acts, bench, z)}

@@ -27,6 +27,7 @@ STAGE = {
         "paper": {"round1": 0.5, "benchmark_round": 8, "near_optimum_round": 13, "optimum": 0.946,
                   "food_convergence_rounds": 5, "slowest_foods": ["jello", "rice", "noodles", "mashed_potatoes"]},
         "main_policy": "linucb_posthoc",
+        "near_optimum": 0.9,        # as online_summary's
     },
 }
 COLOURS = {"linucb": "tab:blue", "linucb_posthoc": "tab:purple", "epsilon_greedy": "tab:green", "random": "tab:gray",
@@ -105,16 +106,20 @@ def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -
                  "here": f"{r['first_round_rate']:.0%} [{r['first_round_low']:.0%}, {r['first_round_high']:.0%}]"})
     rows.append({"claim": "round the 80% benchmark is reached (mean curve)", "paper": f"by round {paper['benchmark_round']}",
                  "here": _fmt_round(r["benchmark_round"]) + f" (median run: {_fmt_round(r['median_run_benchmark_round'])})"})
-    rows.append({"claim": "near the optimum", "paper": f"by round {paper['near_optimum_round']} (optimum {paper['optimum']:.1%})",
-                 "here": f"final round {int(r['rounds'])}: {r['final_rate']:.0%} [{r['final_low']:.0%}, "
-                         f"{r['final_high']:.0%}], optimum {r['optimum']:.0%}"})
-    f = foods[foods["policy"] == main]
+    rows.append({"claim": "the optimum (best medoid per food, known in advance)",
+                 "paper": f"{paper['optimum']:.1%} (Experiment 1)", "here": f"{r['optimum']:.1%} (oracle policy)"})
+    rows.append({"claim": f"near the optimum (first round at {prm['near_optimum']:.0%} of it)",
+                 "paper": f"by round {paper['near_optimum_round']}", "here": _fmt_round(r["near_optimum_round"])})
+    rows.append({"claim": "final success", "paper": "above 90% in the last round (the stop rule)",
+                 "here": f"round {int(r['rounds'])}: {r['final_rate']:.0%} [{r['final_low']:.0%}, "
+                         f"{r['final_high']:.0%}]"})
+    f = foods[(foods["policy"] == main) & foods["learnable"]]
     if len(f):
         within = int(((f["convergence_round"] <= paper["food_convergence_rounds"]) & (f["converged_share"] >= 0.5)).sum())
         slow = f.assign(cr=f["convergence_round"].fillna(np.inf)).sort_values(["cr", "converged_share"],
                                                                              ascending=[False, True])
         rows.append({"claim": f"foods converging within {paper['food_convergence_rounds']} rounds", "paper": "most",
-                     "here": f"{within} of {len(f)} (median run)"})
+                     "here": f"{within} of {len(f)} foods some medoid succeeds on (median run)"})
         rows.append({"claim": "slowest foods", "paper": ", ".join(paper["slowest_foods"]),
                      "here": ", ".join(slow["food"].head(4))})
     out = pd.DataFrame(rows)
@@ -150,26 +155,49 @@ def run(tables, params):
              f"Wilson 95% over all runs' trials of a round (n = runs x foods); one run (n = foods, as in the paper's "
              f"figure) would have the wider interval of the `one_run_*` columns. Haptic post hoc context from: "
              f"{', '.join(src) or 'none'}.</p>")
+    opt = float(pol["optimum"].iloc[0])
+    if np.isfinite(opt) and opt < bench:
+        intro += (f"<p><b>The optimum here (the oracle, the best medoid of each food) is {opt:.0%}, below the "
+                  f"{bench:.0%} benchmark: no policy's mean curve can reach the benchmark on this library and "
+                  f"simulator; compare the rounds to {float(params['near_optimum']):.0%} of the optimum "
+                  f"instead.</b></p>")
     sections.append(("Compared with the paper (Experiment 2)",
                      intro + report.table_html(_paper_table(pol, foods, params, main))))
     sections.append(("Learning curves", report.img_tag(_curves(rounds, pol, bench), "learning curves")))
-    cols = ["policy", "first_round_rate", "benchmark_round", "median_run_benchmark_round",
-            "runs_reaching_benchmark", "median_stop_round", "runs_stopping", "final_rate", "final_low", "final_high",
-            "overall_rate", "optimum"]
+    def pct(v):
+        return "" if not np.isfinite(v) else f"{v:.0%}"
+    ptab = pd.DataFrame({
+        "policy": pol["policy"],
+        "round 1": [f"{a:.0%} [{b:.0%}, {c:.0%}]" for a, b, c in
+                    zip(pol["first_round_rate"], pol["first_round_low"], pol["first_round_high"])],
+        "benchmark: mean curve": pol["benchmark_round"].map(_fmt_round),
+        "benchmark: median run (share of runs)": [f"{_fmt_round(a)} ({pct(b)})" for a, b in
+                                                  zip(pol["median_run_benchmark_round"], pol["runs_reaching_benchmark"])],
+        "near optimum": pol["near_optimum_round"].map(_fmt_round),
+        "stop rule: median run (share)": [f"{_fmt_round(a)} ({pct(b)})" for a, b in
+                                          zip(pol["median_stop_round"], pol["runs_stopping"])],
+        "final round": [f"{a:.0%} [{b:.0%}, {c:.0%}]" for a, b, c in
+                        zip(pol["final_rate"], pol["final_low"], pol["final_high"])],
+        "all rounds": pol["overall_rate"].map(pct)})
     sections.append(("Policies: benchmark round, stop round, final success",
-                     "<p>benchmark_round: first round whose mean success reaches the benchmark (0 = never); "
-                     "median_run_*: median over the runs that got there; stop: a round above 90% (the paper's "
-                     "stop rule).</p>" + report.table_html(pol[cols])))
+                     "<p>Rounds: the first round whose mean success (over runs) reaches the benchmark; the median over "
+                     "runs of each run's first such round, with the share of runs that got there; near optimum: first "
+                     "round at "
+                     f"{float(params['near_optimum']):.0%} of the oracle's success; stop: a round above 90% (the "
+                     "paper's stop rule).</p>" + report.table_html(ptab)))
     conv = foods.pivot(index="food", columns="policy", values="convergence_round")
     share = foods.pivot(index="food", columns="policy", values="converged_share")
     order = [p for p in pol["policy"] if p in conv.columns]
     tab = conv[order].map(_fmt_round) + " (" + share[order].map(lambda v: f"{v:.0%}") + ")"
+    learnable = foods.groupby("food")["learnable"].first()
+    tab[~learnable.reindex(tab.index).to_numpy()] = "n/a"
     tab = tab.reset_index()
     tab.columns.name = None
     sections.append(("Per food: the round it converged",
                      "<p>Median over runs of the first round from which every later choice for the food is a "
                      "sufficiently good action (pool success at least min(benchmark, the food's best medoid)); in "
-                     "brackets the share of runs that converged within the rounds played.</p>"
+                     "brackets the share of runs that converged within the rounds played; n/a: no medoid ever "
+                     "succeeds on the food.</p>"
                      + report.table_html(tab)))
     allrows = cmp[cmp["food"] == "(all)"][["family", "actions", "foods_covered", "foods", "n", "successes", "rate",
                                             "wilson_low", "wilson_high"]]
