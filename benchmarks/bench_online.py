@@ -54,7 +54,8 @@ def main(argv=None):
             print(f"  {s:18s} {st[s]:7.1f} s")
     rows = []
     for label, ov in (("default", {}), ("full: 7 policies, 50 runs, 20 rounds", FULL)):
-        wall, st = _run(kw, ["report_online"], overrides=json.loads(json.dumps(ov)), force=["online_runs", "online", "online_summary", "report_online"])
+        wall, st = _run(kw, ["report_online"], overrides=json.loads(json.dumps(ov)),
+                        force=["online_runs", "online", "online_summary", "report_online"])
         rows.append((label, wall, st))
     print(f"\nonline experiment through the runner, {a.workers} workers (machine shared: times are noisy)")
     print(f"{'setting':40s} {'wall s':>7s} {'online':>7s} {'summary':>8s} {'report':>7s}")

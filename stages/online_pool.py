@@ -64,7 +64,7 @@ def render_top(cid: int, size: int, height: float, fov_deg: float):
 
 
 def visual_rows(food: str, model: dict, trials: pd.DataFrame, prm: dict) -> list[dict]:
-    """Render each trial's food instance (the simulator's scene for that rollout seed) and compute its visual context."""
+    """Render each trial's food instance (the simulator's scene for the rollout's seed); its visual context."""
     sim = executor.params_from(prm)
     colour = list(model.get("color", contexts.APPEARANCE.get(food, contexts.DEFAULT_COLOR)))[:3] + [1.0]
     settled = executor.settled_pile(food, model, sim)   # the pile every rollout of a particle food starts from

@@ -133,6 +133,7 @@ def run(tables, params):
     rounds = _rounds(tr, z) if len(tr) else pd.DataFrame()
     arms = sorted(set(tr.loc[tr["policy"] == "linucb", "action"]) | set(acts.loc[acts["kind"] == "medoid", "action"]))
     return {"online_rounds": rounds,
-            "online_policies": _policies(rounds, stops, bench, order, float(params["near_optimum"])) if len(tr) else pd.DataFrame(),
+            "online_policies": (_policies(rounds, stops, bench, order, float(params["near_optimum"])) if len(tr)
+                                else pd.DataFrame()),
             "online_foods": _foods(tr, pool, arms, bench) if len(tr) else pd.DataFrame(),
             "library_comparison": _comparison(pool, acts, bench, z)}

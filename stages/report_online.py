@@ -104,8 +104,10 @@ def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -
     r = m.loc[main]
     rows.append({"claim": "success in round 1", "paper": f"about {paper['round1']:.0%}",
                  "here": f"{r['first_round_rate']:.0%} [{r['first_round_low']:.0%}, {r['first_round_high']:.0%}]"})
-    rows.append({"claim": "round the 80% benchmark is reached (mean curve)", "paper": f"by round {paper['benchmark_round']}",
-                 "here": _fmt_round(r["benchmark_round"]) + f" (median run: {_fmt_round(r['median_run_benchmark_round'])})"})
+    rows.append({"claim": "round the 80% benchmark is reached (mean curve)",
+                 "paper": f"by round {paper['benchmark_round']}",
+                 "here": _fmt_round(r["benchmark_round"])
+                 + f" (median run: {_fmt_round(r['median_run_benchmark_round'])})"})
     rows.append({"claim": "the optimum (best medoid per food, known in advance)",
                  "paper": f"{paper['optimum']:.1%} (Experiment 1)", "here": f"{r['optimum']:.1%} (oracle policy)"})
     rows.append({"claim": f"near the optimum (first round at {prm['near_optimum']:.0%} of it)",
@@ -115,7 +117,8 @@ def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -
                          f"{r['final_high']:.0%}]"})
     f = foods[(foods["policy"] == main) & foods["learnable"]]
     if len(f):
-        within = int(((f["convergence_round"] <= paper["food_convergence_rounds"]) & (f["converged_share"] >= 0.5)).sum())
+        within = int(((f["convergence_round"] <= paper["food_convergence_rounds"])
+                      & (f["converged_share"] >= 0.5)).sum())
         slow = f.assign(cr=f["convergence_round"].fillna(np.inf)).sort_values(["cr", "converged_share"],
                                                                              ascending=[False, True])
         rows.append({"claim": f"foods converging within {paper['food_convergence_rounds']} rounds", "paper": "most",
@@ -172,7 +175,8 @@ def run(tables, params):
                     zip(pol["first_round_rate"], pol["first_round_low"], pol["first_round_high"])],
         "benchmark: mean curve": pol["benchmark_round"].map(_fmt_round),
         "benchmark: median run (share of runs)": [f"{_fmt_round(a)} ({pct(b)})" for a, b in
-                                                  zip(pol["median_run_benchmark_round"], pol["runs_reaching_benchmark"])],
+                                                  zip(pol["median_run_benchmark_round"],
+                                                      pol["runs_reaching_benchmark"])],
         "near optimum": pol["near_optimum_round"].map(_fmt_round),
         "stop rule: median run (share)": [f"{_fmt_round(a)} ({pct(b)})" for a, b in
                                           zip(pol["median_stop_round"], pol["runs_stopping"])],

@@ -68,7 +68,8 @@ def run(tables, params):
     # The library's robot profile adjusts medoid rows only; a template is a data-derived action like a medoid.
     adj = library.apply_profile(acts.assign(kind="medoid"), {**library.STAGE["params"], **p}).assign(kind="template")
     acts = adj.reindex(columns=library.ACTION_COLUMNS).reset_index(drop=True)
-    out = {"template_actions": acts, "files": {YAML_PATH: yaml_text(acts, p).encode(), CSV_PATH: csv_text(acts).encode()}}
+    files = {YAML_PATH: yaml_text(acts, p).encode(), CSV_PATH: csv_text(acts).encode()}
+    out = {"template_actions": acts, "files": files}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)
     return out

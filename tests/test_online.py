@@ -225,8 +225,8 @@ def test_online_stage_excludes_a_food_with_an_incomplete_pool():
 # ---------------------------------------------------------------- through the runner
 
 def test_small_online_run_through_the_runner(tmp_path):
-    """The paper's schema points, two foods, two templates, one trial each: Experiment 1 with templates, contexts, the online
-    runs, the summary and the report page, through the runner; a second run does nothing."""
+    """The paper's schema points, two foods, two templates, one trial each: Experiment 1 with templates, contexts,
+    the online runs, the summary and the report page, through the runner; a second run does nothing."""
     from pipeline import catalog
     from pipeline.runner import RunConfig, Runner
     from stages import food_models, reference
