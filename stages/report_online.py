@@ -125,8 +125,15 @@ def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -
                      "here": f"{within} of {len(f)} foods some medoid succeeds on (median run)"})
         rows.append({"claim": "slowest foods", "paper": ", ".join(paper["slowest_foods"]),
                      "here": ", ".join(slow["food"].head(4))})
-    out = pd.DataFrame(rows)
-    out.insert(0, "policy", main)
+    return pd.DataFrame(rows).rename(columns={"here": f"here: {main}"})
+
+
+def _paper_tables(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -> pd.DataFrame:
+    """The paper's claims with this run's figures for the main policy and for LinUCB on visual context alone."""
+    out = _paper_table(pol, foods, prm, main)
+    for other in ("linucb",):
+        if other != main and other in set(pol["policy"]):
+            out[f"here: {other}"] = _paper_table(pol, foods, prm, other).iloc[:, -1].to_numpy()
     return out
 
 
@@ -165,7 +172,7 @@ def run(tables, params):
                   f"simulator; compare the rounds to {float(params['near_optimum']):.0%} of the optimum "
                   f"instead.</b></p>")
     sections.append(("Compared with the paper (Experiment 2)",
-                     intro + report.table_html(_paper_table(pol, foods, params, main))))
+                     intro + report.table_html(_paper_tables(pol, foods, params, main))))
     sections.append(("Learning curves", report.img_tag(_curves(rounds, pol, bench), "learning curves")))
     def pct(v):
         return "" if not np.isfinite(v) else f"{v:.0%}"
