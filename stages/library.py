@@ -17,16 +17,18 @@ is written with YAML_DIGITS significant digits.
 from __future__ import annotations
 
 import io
-import math
 
 import numpy as np
 import pandas as pd
 import yaml
-from scipy.spatial.transform import Rotation
 
+from stages.common.actions import (  # noqa: F401 - also library.ACTION_COLUMNS, .quat_wxyz & co. for its users
+    ACTION_COLUMNS, BASELINE_EXT_DURATION, BASELINE_EXT_LINEAR, BASELINE_GRASP_FORCE, BASELINE_GRASP_TORQUE, BASELINES,
+    EXTRA_THRESHOLDS, ROBOT_SHARED, YAML_DIGITS, apply_profile, euler_from_wxyz, num, quat_wxyz, yaml_action,
+)
 from stages.common.schema import (
-    APPROACH_ROTATION, CLUSTER_FEATURES, EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR,
-    INITIAL_ROTATION, INITIAL_TRANSLATION, SCHEMA_COLUMNS, TARGET_OFFSET, approach_angle,
+    APPROACH_ROTATION, CLUSTER_FEATURES, EXTRACTION_LINEAR, INITIAL_ROTATION, INITIAL_TRANSLATION, SCHEMA_COLUMNS,
+    approach_angle,
 )
 
 CSV_PATH = "library/action_library.csv"
@@ -48,48 +50,9 @@ STAGE = {
     },
     "per_trial": False,
     "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
-    "shared": ["robot_min_rotation_deg", "robot_grasp_torque", "robot_torque", "robot_ext_force"],
+    "shared": ROBOT_SHARED,
     "versions": ["scipy", "pyyaml"],
 }
-YAML_DIGITS = 7  # significant digits, the robot file's own precision (its quaternions: 0.7071068)
-
-EXTRA_THRESHOLDS = ["Pre_Grasp_Torque_Threshold", "Extraction_Force_Threshold", "Extraction_Torque_Threshold"]
-# cluster_size: how many demonstrations the medoid stands for (NaN for baselines); coverage_by_k drops small ones first.
-ACTION_COLUMNS = ["action", "kind", "source_trial_id", "utensil", "cluster_size"] + SCHEMA_COLUMNS + EXTRA_THRESHOLDS
-
-# The three baseline skewers as in ada_feeding's acquisition_library.yaml (quaternions w, x, y, z).
-# Their thresholds (grasp force 15 N, grasp torque 4, approach / extraction torque 4, extraction force 50) are the
-# robot file's.
-BASELINES = [
-    {"action": "VS", "name": "vertical skewer", "pre_pos": [0.0, 0.0, 1.0],
-     "pre_quat": [0.0, 0.7071068, -0.7071068, 0.0], "vertical": True},
-    {"action": "TV", "name": "tines vertical", "pre_pos": [0.0, 0.0, 1.0],
-     "pre_quat": [-0.174941, 0.6851245, 0.6851245, -0.174941], "vertical": True},
-    {"action": "TA", "name": "tilted angle", "pre_pos": [-0.4949747468305832, 0.0, 0.6363961030678928],
-     "pre_quat": [0.1379497, 0.6935199, 0.6935199, 0.1379497], "vertical": False},
-]
-BASELINE_GRASP_FORCE = 15.0
-BASELINE_GRASP_TORQUE = 4.0
-BASELINE_EXT_LINEAR = [0.0, 0.0, 0.08]
-BASELINE_EXT_DURATION = 1.0
-ROBOT_FILE_PRE_TORQUE = 4.0
-ROBOT_FILE_EXT_FORCE = 50.0
-ROBOT_FILE_EXT_TORQUE = 4.0
-
-YAML_FIELDS = ["pre_pos", "pre_quat", "pre_offset", "pre_force", "pre_torque", "grasp_linear", "grasp_angular",
-               "grasp_duration", "grasp_force", "grasp_torque", "ext_linear", "ext_angular", "ext_duration",
-               "ext_force", "ext_torque"]
-
-
-def quat_wxyz(euler_xyz) -> np.ndarray:
-    """(N, 4) scalar-first quaternions of schema (intrinsic XYZ Euler) rotations, canonical sign (w >= 0)."""
-    q = Rotation.from_euler("XYZ", np.atleast_2d(euler_xyz)).as_quat(canonical=True)  # x, y, z, w
-    return q[:, [3, 0, 1, 2]]
-
-
-def euler_from_wxyz(q_wxyz) -> np.ndarray:
-    q = np.atleast_2d(np.asarray(q_wxyz, dtype=float))
-    return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_euler("XYZ")
 
 
 def baseline_rows(p) -> pd.DataFrame:
@@ -117,58 +80,6 @@ def medoid_rows(medoids: pd.DataFrame) -> pd.DataFrame:
     out.insert(2, "source_trial_id", m["source_trial_id"].astype(str) if "source_trial_id" in m else "")
     out["cluster_size"] = m["size"].astype(float) if "size" in m else np.nan
     return out
-
-
-def apply_profile(actions: pd.DataFrame, p) -> pd.DataFrame:
-    a = actions.copy()
-    if p["profile"] == "paper":
-        for c in EXTRA_THRESHOLDS:
-            a[c] = np.nan
-        return a
-    med = (a["kind"] == "medoid").to_numpy()
-    # The robot file's thresholds for every action; the baselines keep their own grasp torque (4.0).
-    a["Pre_Grasp_Torque_Threshold"] = ROBOT_FILE_PRE_TORQUE
-    a["Extraction_Force_Threshold"] = ROBOT_FILE_EXT_FORCE
-    a["Extraction_Torque_Threshold"] = ROBOT_FILE_EXT_TORQUE
-    a.loc[med, "Pre_Grasp_Torque_Threshold"] = float(p["robot_torque"])
-    a.loc[med, "Extraction_Torque_Threshold"] = float(p["robot_torque"])
-    a.loc[med, "Extraction_Force_Threshold"] = float(p["robot_ext_force"])
-    a.loc[med, "Grasp_Torque_Threshold"] = float(p["robot_grasp_torque"])
-    # Tiny in-food rotations cost the robot planning time for negligible motion (paper Sec. 4.2.3).
-    w = a.loc[med, GRASP_ANGULAR].to_numpy(float)
-    total_deg = np.degrees(np.abs(w) * a.loc[med, "Grasp_Duration"].to_numpy(float)[:, None])
-    a.loc[med, GRASP_ANGULAR] = np.where(total_deg <= float(p["robot_min_rotation_deg"]), 0.0, w)
-    if p["robot_pre_offset"] is not None:
-        a.loc[med, TARGET_OFFSET] = np.asarray(p["robot_pre_offset"], dtype=float)[None, :].repeat(med.sum(), 0)
-    return a
-
-
-def _num(x: float) -> float:
-    x = float(x)
-    return float(f"{x:.{YAML_DIGITS}g}") + 0.0 if math.isfinite(x) else float("nan")  # + 0.0: no -0.0
-
-
-def yaml_action(r) -> dict:
-    vec = lambda cols: [_num(r[c]) for c in cols]  # noqa: E731
-    # Baselines keep the robot file's quaternion verbatim (sign and digits); medoids get theirs from the Euler angles.
-    file_quat = {b["action"]: b["pre_quat"] for b in BASELINES}.get(r["action"]) if r["kind"] == "baseline" else None
-    return {
-        "pre_pos": vec(INITIAL_TRANSLATION),
-        "pre_quat": list(file_quat) if file_quat else [_num(v) for v in quat_wxyz(vec(INITIAL_ROTATION))[0]],
-        "pre_offset": vec(TARGET_OFFSET),
-        "pre_force": _num(r["Pre_Grasp_Force_Threshold"]),
-        "pre_torque": _num(r["Pre_Grasp_Torque_Threshold"]),
-        "grasp_linear": vec(GRASP_LINEAR),
-        "grasp_angular": vec(GRASP_ANGULAR),
-        "grasp_duration": _num(r["Grasp_Duration"]),
-        "grasp_force": _num(r["Grasp_Force_Threshold"]),
-        "grasp_torque": _num(r["Grasp_Torque_Threshold"]),
-        "ext_linear": vec(EXTRACTION_LINEAR),
-        "ext_angular": vec(EXTRACTION_ANGULAR),
-        "ext_duration": _num(r["Extraction_Duration"]),
-        "ext_force": _num(r["Extraction_Force_Threshold"]),
-        "ext_torque": _num(r["Extraction_Torque_Threshold"]),
-    }
 
 
 def yaml_text(actions: pd.DataFrame, medoids: pd.DataFrame, p) -> str:

@@ -20,7 +20,7 @@ import pandas as pd
 import yaml
 from scipy.spatial.transform import Rotation
 
-from stages import library
+from stages.common.actions import ACTION_COLUMNS, ROBOT_SHARED, apply_profile, yaml_action
 from stages.common.schema import APPROACH_ROTATION, CLUSTER_FEATURES, INITIAL_ROTATION, SCHEMA_COLUMNS
 
 YAML_PATH = "library/template_library.yaml"
@@ -32,10 +32,12 @@ STAGE = {
     "outputs": ["template_actions"],
     "files": [YAML_PATH, CSV_PATH],
     "params": {
-        "profile": "paper",      # as the library stage: "paper" | "robot" (the authors' robot adjustments)
+        "profile": "robot",      # as the library stage: "robot" (the authors' adjustments, robot-ready) | "paper"
         "utensil": "fork",
         "min_points": 1,         # a food with fewer schema points gets no template (excluded with a reason)
     },
+    "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
+    "shared": ROBOT_SHARED,
 }
 ROTATIONS = (INITIAL_ROTATION, APPROACH_ROTATION)
 
@@ -51,7 +53,7 @@ def template_row(points: pd.DataFrame) -> dict:
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = params
     sp = tables["schema_points"]
     rows, excl = [], []
     for food, g in sp.groupby("Food", sort=True):
@@ -66,8 +68,8 @@ def run(tables, params):
     acts = pd.DataFrame(rows, columns=["action", "kind", "source_trial_id", "cluster_size"] + SCHEMA_COLUMNS)
     acts["utensil"] = p["utensil"]
     # The library's robot profile adjusts medoid rows only; a template is a data-derived action like a medoid.
-    adj = library.apply_profile(acts.assign(kind="medoid"), {**library.STAGE["params"], **p}).assign(kind="template")
-    acts = adj.reindex(columns=library.ACTION_COLUMNS).reset_index(drop=True)
+    adj = apply_profile(acts.assign(kind="medoid"), p).assign(kind="template")
+    acts = adj.reindex(columns=ACTION_COLUMNS).reset_index(drop=True)
     files = {YAML_PATH: yaml_text(acts, p).encode(), CSV_PATH: csv_text(acts).encode()}
     out = {"template_actions": acts, "files": files}
     if excl:
@@ -82,7 +84,7 @@ def yaml_text(acts: pd.DataFrame, p) -> str:
              "# Quats: W, X, Y, Z (scalar first, matching Eigen)", "actions:"]
     for _, r in acts.iterrows():
         lines.append(f"  # {r['action']}: mean of {int(r['cluster_size'])} schema points of {r['source_trial_id']}")
-        body = yaml.safe_dump(library.yaml_action(r), sort_keys=False, default_flow_style=None,
+        body = yaml.safe_dump(yaml_action(r), sort_keys=False, default_flow_style=None,
                               width=10_000).splitlines()
         lines += [("  - " if i == 0 else "    ") + s for i, s in enumerate(body)]
     return "\n".join(lines) + "\n"

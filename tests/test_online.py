@@ -130,10 +130,11 @@ def test_visual_features_of_a_drawn_ellipse():
 # ---------------------------------------------------------------- templates
 
 def test_templates_are_per_food_means_with_rotation_mean():
+    from pipeline.stage import Stage
     from stages import library, reference, templates
     from stages.common.schema import INITIAL_ROTATION, SCHEMA_COLUMNS, from_paper_csv
     sp = from_paper_csv(pd.read_csv(reference.path("action_schema_data.csv")))
-    out = templates.run({"schema_points": sp}, {})
+    out = Stage.from_module(templates.__name__).call({"schema_points": sp})
     t = out["template_actions"]
     assert list(t.columns) == library.ACTION_COLUMNS
     assert len(t) == sp["Food"].nunique() == 13 and (t["kind"] == "template").all()
