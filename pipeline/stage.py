@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ast
 import fnmatch
+import functools
 import hashlib
 import importlib
 import pkgutil
@@ -256,15 +257,23 @@ def _source(module: types.ModuleType) -> str:
     return Path(module.__file__).read_text()
 
 
-def _imported_stage_modules(module: types.ModuleType) -> set[str]:
-    """stages.* modules named by the module's import statements (so imported constants count too)."""
+@functools.lru_cache(maxsize=None)
+def _import_names(source: str) -> frozenset[str]:
+    """Every module name an import statement in `source` names (parsed once per distinct source: the stages share
+    most of their modules)."""
     names = set()
-    for node in ast.walk(ast.parse(_source(module))):
+    for node in ast.walk(ast.parse(source)):
         if isinstance(node, ast.Import):
             names.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
             names.update(f"{node.module}.{a.name}" for a in node.names)  # `from stages.common import schema`
+    return frozenset(names)
+
+
+def _imported_stage_modules(module: types.ModuleType) -> set[str]:
+    """stages.* modules named by the module's import statements (so imported constants count too)."""
+    names = _import_names(_source(module))
     # A package (stages.common) is only a namespace here: its attributes are whatever submodules happen to be loaded.
     return {n for n in names if n.startswith("stages.") and n in sys.modules and not hasattr(sys.modules[n], "__path__")}
 

@@ -36,7 +36,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy import optimize
 
 from stages.common.sim import executor
 from stages.common.sim import foods as sim_foods
@@ -114,6 +113,7 @@ def fit_food(food: str, model: dict, acts: list[dict], obs: dict, params: dict) 
                 y = x.copy()
                 y[axis] = v[0]
                 return loss(y)
+            from scipy import optimize
             x[axis] = float(np.atleast_1d(optimize.brute(along, ((-b, b),), Ns=g, finish=None, workers=1))[0])
     prior_rate = rate((0.0, 0.0))
     fitted_rate = rate(x)

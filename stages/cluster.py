@@ -9,8 +9,6 @@ import warnings
 
 import numpy as np
 import pandas as pd
-from sklearn.preprocessing import StandardScaler
-from sklearn_extra.cluster import KMedoids
 
 from stages.common.schema import CLUSTER_FEATURES, SCHEMA_COLUMNS
 
@@ -55,6 +53,8 @@ def run(tables, params):
         if p["k"] is not None:  # asked for explicitly: an empty library would silently replace a good one
             raise ValueError(f"k = {k} needs more than {k} clusterable schema points; there are {len(rows)}")
         return _empty()
+    from sklearn.preprocessing import StandardScaler  # imported here: every acqlib command imports every stage
+    from sklearn_extra.cluster import KMedoids
     Xs = StandardScaler().fit_transform(X[rows])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)

@@ -11,9 +11,6 @@ import warnings
 
 import numpy as np
 import pandas as pd
-from kneed import KneeLocator
-from sklearn.preprocessing import StandardScaler
-from sklearn_extra.cluster import KMedoids
 
 from stages.common.schema import CLUSTER_FEATURES
 
@@ -42,6 +39,7 @@ def feature_matrix(points: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sweep(Xs: np.ndarray, ks, method: str, init: str, max_iter: int, random_state: int) -> list[float]:
+    from sklearn_extra.cluster import KMedoids
     out = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # sklearn deprecation noise from inside sklearn_extra
@@ -71,6 +69,7 @@ def run(tables, params):
         return {"elbow": pd.DataFrame({c: pd.Series(dtype=t) for c, t in
                                        zip(ELBOW_COLUMNS, [int, float, str, bool, str])}),
                 "exclusions": exclusions}
+    from sklearn.preprocessing import StandardScaler  # imported here: every acqlib command imports every stage
     Xs = StandardScaler().fit_transform(X)
 
     methods = [p["kmedoids_method"]] + (["pam"] if p["compare_pam"] and p["kmedoids_method"] != "pam" else [])
@@ -84,6 +83,7 @@ def run(tables, params):
     main = elbow[elbow["method"] == p["kmedoids_method"]]
     knee = None
     if len(main) >= 3:
+        from kneed import KneeLocator
         knee = KneeLocator(main["k"].to_numpy(), main["inertia"].to_numpy(), curve="convex", direction="decreasing",
                            interp_method="interp1d", S=float(p["knee_S"])).knee
     # Without a detectable knee (flat or too short a curve) fall back to the smallest k, and say so.

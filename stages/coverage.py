@@ -16,7 +16,6 @@ Ties for "best" go to the higher rate, then the higher Wilson lower bound, then 
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import binomtest, norm
 import pandas as pd
 
 from stages.common.sim import paper
@@ -32,6 +31,7 @@ FAILURES = ["spill", "insufficient food", "failed attempt", "collision", "other"
 
 def wilson(successes, n, z: float = 1.959963984540054):
     """Wilson score interval (low, high) for successes out of n (arrays, scipy's); NaN where n = 0."""
+    from scipy.stats import binomtest, norm  # imported here: every acqlib command imports every stage
     level = 2 * norm.cdf(z) - 1
     k = np.atleast_1d(np.asarray(successes, dtype=int))
     n = np.atleast_1d(np.asarray(n, dtype=int))

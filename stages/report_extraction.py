@@ -13,13 +13,11 @@ from __future__ import annotations
 import hashlib
 import html
 
-import matplotlib.pyplot as plt
-from matplotlib.lines import Line2D
 import numpy as np
 import pandas as pd
 
 from stages.common import frames, schema
-from stages.common.report import figure_png, img_tag, page, safe_name, table_html
+from stages.common.report import figure_png, img_tag, page, plt, safe_name, table_html
 
 INDEX = "reports/extraction/index.html"
 
@@ -76,6 +74,7 @@ def trial_figure(tid: str, poses: pd.DataFrame, t0: float, row, params: dict) ->
     for ax in axes[1]:
         ax.set_xlabel("s since trial start")
     # One legend for the whole figure: the three paths and the four segment times (dotted lines).
+    from matplotlib.lines import Line2D  # with the figure (see report.plt)
     handles = [Line2D([], [], c="tab:blue", alpha=0.4, lw=1, label="recorded"),
                Line2D([], [], c="k", lw=1.2, label="smoothed"),
                Line2D([], [], c="tab:red", ls="--", lw=1.5, label="schema point, re-run")]

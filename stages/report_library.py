@@ -3,12 +3,10 @@ from __future__ import annotations
 
 import html
 
-import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.ticker import MaxNLocator
 import pandas as pd
 
-from stages.common.report import figure_png, img_tag, page, table_html
+from stages.common.report import figure_png, img_tag, page, plt, table_html
 from stages.common.schema import forward_path
 
 REPORT_PATH = "reports/library.html"
@@ -68,6 +66,7 @@ def paths_figure(medoids: pd.DataFrame, steps: int, axis_len: float) -> bytes:
         ax.set_zlim(centre[2] - half, centre[2] + half)
         ax.set_box_aspect((1, 1, 1))
         ax.set_title(f"A{int(m['action_id'])}  (n={int(m['size'])})", fontsize=9)
+        from matplotlib.ticker import MaxNLocator
         for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
             axis.set_major_locator(MaxNLocator(3, integer=True))  # three whole-mm ticks per axis, never crowded
         ax.set_xlabel("x (mm)", fontsize=7, labelpad=-2), ax.set_ylabel("y (mm)", fontsize=7, labelpad=-2)

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import html
 
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
 from stages.common import contexts, report
+from stages.common.report import plt
 
 STAGE = {
     "name": "report_online",

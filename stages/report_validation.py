@@ -11,11 +11,11 @@ import html
 import json
 
 import cv2
-import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
 from stages.common import report
+from stages.common.report import plt
 from stages.common.sim import executor
 
 STAGE = {

@@ -5,10 +5,21 @@ import base64
 import html
 import io
 
-import matplotlib
 
-matplotlib.use("Agg")  # reports are written headless
-import matplotlib.pyplot as plt  # noqa: E402
+
+class _LazyPyplot:
+    """matplotlib.pyplot, imported on first use with the headless Agg backend: importing a report stage (every acqlib
+    command imports every stage) neither costs pyplot's import nor switches the process's backend."""
+
+    def __getattr__(self, name):
+        import matplotlib
+        if "matplotlib.pyplot" not in __import__("sys").modules:
+            matplotlib.use("Agg")  # reports are written headless, in worker processes
+        import matplotlib.pyplot
+        return getattr(matplotlib.pyplot, name)
+
+
+plt = _LazyPyplot()
 
 
 def figure_png(fig) -> bytes:
