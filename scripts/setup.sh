@@ -9,8 +9,13 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 extras=""
 [ "${1:-}" = "test" ] && extras="[test]"
-"$PY" -m pip install --upgrade "pip>=23" "setuptools>=68" wheel "cython>=3.0" "numpy>=2.0" "scipy>=1.11" "scikit-learn>=1.3"
+# Exact versions from requirements.lock (a reproducible environment; the lower bounds in pyproject.toml are for users
+# who bring their own): ACQLIB_UNLOCKED=1 installs the newest versions those bounds allow instead.
+lock=()
+[ -z "${ACQLIB_UNLOCKED:-}" ] && [ -f requirements.lock ] && lock=(-c requirements.lock)
+"$PY" -m pip install --upgrade "pip>=23" "setuptools>=68" wheel "cython>=3.0"
+"$PY" -m pip install "${lock[@]}" "numpy>=2.0" "scipy>=1.11" "scikit-learn>=1.3"
 if ! "$PY" -c "import sklearn_extra.cluster" >/dev/null 2>&1; then
-    "$PY" -m pip install --no-build-isolation --no-binary scikit-learn-extra "scikit-learn-extra>=0.3.0"
+    "$PY" -m pip install "${lock[@]}" --no-build-isolation --no-binary scikit-learn-extra "scikit-learn-extra>=0.3.0"
 fi
-"$PY" -m pip install -e ".${extras}"
+"$PY" -m pip install "${lock[@]}" -e ".${extras}"
