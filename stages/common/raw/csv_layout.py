@@ -44,7 +44,6 @@ def header_mismatch(cells, header: str) -> str | None:
             return f"column {j + 1}: {str(got).strip()!r}, expected {exp!r}"
     return None
 WRENCH_COLS = ["fx", "fy", "fz", "tx", "ty", "tz"]
-POSE_COLS = ["x", "y", "z", "roll", "pitch", "yaw"]
 
 
 def discover(raw_dir: Path) -> list[dict]:

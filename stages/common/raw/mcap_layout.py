@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import os
 import re
 import tomllib
 from pathlib import Path

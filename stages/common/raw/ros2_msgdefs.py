@@ -84,8 +84,3 @@ def msgdef(name: str) -> str:
         parts.append(f"{SEPARATOR}\nMSG: {dep}\n{MSG_TEXTS[dep].rstrip(chr(10))}")
     return "\n".join(parts) + "\n"
 
-
-def ros2_name(name: str) -> str:
-    """"geometry_msgs/Pose" -> "geometry_msgs/msg/Pose" (the schema name ROS 2 bags use)."""
-    pkg, typ = short_name(name).split("/")
-    return f"{pkg}/msg/{typ}"

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass, asdict
+from dataclasses import dataclass
 
 import numpy as np
 from stages.common.sim._pb import p
@@ -624,4 +624,4 @@ def params_from(d: dict) -> SimParams:
     return SimParams(**{k: v for k, v in d.items() if k in names})
 
 
-__all__ = ["SimParams", "build_scene", "settled_pile", "trial_seed", "run_trial", "run_food", "params_from", "asdict"]
+__all__ = ["SimParams", "build_scene", "settled_pile", "trial_seed", "run_trial", "run_food", "params_from"]
