@@ -130,7 +130,8 @@ def _findings(fnd: pd.DataFrame) -> str:
              f"predictions), {int((yes & cal).sum())}. A rate is the best action's successes out of its trials, "
              f"with a Wilson 95% interval.</p>")
     t = fnd.rename(columns={"why_not": "why not"})
-    style = t.style.hide(axis="index").map(
+    # a fixed table id: pandas' Styler otherwise draws a random one, and the page would differ run to run
+    style = t.style.set_uuid("findings").hide(axis="index").map(
         lambda v: {"yes": "background:#cfc", "no": "background:#fcc"}.get(v, ""), subset=["reproduced"])
     return intro + _scroll(style.to_html(table_attributes='class="tbl"'))
 

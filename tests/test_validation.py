@@ -186,3 +186,11 @@ def test_rollouts_split_by_plan_key_equal_one_call(acts):
     parts = pd.concat([rollouts.run({"rollout_plan": plan.iloc[[i]], "actions": sub, "food_models": fm},
                                     params)["rollouts"] for i in range(len(plan))], ignore_index=True)
     pd.testing.assert_frame_equal(whole, parts)
+
+
+def test_findings_table_html_is_deterministic():
+    """The report's findings table is the same bytes every time (pandas' Styler draws a random id unless told)."""
+    from stages import report_validation
+    fnd = pd.DataFrame([{"finding": 1, "statement": "s", "paper": "p", "simulated": "x", "test": "t",
+                         "reproduced": "yes", "basis": "prediction", "why_not": ""}])
+    assert report_validation._findings(fnd) == report_validation._findings(fnd.copy())
