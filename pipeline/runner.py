@@ -381,10 +381,13 @@ class Runner:
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
         t0 = time.perf_counter()
+        # The code and inputs are hashed before the stage runs: an edit made while it runs must leave it stale,
+        # not record the new code against outputs of the old.
+        code, inputs = stage.code_hash(), {n: self.input_hash(n, stage) for n in stage.inputs}
         results, n_keys, n_tasks = self._execute(stage, executor)
         record = {"stage": stage.name, "ran": True, "reasons": reasons, "keys": n_keys, "tasks": n_tasks,
-                  "scheduler": executor.description, "params": self.params(stage), "code": stage.code_hash(),
-                  "inputs": {n: self.input_hash(n, stage) for n in stage.inputs}, "outputs": {}, "files": {}}
+                  "scheduler": executor.description, "params": self.params(stage), "code": code,
+                  "inputs": inputs, "outputs": {}, "files": {}}
         for r in results:  # undeclared tables or files are errors, never dropped silently
             stage.check_result(r, whole=not stage.per_trial)
         for name in stage.outputs:
