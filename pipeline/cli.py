@@ -48,11 +48,17 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="CSV of manual exclusions (default: <workspace>/manifests/manual_exclusions.csv)")
 
 
-def _config(args) -> RunConfig:
+def _overrides(args) -> dict:
+    """{stage: {param: value}} from the --set options."""
     overrides: dict = {}
     for text in args.overrides:
         stage, param, value = parse_override(text)
         overrides.setdefault(stage, {})[param] = value
+    return overrides
+
+
+def _config(args) -> RunConfig:
+    overrides = _overrides(args)
     return RunConfig(data=_path(args.data), raw=_path(args.raw), reports=_path(args.reports),
                      manifests=_path(args.manifests), workspace=_path(args.workspace),
                      scheduler=getattr(args, "scheduler", None), workers=getattr(args, "workers", None),
@@ -108,10 +114,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_dag(args) -> int:
-    overrides: dict = {}
-    for text in args.overrides:
-        stage, param, value = parse_override(text)
-        overrides.setdefault(stage, {})[param] = value
+    overrides = _overrides(args)
     stages = graph.load_stages()
     for st in stages:
         kind = f"per {st.fan_out_by}" if st.per_trial else "whole tables"

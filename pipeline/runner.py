@@ -442,7 +442,7 @@ class Runner:
             raw = graph.hook("raw")
             if not self.cfg.raw.is_dir():
                 raise UsageError(f"raw directory {self.cfg.raw} does not exist")
-            if not any(s["source"] != "unrecognised" for s in raw.discover(self.cfg.raw)):
+            if not raw.has_recordings(self.cfg.raw):  # a listing, not discovery: a no-op run opens no file
                 raise UsageError(f"no recordings found under {self.cfg.raw} (expected subject{{N}}_{{food}}/ "
                                  f"folders of the published layout, or *.mcap recordings); nothing was changed")
         if "manual_exclusions" in inputs:

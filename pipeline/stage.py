@@ -10,13 +10,17 @@ Each module under stages/ that is a pipeline step defines, at module level:
         "per_trial": True,                     # run once per trial, in parallel (see below)
         "trials_from": "trials",               # per-trial only: whose trial_id values drive the fan-out
         # or, to fan out over another key:  "partition_by": "food", "trials_from": "food_models"
-        "files": [],                           # optional: non-table files it writes, relative paths
+        "files": [],                           # optional: non-table files it writes (relative paths or globs)
+        # optional: "shared" (names from the package's SHARED), "columns", "choices", "ranges", "kinds", "versions";
+        # see DECLARATION_KEYS. Any other key is an error, checked when the declaration is read (Stage.from_module).
     }
 
     def run(tables: dict[str, pandas.DataFrame], params: dict) -> dict[str, pandas.DataFrame]:
         ...
 
-`run` is a pure function: it never opens a path. It returns one DataFrame per declared output, and may also return
+`run` is a pure function: it never opens a path. It gets its parameters complete (defaults, shared values, overrides:
+call it through Stage.call / call_each, as the runner does). It returns one DataFrame per declared output, and may also
+return
 - "exclusions": rows with columns EXCLUSION_COLUMNS (the runner fills "stage"), one per trial it dropped;
 - "files": {relative path: bytes} for the declared non-table files ("reports/..." paths go to the reports
   directory, every other path is relative to the artifact root).
@@ -73,7 +77,7 @@ DECLARATION_KEYS = {
     "trials_from": "the input whose key values drive the fan-out",
     "files": "non-table files it writes (relative paths; glob patterns such as reports/x/*.png)",
     "columns": "{output: columns} of each output table (its schema when no row is written)",
-    "shared": "names of shared parameters (stages/shared.py SHARED) the stage reads in its params",
+    "shared": "names of shared parameters (the stage package's SHARED, stages/__init__.py) the stage reads in its params",
     "choices": "{param: allowed values}",
     "ranges": "{param: [low, high]}",
     "kinds": "{param: JSON kinds it takes}",

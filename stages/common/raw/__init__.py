@@ -163,6 +163,12 @@ def input_files(raw_dir) -> list[str]:
     return sorted(set(layout["files"]) | {rel for rel, _ in layout["unrecognised"]})
 
 
+def has_recordings(raw_dir) -> bool:
+    """Whether any trial of either layout is on disk (a listing only: no file is opened)."""
+    layout = scan(raw_dir)
+    return bool(layout["csv"] or layout["mcap"])
+
+
 def discover(raw_dir) -> list[dict]:
     """Every trial on disk (and every unrecognised entry), sorted by trial_id then source and path."""
     from stages.common.raw import mcap_layout
