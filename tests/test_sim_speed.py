@@ -6,6 +6,7 @@ tests keep the properties that make them safe.
 """
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -76,3 +77,36 @@ def test_bonds_break_at_their_strength_in_the_one_pass_check(acts):
     r_weak = executor.run_food("fries", weak, [acts["TV"]], 1, 3, executor.SimParams())[0]
     r_strong = executor.run_food("fries", strong, [acts["TV"]], 1, 3, executor.SimParams())[0]
     assert r_weak["broken"] and not r_strong["broken"]
+
+
+
+def test_the_pile_frozen_for_the_hold_gives_the_same_rows(acts, monkeypatch):
+    """sleep_pile: the grains down in the pile sleep through the hold. Nothing they could act on is frozen (gripped
+    grains, grains at the fork, and the grains bonded to or touching a raised one stay awake), so a rollout is the
+    same, every column, as with every grain simulated. The freeze is real: simulated, those grains still shift by
+    up to a millimetre in the hold; frozen, they stay put."""
+    frozen, moved = [], []
+    freeze, hold = executor._Trial.freeze_pile, executor._Rollout.hold
+
+    def freeze_recorded(self):
+        n = freeze(self)
+        frozen.append(n)
+        return n
+
+    def hold_measured(self):
+        tr = self.tr
+        pos = lambda: np.array([p.getBasePositionAndOrientation(b, physicsClientId=tr.cid)[0] for b in sorted(tr.by_id)])
+        before = pos()
+        hold(self)
+        moved.append(np.linalg.norm(pos() - before, axis=1))
+    monkeypatch.setattr(executor._Trial, "freeze_pile", freeze_recorded)
+    monkeypatch.setattr(executor._Rollout, "hold", hold_measured)
+    for food, act in (("mashed_potatoes", "TA"), ("rice", "A8")):
+        asleep = _rows(food, acts[act])
+        simulated = _rows(food, acts[act], sleep_pile=False)
+        pd.testing.assert_frame_equal(asleep, simulated)
+        # the pile's grains (down at the plate in both runs): how far they moved in the hold
+        pile = moved[-2] < 1e-4
+        assert pile.sum() >= 0.5 * F[food]["count"]   # most of the pile slept ...
+        assert moved[-1][pile].max() > 3e-4            # ... where, simulated, some grain moved
+    assert len(frozen) == 2 and min(frozen) >= 0.5 * min(F["mashed_potatoes"]["count"], F["rice"]["count"])

@@ -347,18 +347,45 @@ class _Trial:
         self.max_lifted = max(self.max_lifted, mass)
         self.criterion_met_once |= self.criterion(mass, flags)
 
+    def low_grains(self) -> set[int]:
+        """The grains of a particle pile down at the plate (below the clearance the judge counts from)."""
+        z_top = world.PLATE_TOP + self.prm.clearance
+        return {b.id for b in self.food.bodies
+                if p.getBasePositionAndOrientation(b.id, physicsClientId=self.cid)[0][2] <= z_top + b.half[2]}
+
+    def freeze_pile(self) -> int:
+        """Put the grains down in the pile to sleep for the hold, and keep them asleep; returns how many.
+
+        Under a still utensil they can neither rise onto it nor move what it holds, so stepping them only costs
+        time. A grain stays awake when it is gripped, touches the fork, or is bonded to or touches a grain that
+        is not down in the pile: everything that can act on the acquired mass is still simulated (and the rows
+        are the same as with sleep_pile false: tests/test_sim_speed.py)."""
+        cid = self.cid
+        low = self.low_grains() - set(self.grips)
+        awake = set(self.by_id) - low
+        for k, (c, _, _) in enumerate(self.food.cohesion):
+            a, b = self.food.bond_bodies[k]
+            if c is not None and (a in awake) != (b in awake):
+                low.discard(a)
+                low.discard(b)
+        for c in p.getContactPoints(bodyA=self.fork, physicsClientId=cid):
+            low.discard(c[2])
+        for b in awake:
+            for c in p.getContactPoints(bodyA=b, physicsClientId=cid):
+                low.discard(c[2])
+        for b in low:
+            p.changeDynamics(b, -1, activationState=_FROZEN, physicsClientId=cid)
+        return len(low)
+
     def at_rest(self) -> bool:
         """The outcome is decided with the utensil held still: every food body lies on the plate (touching it, slower
         than 10 x rest_speed: it will not rise onto a still fork) or is still (below rest_speed and rest_spin), no
         grip is near its limit (a grip slips only when its load reaches it) and no cohesion bond is near breaking."""
         cid, v_max, w_max = self.cid, self.prm.rest_speed, self.prm.rest_spin
         grains = self.food.form == "particles" and self.prm.rest_skip_pile
-        low = set()
-        if grains:   # a grain down in the pile (below the clearance the judge counts from) can only come up on a
-            # moving utensil: its jiggling in the pile neither adds to nor takes from the acquired mass
-            z_top = world.PLATE_TOP + self.prm.clearance
-            low = {b.id for b in self.food.bodies
-                   if p.getBasePositionAndOrientation(b.id, physicsClientId=cid)[0][2] <= z_top + b.half[2]}
+        # a grain down in the pile can only come up on a moving utensil: its jiggling in the pile neither adds to
+        # nor takes from the acquired mass
+        low = self.low_grains() if grains else set()
         for b in self.food.bodies:
             if b.id in low:
                 continue
@@ -380,6 +407,10 @@ class _Trial:
             if max(abs(x) for x in p.getConstraintState(c, physicsClientId=cid)[:3]) >= 0.8 * strength:
                 return False
         return True
+
+
+# asleep, and not woken by contacts: a frozen grain is left out of the solver for the rest of the trial
+_FROZEN = p.ACTIVATION_STATE_ENABLE_SLEEPING | p.ACTIVATION_STATE_SLEEP | p.ACTIVATION_STATE_DISABLE_WAKEUP
 
 
 def _food_still(tr: _Trial) -> bool:
@@ -554,6 +585,8 @@ class _Rollout:
         tr.t_hold = tr.t
         n_hold = int(round(prm.hold_time / dt))
         tr.command(self.T_cur)
+        if prm.sleep_pile and tr.food.form == "particles":
+            tr.freeze_pile()
         every, still = max(1, int(round(prm.rest_check / dt))), 0
         for k in range(n_hold):
             tr.step()
