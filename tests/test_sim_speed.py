@@ -82,9 +82,10 @@ def test_bonds_break_at_their_strength_in_the_one_pass_check(acts):
 
 def test_the_pile_frozen_for_the_hold_gives_the_same_rows(acts, monkeypatch):
     """sleep_pile: the grains down in the pile sleep through the hold. Nothing they could act on is frozen (gripped
-    grains, grains at the fork, and the grains bonded to or touching a raised one stay awake), so a rollout is the
-    same, every column, as with every grain simulated. The freeze is real: simulated, those grains still shift by
-    up to a millimetre in the hold; frozen, they stay put."""
+    grains, grains at the fork, and the grains bonded to or touching a raised one stay awake), so a rollout whose
+    grains stay on the fork is the same, every column, as with every grain simulated (one where a grain falls back
+    onto the pile may differ: it lands on a frozen pile). The freeze is real: simulated, those grains still shift
+    by up to a millimetre in the hold; frozen, they stay put."""
     frozen, moved = [], []
     freeze, hold = executor._Trial.freeze_pile, executor._Rollout.hold
 

@@ -358,8 +358,9 @@ class _Trial:
 
         Under a still utensil they can neither rise onto it nor move what it holds, so stepping them only costs
         time. A grain stays awake when it is gripped, touches the fork, or is bonded to or touches a grain that
-        is not down in the pile: everything that can act on the acquired mass is still simulated (and the rows
-        are the same as with sleep_pile false: tests/test_sim_speed.py)."""
+        is not down in the pile. What the freeze does change: a grain that falls from the fork later in the hold
+        lands on a pile that no longer gives way (on the full grid, 0 of 1960 outcomes and 3 of 280 rice and
+        potato rows changed: two holds ran longer, one lost one more grain; tests/test_sim_speed.py)."""
         cid = self.cid
         low = self.low_grains() - set(self.grips)
         awake = set(self.by_id) - low

@@ -74,7 +74,8 @@ class SimParams:
     # Particle foods: grains down in the pile (below the judge's clearance) and bonds between two of them are left out
     # of the rest check (their jiggling cannot change the acquired mass under a still utensil).
     rest_skip_pile: bool = _doc(True, "leave grains down in a particle pile out of the rest check")
-    # ... and they sleep through the hold (left out of the solver): the same rows, ~14% less CPU on rice and potato.
+    # ... and they sleep through the hold (left out of the solver): 10-20% less CPU on rice and potato, the same
+    # outcomes on the full grid (a grain falling back in the hold lands on a pile that no longer gives way).
     sleep_pile: bool = _doc(True, "freeze the grains down in a particle pile for the hold (false: simulate them)")
     # Skip the approach's free-space part (utensil farther than skip_clearance from food and plate).
     approach_skip: bool = _doc(True, "skip the free-space part of the approach (false: simulate every step)")
