@@ -1,6 +1,8 @@
 """Stage coverage: success rates with Wilson 95% intervals per action x food, and the paper's two hypotheses.
 
-- coverage: per (action, food) n, successes, rate, Wilson interval, mean mass, failure counts;
+- coverage: per (action, food) n, successes, rate, Wilson interval, mean mass, failure counts, and how the
+  rollouts went (n_pierced: a piece pierced; n_cut_approach / _grasp / _extraction: the phase ended on a threshold;
+  grasp_done_median: the median share of the grasp's in-food motion that ran before its threshold ended it);
 - coverage_foods: per food the best action, whether it reaches the benchmark, the best baseline next to the best
   library action; a last row "(all)" pools the best-per-food trials (the paper's 94.6%, n = 140);
 - coverage_actions: per action its best rate and every food at that rate (best_foods), how many foods reach the
@@ -26,7 +28,7 @@ STAGE = {
     "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "validation_findings"],
     "params": {"z": 1.959963984540054, "benchmark": 0.8, "acceptable": 0.7, "k_min": 4},
 }
-FAILURES = ["spill", "insufficient food", "failed attempt", "collision", "other"]
+FAILURES = paper.FAILURE_CLASSES
 
 
 def wilson(successes, n, z: float = 1.959963984540054):
@@ -71,6 +73,14 @@ def _cells(r: pd.DataFrame, acts: pd.DataFrame, ids: dict, z: float) -> pd.DataF
     for f in FAILURES:
         counts = r[r["failure"] == f].groupby(["action", "food"]).size()
         cov["n_" + f.replace(" ", "_")] = [int(counts.get((a, fd), 0)) for a, fd in zip(cov["action"], cov["food"])]
+    # how the rollouts went, for the findings' "why not": pieces pierced, phases ended on a force/torque threshold
+    for col, hit in (("n_pierced", r["pierced"] > 0), ("n_cut_approach", r["cut_approach"]),
+                     ("n_cut_grasp", r["cut_grasp"]), ("n_cut_extraction", r["cut_extraction"])):
+        counts = hit.groupby([r["action"], r["food"]]).sum()
+        cov[col] = [int(counts.get((a, fd), 0)) for a, fd in zip(cov["action"], cov["food"])]
+    if "grasp_done" in r:   # the median share of the grasp's in-food motion that ran (NaN: the action has none)
+        done = r.groupby(["action", "food"])["grasp_done"].median()
+        cov["grasp_done_median"] = [float(done.get((a, fd), np.nan)) for a, fd in zip(cov["action"], cov["food"])]
     cov["successes"] = cov["successes"].astype(int)
     cov["rate"] = cov["successes"] / cov["n"]
     cov["wilson_low"], cov["wilson_high"] = wilson(cov["successes"], cov["n"], z)

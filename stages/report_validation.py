@@ -137,6 +137,22 @@ def _findings(fnd: pd.DataFrame) -> str:
     return intro + _scroll(style.to_html(table_attributes='class="tbl"'))
 
 
+def _in_food_motion(r: pd.DataFrame, cov: pd.DataFrame) -> str:
+    """How much of the library actions' grasp (the demonstrated in-food motion) the simulation ran."""
+    if "grasp_done" not in r or not len(cov):
+        return ""
+    library = set(cov.loc[cov["kind"] != "baseline", "action"])
+    g = r.loc[r["action"].isin(library), "grasp_done"].dropna()
+    if not len(g):
+        return ""
+    return (f"<p><b>In-food motion.</b> Of the {len(g)} library rollouts with a grasp, {int((g >= 1).sum())} ran it "
+            f"to its end; a median {g.median():.0%} of the demonstrated in-food motion ran before its force or "
+            "torque threshold ended it (the paper sets the grasp thresholds to 50% of the demonstration's peak). "
+            "The contacts here are those of a rigid arm unless sim_arm_stiffness is set, and a rigid contact "
+            "reaches a force threshold sooner than a compliant arm, fork and food do, so the simulation credits "
+            "the human-informed actions with less of their in-food motion than the robot may have run.</p>")
+
+
 def _calibration(fm: pd.DataFrame) -> str:
     rows = []
     for r in fm.sort_values("food").to_dict("records"):
@@ -201,7 +217,8 @@ def run(tables, params):
     r = tables["rollouts"]
     fail = r[~r["success"].astype(bool)].groupby(["food", "failure"]).size().unstack(fill_value=0).reset_index()
     sections = [
-        ("Findings: the paper's Experiment 1 against the simulation", _findings(tables["validation_findings"])),
+        ("Findings: the paper's Experiment 1 against the simulation", _findings(tables["validation_findings"])
+         + _in_food_motion(r, cov)),
         ("Calibration: what the food models were fitted to", _calibration(tables["food_models"])),
         ("Summary", summary + "<p>Simulated (PyBullet) Experiment 1: every action on every food, "
                               f"{int(r.groupby(['action', 'food']).size().max()) if len(r) else 0} trials each.</p>"),

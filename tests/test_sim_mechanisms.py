@@ -296,8 +296,8 @@ def test_a_compliant_arm_yields_so_a_push_into_the_plate_builds_force_with_its_s
     soft_prm = dataclasses.replace(PRM, arm_stiffness=1000.0)
     soft = executor.run_trial(cid, push, "tiny", tiny, 1, soft_prm)
     again = executor.run_trial(cid, push, "tiny", tiny, 1, soft_prm)
-    assert rigid["cut_grasp"] and rigid["peak_force"] > 15.0
-    assert not soft["cut_grasp"]
+    assert rigid["cut_grasp"] and rigid["peak_force"] > 15.0 and rigid["grasp_done"] < 0.9
+    assert not soft["cut_grasp"] and soft["grasp_done"] == 1.0   # the whole 1 s push ran
     k_series = 1.0 / (1.0 / 1000.0 + 1.0 / PRM.plate_stiffness)
     assert 0.8 * k_series * 0.01 < soft["peak_force"] < 1.3 * k_series * 0.01, soft["peak_force"]
     assert soft["peak_force"] == again["peak_force"] and soft["sim_duration"] == again["sim_duration"]

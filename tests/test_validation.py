@@ -46,8 +46,11 @@ def _fake_rollouts(rates: dict, n: int = 10) -> pd.DataFrame:
         k = int(round(r * n))
         for t in range(n):
             ok = t < k
+            # successes pierced the piece; every grasp of a medoid is cut short, after 20% of its motion
             rows.append({"action": a, "food": f, "trial": t, "success": ok, "mass_acquired_g": 1.0 * ok,
-                         "failure": "" if ok else "failed attempt"})
+                         "failure": "" if ok else "failed attempt", "pierced": int(ok), "cut_approach": True,
+                         "cut_grasp": a != "VS", "cut_extraction": False,
+                         "grasp_done": np.nan if a == "VS" else 0.2})
     return pd.DataFrame(rows)
 
 
@@ -59,6 +62,10 @@ def test_coverage_tables(acts):
     cov = out["coverage"].set_index(["action", "food"])
     assert cov.loc[("A8", "jello"), "successes"] == 9
     assert cov.loc[("A8", "jello"), "wilson_low"] == pytest.approx(coverage.wilson([9], [10])[0][0])
+    # how the rollouts went, for the findings' "why not"
+    assert cov.loc[("A8", "jello"), "n_pierced"] == 9 and cov.loc[("A8", "jello"), "n_cut_grasp"] == 10
+    assert cov.loc[("VS", "jello"), "n_cut_grasp"] == 0 and np.isnan(cov.loc[("VS", "jello"), "grasp_done_median"])
+    assert cov.loc[("A0", "carrot"), "grasp_done_median"] == pytest.approx(0.2)
     cf = out["coverage_foods"].set_index("food")
     assert cf.loc["jello", "library_action"] == "A8" and cf.loc["jello", "baseline_rate"] == 0.0
     assert cf.loc["carrot", "best_action"] == "A0" and cf.loc["carrot", "baseline_action"] == "VS"
@@ -73,6 +80,18 @@ def test_coverage_tables(acts):
     bk = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, params)["coverage_by_k"].set_index("k")
     assert bk.loc[2, "coverage"] and not bk.loc[1, "coverage"] and bk.loc[1, "foods_below_benchmark"] == "jello"
 
+
+
+def test_a_finding_not_reproduced_says_how_the_rollouts_went(acts):
+    """The findings' "why not" names, for each food that fails, its best library action's failures and the
+    mechanisms behind them (pierced, the thresholds that ended a phase, how much of the grasp ran); a paper medoid
+    by its action number (A0 is the paper's action 2)."""
+    sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
+    out = coverage.run({"rollouts": _fake_rollouts({("VS", "grape"): 1.0, ("A0", "grape"): 0.6}), "actions": sub},
+                       coverage.STAGE["params"])
+    why = out["validation_findings"].set_index("finding").loc[1, "why_not"]
+    assert why == ("foods below 90%: grape (action 2 60%: 4 failed attempt; pierced 6/10; approach ended on its threshold "
+                   "10/10; grasp cut short 10/10 (a median 20% of its motion ran))")
 
 def test_food_models_table_and_bad_entry():
     params = food_models.STAGE["params"]

@@ -505,7 +505,8 @@ class _Rollout:
             world.add_plate_visual(cid)
         self.cid, self.a = cid, a
         self.frames: list = []
-        self.cut: dict[str, bool] = {}
+        self.cut: dict[str, bool] = {}      # phase -> ended on a force/torque threshold
+        self.done: dict[str, float] = {}    # phase -> fraction of its commanded motion that ran
         self.T_cur = T_start
 
     def vec(self, cols) -> np.ndarray:
@@ -535,13 +536,16 @@ class _Rollout:
         fmax, tmax = _limit(self.a, THRESHOLDS[name][0]), _limit(self.a, THRESHOLDS[name][1])
         self.cut[name] = False
         quats = frames.rotation_of(poses).as_quat().reshape(-1, 4)   # batched: one conversion per phase
+        done = 0
         for T, q in zip(poses, quats):
             self.tr.command(T, q)
             self.T_cur = T
             f, tq = self.tr.step()
+            done += 1
             if f > fmax or tq > tmax:
                 self.cut[name] = True
                 break
+        self.done[name] = done / len(poses) if len(poses) else 1.0
 
     def approach(self):
         """A straight line at constant orientation toward the target, its free-space part skipped."""
@@ -572,7 +576,7 @@ class _Rollout:
                                      "Extraction_Duration")):
             duration = float(self.a[dur]) if np.isfinite(float(self.a[dur])) else 0.0
             if duration <= 0:
-                self.cut[name] = False
+                self.cut[name], self.done[name] = False, np.nan   # no such motion to run
                 continue
             poses = schema.apply_twist(self.T_cur, self.T_world_approach, self.vec(lin), self.vec(ang), duration,
                                        _ramp_fractions(duration, self.dt, self.prm.ramp_time))
@@ -624,7 +628,8 @@ class _Rollout:
                "item_mass_g": 1000.0 * food.item_mass, "peak_force": tr.peak_force, "peak_torque": tr.peak_torque,
                "peak_plate_force": tr.peak_plate, "threshold_phase": "+".join(phases) if phases else "none",
                "cut_approach": bool(cut.get("approach")), "cut_grasp": bool(cut.get("grasp")),
-               "cut_extraction": bool(cut.get("extraction")), "sim_duration": tr.t, "pierced": len(tr.pierced),
+               "cut_extraction": bool(cut.get("extraction")),
+               "grasp_done": float(self.done.get("grasp", np.nan)), "sim_duration": tr.t, "pierced": len(tr.pierced),
                "broken": bool(tr.broken),
                "contact_trace": np.asarray(tr.trace, dtype=float).reshape(-1), **self.pert}
         if self.render:

@@ -24,6 +24,7 @@ CONTACT = ["sandwich", "fries", "noodles", "rice"]
 IMPOSSIBLE = ["jello", "spinach"]
 OPTIMAL = {"spinach": 0, "carrot": 1, "banana": 2, "strawberry": 3, "mashed_potatoes": 6, "jello": 8, "sandwich": 10}
 CUTTING = 9
+FAILURE_CLASSES = ["spill", "insufficient food", "failed attempt", "collision", "other"]   # SCONE's failure modes
 
 
 def paper_ids(actions: pd.DataFrame, tol: float = 1e-9) -> dict:
@@ -64,6 +65,29 @@ def _ci(rate, lo, hi) -> str:
     return "n/a" if not np.isfinite(rate) else f"{rate:.0%} [{lo:.0%}, {hi:.0%}]"
 
 
+def _how(g: "_Grid", food: str, action: str) -> str:
+    """How one (action, food) cell went, from its rollouts: its rate, the failures by class, and the mechanisms
+    behind them: pieces pierced, and phases a force/torque threshold ended (the approach's is its contact
+    threshold; a grasp or extraction ended by one was cut short), e.g. "action 9 60%: 4 failed attempt; pierced
+    6/10; approach ended on its threshold 10/10; grasp cut short 10/10 (a median 4% of its motion ran)"."""
+    c = g.cov[(g.cov["food"] == food) & (g.cov["action"] == action)]
+    if not len(c):
+        return ""
+    c = c.iloc[0]
+    n = int(c["n"])
+    label = f"action {g.ids[action]}" if action in g.ids else str(action)
+    fails = ", ".join(f"{int(c['n_' + f.replace(' ', '_')])} {f}" for f in FAILURE_CLASSES
+                      if c.get("n_" + f.replace(" ", "_"), 0))
+    cut = {ph: int(c.get("n_cut_" + ph, 0)) for ph in ("approach", "grasp", "extraction")}
+    parts = [fails, f"pierced {int(c['n_pierced'])}/{n}" if "n_pierced" in c else "",
+             f"approach ended on its threshold {cut['approach']}/{n}" if cut["approach"] else "",
+             f"grasp cut short {cut['grasp']}/{n}" + (f" (a median {c['grasp_done_median']:.0%} of its motion ran)"
+                                                      if np.isfinite(c.get("grasp_done_median", np.nan)) else "")
+             if cut["grasp"] else "",
+             f"extraction cut short {cut['extraction']}/{n}" if cut["extraction"] else ""]
+    return f"{label} {c['rate']:.0%}: " + "; ".join(x for x in parts if x)
+
+
 def _row(no, finding, paper, sim, test, ok, basis, why="") -> dict:
     return {"finding": no, "statement": finding, "paper": paper, "simulated": sim, "test": test,
             "reproduced": {True: "yes", False: "no"}.get(ok, "n/a"), "basis": basis, "why_not": "" if ok is True else why}
@@ -102,7 +126,8 @@ def _coverage_13_of_14(g: _Grid) -> dict:
     return _row(1, "Best human-informed action >= 90% on 13 of 14 foods; spinach the hardest (70%)",
                 "13 of 14; spinach 70%", f"{n90} of {len(lr)}; hardest {', '.join(hardest) or 'n/a'}; spinach "
                 + _ci(*g.rate("spinach", "library")), "foods >= 90% >= n - 1, spinach among the lowest", ok,
-                "prediction", "foods below 90%: " + ", ".join(f"{f} {v:.0%}" for f, v in lr[lr < 0.9].items()))
+                "prediction", "foods below 90%: " + "; ".join(
+                    f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in lr[lr < 0.9].index))
 
 
 def _pooled_above_baselines(g: _Grid) -> dict:
@@ -130,7 +155,12 @@ def _firm_pieces(g: _Grid) -> dict:
                 "baselines >= 80%; library >= baseline", "baseline/library: " + "; ".join(parts),
                 "every firm food: best baseline >= 80% (calibrated on) and best library >= best baseline (predicted)",
                 base_ok and lib_ok, "baselines: calibrated on; library: prediction",
-                ("baseline below 80% " if not base_ok else "") + ("library below baseline" if not lib_ok else ""))
+                "; ".join(x for x in (
+                    "baseline below 80%" if not base_ok else "",
+                    "library below baseline: " + "; ".join(
+                        f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in FIRM
+                        if f in g.foods.index and not g.rate(f, "library")[0] >= g.rate(f, "baseline")[0])
+                    if not lib_ok else "") if x))
 
 
 def _in_food_contact(g: _Grid) -> dict:
@@ -144,7 +174,15 @@ def _in_food_contact(g: _Grid) -> dict:
                 "baselines 60-70%; library >= 90%", "baseline/library: " + "; ".join(parts),
                 "best baseline's Wilson interval meets 60-70% (calibrated on); best library >= 90% (predicted)",
                 base_ok and lib_ok, "baselines: calibrated on; library: prediction",
-                ("baseline interval misses 60-70% " if not base_ok else "") + ("library below 90%" if not lib_ok else ""))
+                "; ".join(x for x in (
+                    "baseline interval misses 60-70%: " + ", ".join(
+                        f for f in CONTACT if f in g.foods.index
+                        and not (g.rate(f, "baseline")[1] <= 0.7 and g.rate(f, "baseline")[2] >= 0.6))
+                    if not base_ok else "",
+                    "library below 90%: " + "; ".join(
+                        f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in CONTACT
+                        if f in g.foods.index and not g.rate(f, "library")[0] >= 0.9)
+                    if not lib_ok else "") if x))
 
 
 def _impossible_for_baselines(g: _Grid) -> dict:
@@ -218,7 +256,7 @@ def _optimal_actions(g: _Grid) -> dict:
         return _row(9, "The paper's optimal actions per food", "7 of 7", "n/a", "needs the paper's medoids", None,
                     "prediction", "the library's medoids are not the paper's")
     inv = {v: k for k, v in g.ids.items()}
-    hits, parts = 0, []
+    hits, parts, missed = 0, [], []
     for f, pid in OPTIMAL.items():
         sub = g.lib[g.lib["food"] == f]
         a = inv.get(pid)
@@ -229,10 +267,13 @@ def _optimal_actions(g: _Grid) -> dict:
         hit = bool(r_a >= best and best > 0)   # a tie at 0% (nothing acquires it) is no hit
         hits += hit
         parts.append(f"{f} {pid}: {r_a:.0%}{'' if hit else f' (best {best:.0%})'}")
+        if not hit:
+            missed.append(f"{f} ({_how(g, f, a)})")
     return _row(9, "Optimal actions: 0 spinach, 1 carrot, 2 banana, 3 strawberry, 6 potato, 8 jello, 10 sandwich",
                 "7 of 7", f"{hits} of {len(OPTIMAL)} at their food's best rate: " + "; ".join(parts),
                 "the paper's optimal action at its food's best library rate (ties count, not at 0%), all 7",
-                hits == len(OPTIMAL), "prediction", f"{len(OPTIMAL) - hits} of 7 are not the best")
+                hits == len(OPTIMAL), "prediction",
+                f"{len(OPTIMAL) - hits} of 7 are not the best: " + "; ".join(missed))
 
 
 FINDINGS = [_coverage_13_of_14, _pooled_above_baselines, _firm_pieces, _in_food_contact, _impossible_for_baselines,
