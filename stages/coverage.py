@@ -78,9 +78,9 @@ def _cells(r: pd.DataFrame, acts: pd.DataFrame, ids: dict, z: float) -> pd.DataF
                      ("n_cut_grasp", r["cut_grasp"]), ("n_cut_extraction", r["cut_extraction"])):
         counts = hit.groupby([r["action"], r["food"]]).sum()
         cov[col] = [int(counts.get((a, fd), 0)) for a, fd in zip(cov["action"], cov["food"])]
-    if "grasp_done" in r:   # the median share of the grasp's in-food motion that ran (NaN: the action has none)
-        done = r.groupby(["action", "food"])["grasp_done"].median()
-        cov["grasp_done_median"] = [float(done.get((a, fd), np.nan)) for a, fd in zip(cov["action"], cov["food"])]
+    # the median share of the grasp's in-food motion that ran (NaN: the action has none)
+    done = r.groupby(["action", "food"])["grasp_done"].median()
+    cov["grasp_done_median"] = [float(done.get((a, fd), np.nan)) for a, fd in zip(cov["action"], cov["food"])]
     cov["successes"] = cov["successes"].astype(int)
     cov["rate"] = cov["successes"] / cov["n"]
     cov["wilson_low"], cov["wilson_high"] = wilson(cov["successes"], cov["n"], z)

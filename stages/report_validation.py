@@ -139,7 +139,7 @@ def _findings(fnd: pd.DataFrame) -> str:
 
 def _in_food_motion(r: pd.DataFrame, cov: pd.DataFrame) -> str:
     """How much of the library actions' grasp (the demonstrated in-food motion) the simulation ran."""
-    if "grasp_done" not in r or not len(cov):
+    if not len(cov):
         return ""
     library = set(cov.loc[cov["kind"] != "baseline", "action"])
     g = r.loc[r["action"].isin(library), "grasp_done"].dropna()

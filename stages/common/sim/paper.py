@@ -76,16 +76,21 @@ def _how(g: "_Grid", food: str, action: str) -> str:
     c = c.iloc[0]
     n = int(c["n"])
     label = f"action {g.ids[action]}" if action in g.ids else str(action)
-    fails = ", ".join(f"{int(c['n_' + f.replace(' ', '_')])} {f}" for f in FAILURE_CLASSES
-                      if c.get("n_" + f.replace(" ", "_"), 0))
-    cut = {ph: int(c.get("n_cut_" + ph, 0)) for ph in ("approach", "grasp", "extraction")}
-    parts = [fails, f"pierced {int(c['n_pierced'])}/{n}" if "n_pierced" in c else "",
+    counts = {f: int(c["n_" + f.replace(" ", "_")]) for f in FAILURE_CLASSES}
+    fails = ", ".join(f"{k} {f}" for f, k in counts.items() if k)
+    cut = {ph: int(c["n_cut_" + ph]) for ph in ("approach", "grasp", "extraction")}
+    ran = c["grasp_done_median"]
+    parts = [fails, f"pierced {int(c['n_pierced'])}/{n}",
              f"approach ended on its threshold {cut['approach']}/{n}" if cut["approach"] else "",
-             f"grasp cut short {cut['grasp']}/{n}" + (f" (a median {c['grasp_done_median']:.0%} of its motion ran)"
-                                                      if np.isfinite(c.get("grasp_done_median", np.nan)) else "")
-             if cut["grasp"] else "",
+             f"grasp cut short {cut['grasp']}/{n}" + (f" (a median {ran:.0%} of its motion ran)" if np.isfinite(ran)
+                                                      else "") if cut["grasp"] else "",
              f"extraction cut short {cut['extraction']}/{n}" if cut["extraction"] else ""]
     return f"{label} {c['rate']:.0%}: " + "; ".join(x for x in parts if x)
+
+
+def _food_how(g: "_Grid", food: str) -> str:
+    """A failing food with how its best library action went: "grape (action 9 60%: ...)"."""
+    return f"{food} ({_how(g, food, g.foods.loc[food, 'library_action'])})"
 
 
 def _row(no, finding, paper, sim, test, ok, basis, why="") -> dict:
@@ -127,7 +132,7 @@ def _coverage_13_of_14(g: _Grid) -> dict:
                 "13 of 14; spinach 70%", f"{n90} of {len(lr)}; hardest {', '.join(hardest) or 'n/a'}; spinach "
                 + _ci(*g.rate("spinach", "library")), "foods >= 90% >= n - 1, spinach among the lowest", ok,
                 "prediction", "foods below 90%: " + "; ".join(
-                    f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in lr[lr < 0.9].index))
+                    _food_how(g, f) for f in lr[lr < 0.9].index))
 
 
 def _pooled_above_baselines(g: _Grid) -> dict:
@@ -158,7 +163,7 @@ def _firm_pieces(g: _Grid) -> dict:
                 "; ".join(x for x in (
                     "baseline below 80%" if not base_ok else "",
                     "library below baseline: " + "; ".join(
-                        f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in FIRM
+                        _food_how(g, f) for f in FIRM
                         if f in g.foods.index and not g.rate(f, "library")[0] >= g.rate(f, "baseline")[0])
                     if not lib_ok else "") if x))
 
@@ -180,7 +185,7 @@ def _in_food_contact(g: _Grid) -> dict:
                         and not (g.rate(f, "baseline")[1] <= 0.7 and g.rate(f, "baseline")[2] >= 0.6))
                     if not base_ok else "",
                     "library below 90%: " + "; ".join(
-                        f"{f} ({_how(g, f, g.foods.loc[f, 'library_action'])})" for f in CONTACT
+                        _food_how(g, f) for f in CONTACT
                         if f in g.foods.index and not g.rate(f, "library")[0] >= 0.9)
                     if not lib_ok else "") if x))
 
