@@ -123,6 +123,7 @@ class _Trial:
         self.trace: list[list[float]] = []   # (t since contact, fx, fy, fz, tx, ty, tz) in the fork frame
         self.R_fork = np.eye(3)
         self._cos_cone = math.cos(prm.pierce_cone)
+        self.load_ratio: dict[tuple, float] = {}   # grip or bond -> load / limit at the last rest check
 
     # --- driving and sensing -------------------------------------------------------------------------
     def command(self, T, q=None):
@@ -398,16 +399,31 @@ class _Trial:
                                                    for s in self.static):
                 continue
             return False
-        for g in self.grips.values():
-            f = p.getConstraintState(g["c"], physicsClientId=cid)[:3]
-            if g["cap"] <= 0 or max(abs(x) for x in f) >= 0.8 * g["cap"]:
+        for b, g in self.grips.items():
+            if not self._steady(("grip", b), p.getConstraintState(g["c"], physicsClientId=cid), g["cap"]):
                 return False
         for k, (c, _, strength) in enumerate(self.food.cohesion):
             if c is None or (grains and set(self.food.bond_bodies[k]) <= low):
                 continue   # a bond between two grains down in the pile holds no acquired mass
-            if max(abs(x) for x in p.getConstraintState(c, physicsClientId=cid)[:3]) >= 0.8 * strength:
+            if not self._steady(("bond", k), p.getConstraintState(c, physicsClientId=cid), strength):
                 return False
         return True
+
+    def _steady(self, key, state, limit: float) -> bool:
+        """Whether a grip or bond (its constraint state and limit) cannot give way in a scene at rest: its load is
+        below 0.8 x its limit; or, with rest_steady_loads, it is near the limit (it slips or breaks at 0.97) but
+        rose by at most rest_load_rise of it since the last check (a still scene's loads no longer change), or it
+        is a grip whose limit is 0 (no tine sample inside its piece: it holds nothing, and the piece's own motion,
+        checked before, decides). Each one's load is kept per check."""
+        if limit <= 0:
+            return self.prm.rest_steady_loads
+        ratio = max(abs(state[0]), abs(state[1]), abs(state[2])) / limit
+        prev = self.load_ratio.get(key)
+        self.load_ratio[key] = ratio
+        if ratio < 0.8:
+            return True
+        return (self.prm.rest_steady_loads and ratio < 0.97 and prev is not None
+                and ratio - prev <= self.prm.rest_load_rise)
 
 
 # asleep, and not woken by contacts: a frozen grain is left out of the solver for the rest of the trial
