@@ -308,8 +308,8 @@ class Runner:
     def _load_inputs(self, stage: Stage) -> dict[str, pd.DataFrame]:
         return {name: self.input(name, stage).load() for name in stage.inputs}
 
-    def _chunks(self, keys: list) -> list[list]:
-        per_task = max(1, min(self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
+    def _chunks(self, keys: list, stage: Stage) -> list[list]:
+        per_task = max(1, min(stage.keys_per_task or self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
         return [keys[i:i + per_task] for i in range(0, len(keys), per_task)]
 
     def _execute(self, stage: Stage, executor: Executor) -> tuple[list[dict], int, int]:
@@ -319,7 +319,7 @@ class Runner:
             return [stage.call(self._load_inputs(stage), params)], 1, 1
         driver = self.input(stage.fan_out_from, stage)
         if isinstance(driver, datasets.RawSource):  # recordings: each one read on the worker that runs it
-            chunks = self._chunks(driver.load())
+            chunks = self._chunks(driver.load(), stage)
             items = [(stage.module, stage.name, chunk, params) for chunk in chunks]
             n = sum(map(len, chunks))
             results = executor.map(fanout.run_sources, items, sizes=[len(c) for c in chunks],
@@ -329,7 +329,7 @@ class Runner:
             key = stage.fan_out_by
             keys = fanout.keys_of(tables, key, stage.fan_out_from)
             items = [(stage.module, stage.name, params, chunk, part, offsets)
-                     for chunk, part, offsets in fanout.chunk_items(tables, key, self._chunks(keys))]
+                     for chunk, part, offsets in fanout.chunk_items(tables, key, self._chunks(keys, stage))]
             n = len(keys)
             results = executor.map(fanout.run_chunk, items, sizes=[len(it[3]) for it in items],
                                    label=f"{stage.name} ({n} {key}s, {len(items)} tasks)")

@@ -74,6 +74,8 @@ DECLARATION_KEYS = {
     "per_trial": "fan out over trial_id (the same as partition_by 'trial_id')",
     "partition_by": "fan out over this key column",
     "trials_from": "the input whose key values drive the fan-out",
+    "keys_per_task": "most keys one worker task takes (default: the runner's chunk_size); 1 for keys whose cost "
+                     "varies a lot, so that no long chunk is left running alone at the end",
     "files": "non-table files it writes (relative paths; glob patterns such as reports/x/*.png)",
     "columns": "{output: columns} of each output table (its schema when no row is written)",
     "shared": "names of shared parameters (the stage package's SHARED, stages/__init__.py) the stage reads in its params",
@@ -109,6 +111,7 @@ class Stage:
     kinds: dict = field(default_factory=dict)     # {param: JSON kinds}, where the default's type is too narrow
     versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
     on_demand: bool = False                        # only run when asked for by name (or by what it makes)
+    keys_per_task: int | None = None               # most keys per worker task (None: the runner's chunk_size)
 
     @property
     def per_trial(self) -> bool:  # "fans out by some key"
@@ -159,6 +162,10 @@ class Stage:
             _fail(module_name, f"fans out by {key!r} from {driver!r}, which is not one of its inputs {inputs}")
         if not key and "trials_from" in spec:
             _fail(module_name, "STAGE has trials_from but does not fan out (per_trial or partition_by)")
+        per_task = spec.get("keys_per_task")
+        if per_task is not None and (not key or not isinstance(per_task, int) or isinstance(per_task, bool)
+                                     or per_task < 1):
+            _fail(module_name, f"keys_per_task must be a positive int on a stage that fans out, got {per_task!r}")
         shared = list(spec.get("shared", ()))
         declared = getattr(importlib.import_module(module_name.rpartition(".")[0] or module_name), "SHARED", {})
         for s in shared:
@@ -177,7 +184,7 @@ class Stage:
                    shared_defaults={s: dict(declared[s]) for s in shared},
                    choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
                    kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())),
-                   on_demand=bool(spec.get("on_demand", False)))
+                   on_demand=bool(spec.get("on_demand", False)), keys_per_task=per_task)
 
     # --- calling a stage on tables (the runner, tests and benchmarks all go through these)
 

@@ -17,7 +17,7 @@ import stages
 from conftest import REFERENCE, REPO
 from pipeline import catalog, datasets, graph, runner as runner_mod
 from pipeline.runner import RunConfig, Runner, run_catalog
-from pipeline.stage import Stage, StageError
+from pipeline.stage import Stage, StageDeclarationError, StageError
 
 
 def _cfg(tmp_path, **kw) -> RunConfig:
@@ -152,3 +152,25 @@ def test_schema_csv_entry_point_end_to_end_through_the_cli(tmp_path):
     missing = subprocess.run([*cmd[:6], str(tmp_path / "nope.csv"), *cmd[7:]], capture_output=True, text=True,
                              cwd=tmp_path, timeout=600)
     assert missing.returncode == 2 and "nope.csv not found" in missing.stderr
+
+
+def test_keys_per_task_sets_the_task_size_and_is_checked(probe_stage, tmp_path):
+    """rollouts takes one (food, action) pair a task (a pair costs 0.1-8 s: chunks of 6 left one long chunk running
+    alone at the end of the grid); a stage without keys_per_task gets the runner's chunks. A keys_per_task on a
+    stage that does not fan out, or one below 1, is a declaration error."""
+    runner = Runner(_cfg(tmp_path), log=lambda *a: None)
+    keys = [f"food/{i:03d}" for i in range(196)]
+    rollouts, first_frame = Stage.from_module("stages.rollouts"), Stage.from_module("stages.first_frame")
+    assert rollouts.keys_per_task == 1 and first_frame.keys_per_task is None
+    assert runner._chunks(keys, rollouts) == [[k] for k in keys]
+    chunks = runner._chunks(keys, first_frame)
+    assert len(chunks) == 33 and max(map(len, chunks)) == 6 and sum(chunks, []) == keys
+    for bad in ('"keys_per_task": 1', '"per_trial": True, "keys_per_task": 0'):
+        probe_stage(f"""
+            STAGE = {{"name": "probe", "inputs": ["x"], "outputs": ["probe_out"], {bad}}}
+
+            def run(tables, params):
+                return {{}}
+        """)
+        with pytest.raises(StageDeclarationError, match="keys_per_task must be a positive int"):
+            Stage.from_module("stages.probe_catalog")

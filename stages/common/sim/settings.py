@@ -78,8 +78,9 @@ class SimParams:
     min_hold: float = _doc(0.5, "s of hold before it may end early")
     # A grip or bond near its limit (0.8-0.97 of it; it slips or breaks at 0.97) under a still utensil, with every
     # food body still, carries a load that no longer changes: it gives way only if the load rises. A grip whose
-    # limit is 0 holds nothing. On the full grid: the same 1960 outcomes, 1 acquired mass of 1960 changed, and the
-    # rollouts stage 16% faster (tests/test_sim_speed.py, benchmarks/bench_rollouts.py).
+    # limit is 0 holds nothing. On the full grid: the same 1960 outcomes, 1 acquired mass of 1960 changed, 3% less
+    # simulated time and 6% less worker CPU (benchmarks/bench_rollouts.py --before sim_rest_steady_loads=false;
+    # tests/test_sim_speed.py).
     rest_steady_loads: bool = _doc(True, "a near-limit grip or bond whose load does not rise, and a grip holding "
                                          "nothing, count as at rest (false: neither ever does)")
     rest_load_rise: float = _doc(0.01, "fraction of its limit a near-limit load may rise between two rest checks "
