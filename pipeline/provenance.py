@@ -13,8 +13,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 # The libraries whose versions decide the numbers in the artifacts.
-LIBRARIES = ("numpy", "scipy", "pandas", "pyarrow", "opencv-python-headless", "scikit-learn", "scikit-learn-extra",
-             "kneed", "pybullet", "dask", "distributed", "mcap", "mcap-ros2-support")
+LIBRARIES = ("numpy", "scipy", "pandas", "pyarrow", "opencv-python-headless", "pillow", "scikit-learn",
+             "scikit-learn-extra", "kneed", "pybullet", "dask", "distributed", "mcap", "mcap-ros2-support")
 
 
 @lru_cache(maxsize=None)   # read once per process: every stage's code hash asks for the same few

@@ -23,7 +23,11 @@ Rules, in order (the first that fires is the trial's one exclusion row):
   outside_capture_volume  a fork-tip pose or a static transform outside the motion-capture volume
   fork_speed_out_of_range  the fork tip moving faster than max_fork_speed_m_s between consecutive poses
                         (time steps shorter than 10 ms count as 10 ms, so timing jitter cannot make a speed)
-  bad_quaternion, missing_static_frame, missing_camera, missing_image, unreadable_image
+  bad_quaternion, missing_static_frame, missing_camera, missing_image
+  unreadable_image      the first RGB or depth image's header does not read, a PNG chunk's CRC is wrong (a truncated
+                        or damaged file), or the depth image is not 16-bit single-channel. The pixels are not decoded
+                        here (first_frame decodes the two it uses): compressed data that is corrupt under valid CRCs
+                        is first_frame's exclusion (rule no_image), naming the same file.
 
 Physical ranges (parameters; defaults chosen so that no clean trial comes near them): the F/T range is
 |F| <= 1000 N and |tau| <= 10 N*m per sample (the largest grasp-phase |F| in the paper's data is ~179 N, twice its
@@ -65,7 +69,8 @@ STAGE = {
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
     # a trial needs world -> camera and world -> mouth (the stationary objects' poses)
     "shared": ["world_frame", "camera_frame", "mouth_frame"],
-    "versions": ["opencv-python-headless", "mcap", "mcap-ros2-support"],  # image checks, MCAP decoding
+    # image header checks, raw MCAP images' PNG, MCAP decoding
+    "versions": ["pillow", "opencv-python-headless", "mcap", "mcap-ros2-support"],
 }
 
 POSE_COLUMNS = ["trial_id", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "rx", "ry", "rz"]

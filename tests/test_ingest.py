@@ -1,6 +1,9 @@
 """Ingest: synthetic recordings come back intact; every malformed trial is excluded with file, rule and value."""
 from __future__ import annotations
 
+import zlib
+
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -252,3 +255,42 @@ def test_rows_written_twice_follow_the_repeated_samples_param(synth_raw, tmp_pat
     assert exc.empty and "repeated_samples" in trials["warnings"].iloc[0]
     n = int(clean.iloc[:, 7].notna().sum())
     assert trials["n_poses"].iloc[0] == (n if mode == "drop" else 2 * n)
+
+
+def _png_with_bad_data(png: bytes) -> bytes:
+    """The PNG with bytes of its compressed pixel data flipped and every CRC made right again: only decoding finds it."""
+    out, i = bytearray(png[:8]), 8
+    while i < len(png):
+        n = int.from_bytes(png[i:i + 4], "big")
+        kind, data = png[i + 4:i + 8], bytearray(png[i + 8:i + 8 + n])
+        if kind == b"IDAT":
+            data[2:40] = bytes(b ^ 0xFF for b in data[2:40])
+        out += n.to_bytes(4, "big") + kind + data + zlib.crc32(kind + data).to_bytes(4, "big")
+        i += 12 + n
+    return bytes(out)
+
+
+def test_ingest_checks_image_headers_and_first_frame_decodes(synth_raw, tmp_path):
+    """Ingest reads the first images' headers and PNG CRCs without decoding the pixels (first_frame decodes them):
+    a truncated depth PNG and an 8-bit one are ingest's unreadable_image; a PNG whose compressed data is corrupt
+    under valid CRCs passes ingest and is first_frame's no_image, naming the file. Every trial is accounted for."""
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=4)
+    depth = {}
+    for tid in ids:
+        sub, trial = tid.split("/")
+        depth[tid] = sorted((tmp_path / "raw" / sub / trial).glob("*_depth.png"))[0]
+    truncated, eight_bit, bad_data, good = ids
+    depth[truncated].write_bytes(depth[truncated].read_bytes()[:-2000])
+    cv2.imwrite(str(depth[eight_bit]), np.zeros((480, 640), np.uint8))
+    depth[bad_data].write_bytes(_png_with_bad_data(depth[bad_data].read_bytes()))
+    cfg = RunConfig(data=tmp_path / "data", raw=tmp_path / "raw", reports=tmp_path / "reports",
+                    manifests=tmp_path / "man", workers=1)
+    Runner(cfg, log=lambda *a: None).run(["first_frame"])
+    exc = catalog.load("exclusions", cfg.data).set_index("trial_id")
+    assert set(exc.index) == {truncated, eight_bit, bad_data}
+    for tid, stage, rule in ((truncated, "ingest", "unreadable_image"), (eight_bit, "ingest", "unreadable_image"),
+                             (bad_data, "first_frame", "no_image")):
+        assert (exc.loc[tid, "stage"], exc.loc[tid, "rule"]) == (stage, rule), exc.loc[tid].to_dict()
+        assert depth[tid].name in exc.loc[tid, "file"]
+    assert "16-bit" in exc.loc[eight_bit, "value"]
+    assert list(catalog.load("surfaces", cfg.data)["trial_id"]) == [good]

@@ -6,6 +6,8 @@ RAW/camera_intrinsics.csv, RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {tr
 from __future__ import annotations
 
 import functools
+import io
+import struct
 from pathlib import Path
 
 import cv2
@@ -237,6 +239,27 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes() if ok else b""
 
 
+# Pillow's modes of a single-channel 16-bit image (what OpenCV decodes as uint16 2-D)
+_DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N")
+
+
+def image_header(data: bytes, kind: str) -> tuple[tuple[int, int], str]:
+    """((width, height), error or ""): the image checked from its header and, for a PNG, every chunk's CRC (Pillow's
+    verify), without decoding its pixels (first_frame decodes the one it uses)."""
+    from PIL import Image, UnidentifiedImageError   # lazily: only reading images needs it
+    if not data:
+        return (0, 0), "cannot decode"
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            size, mode = im.size, im.mode
+            im.verify()
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, struct.error) as e:
+        return (0, 0), f"cannot decode ({type(e).__name__}: {e})"[:200]
+    if kind == "depth" and mode not in _DEPTH_MODES:
+        return (0, 0), f"depth is {mode}, expected a 16-bit single-channel image"
+    return size, ""
+
+
 def _read_bytes(path: Path) -> bytes:
     try:
         if not is_regular(path):  # never opened: a FIFO would block forever
@@ -264,23 +287,20 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
     kinds, stamps, names = (list(c) for c in zip(*found))
     n = len(found)
     encoded, width, height, error = [None] * n, [0] * n, [0] * n, [""] * n
-    for kind, flag in (("rgb", cv2.IMREAD_COLOR), ("depth", cv2.IMREAD_UNCHANGED)):
+    for kind in ("rgb", "depth"):
         if kind not in kinds:
             continue
         i = kinds.index(kind)  # only the first image of each kind is used downstream, so only it is decoded
         # The file's own bytes are kept (JPEG for colour, PNG for depth): decoding them gives these very pixels, and
         # re-encoding would cost more than the whole decode (a 640x480 JPEG decodes in ~1.3 ms, its PNG in ~4.6 ms).
         data = _read_bytes(img_dir / names[i])
-        img = None if not data else cv2.imdecode(np.frombuffer(data, np.uint8), flag)
         if not is_regular(img_dir / names[i]):
             error[i] = not_regular_kind(img_dir / names[i])
             problems.add(img_dir / names[i], "not_regular_file", error[i])
-        elif img is None:
-            error[i] = "cannot decode"
-        elif kind == "depth" and (img.dtype != np.uint16 or img.ndim != 2):
-            error[i] = f"depth is {img.dtype} with {img.ndim} dims, expected uint16 2-D"
-        else:
-            encoded[i], height[i], width[i] = data, img.shape[0], img.shape[1]
+            continue
+        size, error[i] = image_header(data, kind)
+        if not error[i]:
+            encoded[i], (width[i], height[i]) = data, size
     stamp = pd.Series(stamps).to_numpy()  # the dtype pandas gives a column of Python ints (int64)
     unit = stem_unit(stamp, t_ref)
     return pd.DataFrame({

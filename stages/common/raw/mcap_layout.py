@@ -43,7 +43,7 @@ from mcap_ros2._dynamic import generate_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 from stages.common.raw import ros2_msgdefs
-from stages.common.raw.csv_layout import encode_png
+from stages.common.raw.csv_layout import encode_png, image_header
 
 TOPICS_FILE = Path(__file__).with_name("topics.toml")
 METADATA_NAME = "acqlib_trial"
@@ -157,13 +157,7 @@ def _stamp_s(ns: np.ndarray) -> np.ndarray:
 
 
 def _image_pixels(msg, kind: str) -> tuple[np.ndarray | None, str]:
-    """A decoded sensor_msgs Image/CompressedImage -> (BGR uint8 or uint16 mm image, error)."""
-    if not hasattr(msg, "encoding"):  # CompressedImage: decoded like the CSV layout's JPEG files
-        flag = cv2.IMREAD_COLOR if kind == "rgb" else cv2.IMREAD_UNCHANGED
-        img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), flag)
-        if img is None:
-            return None, f"cannot decode compressed image ({msg.format})"
-        return img, ""
+    """A decoded sensor_msgs Image (raw pixels) -> (BGR uint8 or uint16 mm image, error)."""
     enc, h, w, step = msg.encoding, int(msg.height), int(msg.width), int(msg.step)
     table = {"rgb8": (np.uint8, 3, cv2.COLOR_RGB2BGR), "bgr8": (np.uint8, 3, None),
              "rgba8": (np.uint8, 4, cv2.COLOR_RGBA2BGR), "bgra8": (np.uint8, 4, cv2.COLOR_BGRA2BGR),
@@ -324,6 +318,21 @@ class _Collector:
         return any(p["value"].startswith(f"{topic}:") for p in self.problems
                    if p["rule"] in ("mcap_unknown_encoding", "mcap_unexpected_type"))
 
+    @staticmethod
+    def _first_image(msg, kind: str) -> tuple[bytes | None, tuple[int, int], str]:
+        """(encoded bytes, (width, height), error) of a kind's first image message. CompressedImage bytes are kept as
+        recorded and checked from their header, as the CSV layout checks its files (first_frame decodes them); raw
+        pixels are converted and get a PNG."""
+        if msg is None:
+            return None, (0, 0), "message does not decode"
+        if not hasattr(msg, "encoding"):
+            size, err = image_header(bytes(msg.data), kind)
+            return (None if err else bytes(msg.data)), size, (f"{err} ({msg.format})" if err else "")
+        img, err = _image_pixels(msg, kind)
+        if img is None:
+            return None, (0, 0), err
+        return encode_png(img), (img.shape[1], img.shape[0]), ""
+
     def _image_table(self) -> pd.DataFrame:
         rows = []
         cam = self.camera
@@ -338,14 +347,13 @@ class _Collector:
                                "height": np.array([r[4] for r in arr], dtype=np.int64), "error": ""})
             stamp, log_time, schema, channel, message = self.first[kind]
             msg = self._decode(schema, channel, message)
-            img, err = (None, "message does not decode") if msg is None else _image_pixels(msg, kind)
-            if img is None:
+            encoded, size, err = self._first_image(msg, kind)
+            if err:
                 df.at[0, "error"] = err
                 self.problems.add(self.file, "mcap_image_encoding", f"{channel.topic}@{log_time}: {err}", fatal=True)
             else:
-                # CompressedImage bytes are kept as recorded (as the CSV layout keeps its JPEG files); raw pixels get a PNG
-                df.at[0, "encoded"] = bytes(msg.data) if not hasattr(msg, "encoding") else encode_png(img)
-                df.at[0, "height"], df.at[0, "width"] = img.shape[:2]
+                df.at[0, "encoded"] = encoded
+                df.at[0, "width"], df.at[0, "height"] = size
             if cam is not None:
                 known = df["width"] > 0
                 bad = known & ((df["width"] != cam["width"]) | (df["height"] != cam["height"]))
