@@ -114,11 +114,38 @@ def test_the_pile_frozen_for_the_hold_gives_the_same_rows(acts, monkeypatch):
     monkeypatch.setattr(executor._Trial, "freeze_pile", freeze_recorded)
     monkeypatch.setattr(executor._Rollout, "hold", hold_measured)
     for food, act in (("mashed_potatoes", "TA"), ("rice", "A8")):
-        asleep = _rows(food, acts[act])
-        simulated = _rows(food, acts[act], sleep_pile=False)
+        # the full 3 s hold (no early end), so that the simulated pile has time to shift
+        asleep = _rows(food, acts[act], rest_stop=False)
+        simulated = _rows(food, acts[act], sleep_pile=False, rest_stop=False)
         pd.testing.assert_frame_equal(asleep, simulated)
         # the pile's grains (down at the plate in both runs): how far they moved in the hold
         pile = moved[-2] < 1e-4
         assert pile.sum() >= 0.5 * F[food]["count"]   # most of the pile slept ...
         assert moved[-1][pile].max() > 3e-4            # ... where, simulated, some grain moved
     assert len(frozen) == 2 and min(frozen) >= 0.5 * min(F["mashed_potatoes"]["count"], F["rice"]["count"])
+
+
+def test_a_grip_that_held_nothing_takes_hold_where_its_piece_now_is(acts, monkeypatch):
+    """A potato grain gripped at the edge of a tine: once no tine sample is inside it its grip holds nothing and the
+    grain settles a little; when a sample is inside again the grip takes hold there, as after a slip. It used to
+    take hold at its old anchor, pulling the grain back up 0.17 mm every 0.125 s through the whole hold (8.2 mm of
+    upward travel in this rollout's 3 s), so the hold never came to rest. Now each gripped grain travels up 0.18 mm
+    in the hold, and the hold ends early."""
+    up: dict[int, float] = {}
+    step = executor._Trial.step
+
+    def recorded(self):
+        out = step(self)
+        if self.t_hold > 0:   # in the hold: the fork is still
+            z = {b: p.getBasePositionAndOrientation(b, physicsClientId=self.cid)[0][2] for b in self.grips}
+            for b, zb in z.items():
+                up[b] = up.get(b, 0.0) + max(0.0, zb - getattr(self, "_z", {}).get(b, zb))
+            self._z = z
+        return out
+    monkeypatch.setattr(executor._Trial, "step", recorded)
+    prm = executor.SimParams()
+    pile = executor.settled_pile("mashed_potatoes", F["mashed_potatoes"], prm)
+    row = executor.run_trial(executor._client(), acts["VS"], "mashed_potatoes", F["mashed_potatoes"],
+                             executor.trial_seed(0, "mashed_potatoes", 0), prm, settled=pile)
+    assert up and max(up.values()) < 1e-3, up
+    assert row["success"] and row["sim_duration"] < 3.0   # the hold came to rest (5.3 s with the full hold)

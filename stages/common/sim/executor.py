@@ -277,7 +277,7 @@ class _Trial:
         c = p.createConstraint(b, -1, self.fork, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], rel_p,
                                childFrameOrientation=rel_q, physicsClientId=cid)
         p.changeConstraint(c, maxForce=0.0, physicsClientId=cid)
-        self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False}
+        self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False, "lost": False}
         self.pierced.add(b)
 
     def _update_grip(self, b, pf, tine_world, pf_t, qf, axis):
@@ -300,7 +300,11 @@ class _Trial:
         elif cm > 0.0:
             g["zero"], g["had"] = 0, True
         f = np.array(p.getConstraintState(g["c"], physicsClientId=cid)[:3])
-        if g["cap"] > 0 and max(abs(f[0]), abs(f[1]), abs(f[2])) >= 0.97 * g["cap"]:
+        # a grip that held nothing (no tine sample inside its piece: limit 0) let the piece move; it takes hold again
+        # where the piece now is, as after a slip, not where it was (which pulled the piece back up the tine)
+        regained = g["lost"] and cm > 0.0
+        g["lost"] &= not regained
+        if regained or (g["cap"] > 0 and max(abs(f[0]), abs(f[1]), abs(f[2])) >= 0.97 * g["cap"]):
             rel_p, rel_q = self._relative(b, pf_t, qf)   # slip: re-anchor where the piece now is
             p.changeConstraint(g["c"], jointChildPivot=rel_p, jointChildFrameOrientation=rel_q,
                                physicsClientId=cid)
@@ -319,6 +323,7 @@ class _Trial:
             vf, wf = (np.array(v) for v in p.getBaseVelocity(self.fork, physicsClientId=cid))
             v_rel = float(np.linalg.norm(vb - vf - np.cross(wf, np.array(pb) - pf)))
             cap += body.slip_damping * cm * v_rel
+        g["lost"] |= cap <= 0 < g["cap"]   # it held, and now holds nothing
         g["cap"] = cap
         p.changeConstraint(g["c"], maxForce=cap, physicsClientId=cid)
 
