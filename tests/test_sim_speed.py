@@ -59,14 +59,17 @@ def _approach_steps(monkeypatch) -> list[int]:
 def test_a_settled_pile_skips_the_free_approach_and_the_old_spin_bound_skips_nothing(acts, monkeypatch):
     """A settled pile's grains keep turning at a few mrad/s (their surface moves far below skip_still): with the
     default skip_spin the free-space approach is skipped; with the old bound (0.001 rad/s) a pile never counts as
-    still, so the rollout is exactly the one that simulates every approach step."""
+    still, so the rollout is exactly the one that simulates every approach step. Rice (grains turning at ~0.002
+    rad/s) and mashed potato (~0.007 rad/s, under the default 0.01) both."""
     steps = _approach_steps(monkeypatch)
-    fast = _rows("rice", acts["VS"])
-    old = _rows("rice", acts["VS"], skip_spin=0.001)
-    full = _rows("rice", acts["VS"], approach_skip=False)
-    assert steps[0] < 0.5 * steps[1] and steps[1] == steps[2]   # ~0.8 s of the 1.1 s approach skipped
-    pd.testing.assert_frame_equal(old, full)
-    assert abs(fast["sim_duration"].iloc[0] - old["sim_duration"].iloc[0]) < 1.0   # the skipped time is counted
+    for food in ("rice", "mashed_potatoes"):
+        fast = _rows(food, acts["VS"])
+        old = _rows(food, acts["VS"], skip_spin=0.001)
+        full = _rows(food, acts["VS"], approach_skip=False)
+        n_fast, n_old, n_full = steps[-3:]
+        assert n_fast < 0.5 * n_old and n_old == n_full, (food, steps[-3:])   # most of the approach skipped
+        pd.testing.assert_frame_equal(old, full)
+        assert abs(fast["sim_duration"].iloc[0] - old["sim_duration"].iloc[0]) < 1.0   # the skipped time is counted
 
 
 def test_a_steady_load_near_the_grip_limit_ends_the_hold_with_the_same_row(acts):

@@ -98,9 +98,11 @@ class SimParams:
     skip_still: float = _doc(1e-4, "m/s below which the food counts as still for skipping")
     # A settled pile's grains keep turning slowly (rice ~0.002 rad/s, mashed potato ~0.007; the surface of a 4 mm grain
     # then moves < 3e-5 m/s, below skip_still). 0.001 (10 x skip_still, the old bound) kept every particle food's
-    # whole approach simulated; 0.003 skips rice's. 0.01 would skip the potato's too, but its scoop-vs-TA mass margin
-    # (tests/test_sim_mechanisms.py) sits exactly at the test's bound and does not survive the change.
-    skip_spin: float = _doc(0.003, "rad/s below which a food body counts as still for skipping (0.001: the old bound)")
+    # whole approach simulated; 0.003 skipped rice's only; 0.01 skips the potato's too. On the full grid 0.01 against
+    # 0.003: 1 of 1960 outcomes changed (a potato rollout), 17% less worker CPU (benchmarks/bench_rollouts.py
+    # --before sim_skip_spin=0.003 --after sim_skip_spin=0.01). Before grips re-anchored after holding nothing,
+    # 0.01 cost the potato scoop-vs-TA test its margin; now scoop 1.08 g against 0.88 g, where it needs 0.12 g.
+    skip_spin: float = _doc(0.01, "rad/s below which a food body counts as still for skipping (0.001: the old bound)")
     # The authors' robot adjustments (threshold_profile "robot"); shared with the library's robot export.
     robot_min_rotation_deg: float = _doc(3.0, "in-food rotations |w_i| * grasp_duration <= this are zeroed")
     robot_grasp_torque: float = _doc(1.0, "grasp torque threshold of every medoid (N*m)")
