@@ -290,9 +290,9 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
     for kind in ("rgb", "depth"):
         if kind not in kinds:
             continue
-        i = kinds.index(kind)  # only the first image of each kind is used downstream, so only it is decoded
-        # The file's own bytes are kept (JPEG for colour, PNG for depth): decoding them gives these very pixels, and
-        # re-encoding would cost more than the whole decode (a 640x480 JPEG decodes in ~1.3 ms, its PNG in ~4.6 ms).
+        i = kinds.index(kind)  # only the first image of each kind is used downstream, so only it is checked
+        # The file's own bytes are kept (JPEG for colour, PNG for depth) and checked from the header (0.03 ms against
+        # 1-4 ms for a 640x480 decode); first_frame decodes them, once.
         data = _read_bytes(img_dir / names[i])
         if not is_regular(img_dir / names[i]):
             error[i] = not_regular_kind(img_dir / names[i])
