@@ -140,18 +140,23 @@ def test_fast_and_careful_csv_paths_read_the_same_tables(synth_raw, tmp_path, mo
     for f in (tmp_path / "raw" / sub).glob(f"{trial}_*.csv"):
         f.write_bytes(f.read_bytes().replace(b",", b", ").replace(b"\n", b"\r\n"))
     sources = raw.discover(tmp_path / "raw")
-    clean_csv, fast_files = csv_layout._clean_csv, []
+    fast_files = []
 
-    def spy(*args, **kw):
-        fast_files.append(clean_csv(*args, **kw))
-        return fast_files[-1]
+    def spy(fast_path):
+        def read(*args, **kw):
+            fast_files.append(fast_path(*args, **kw))
+            return fast_files[-1]
+        return read
 
-    monkeypatch.setattr(csv_layout, "_clean_csv", spy)
+    fast_paths = ("_clean_csv", "_small_clean_csv")  # pandas' reader; the few-row files' split and to_numeric
+    for name in fast_paths:
+        monkeypatch.setattr(csv_layout, name, spy(getattr(csv_layout, name)))
     csv_layout._camera_of.cache_clear()
     fast = [raw.read(s) for s in sources]
-    # the fast path read every file: two trials' two CSVs and the shared intrinsics (parsed once)
+    # the fast paths read every file: two trials' two CSVs and the shared intrinsics (parsed once)
     assert len(fast_files) == 5 and all(f is not None for f in fast_files)
-    monkeypatch.setattr(csv_layout, "_clean_csv", lambda *a, **k: None)
+    for name in fast_paths:
+        monkeypatch.setattr(csv_layout, name, lambda *a, **k: None)
     csv_layout._camera_of.cache_clear()
     careful = [raw.read(s) for s in sources]
     for f, c in zip(fast, careful):

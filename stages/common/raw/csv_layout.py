@@ -129,6 +129,33 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
     return df if df.shape[1] == ncols else None
 
 
+def _small_clean_csv(path: Path, header: str, ncols: int, text_cols) -> tuple[list, np.ndarray] | None:
+    """The fast path for a file of a few rows (the static transforms): ([text columns], float rows of the others),
+    every number parsed by pd.to_numeric, the careful path's parser, in one call (pandas' CSV reader costs ~0.9 ms
+    for three rows). None for anything unusual, as _clean_csv: the careful path then finds and reports it."""
+    try:
+        if not is_regular(path):
+            return None
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if not lines or any('"' in line for line in lines):
+        return None
+    names = lines[0].split(",")
+    if len(names) != ncols or header_mismatch(names, header):
+        return None
+    rows = [line.split(",") for line in lines[1:] if line != ""]
+    if not rows or any(len(r) != ncols or not line.strip() for r, line in zip(rows, lines[1:])):
+        return None
+    cells = np.array([[c.strip() for c in r] for r in rows], dtype=object)
+    num_cols = [j for j in range(ncols) if j not in text_cols]
+    flat = cells[:, num_cols].ravel()
+    num = pd.to_numeric(flat, errors="coerce").astype(float)
+    if (~np.isfinite(num) & (flat != "")).any():  # not a plain number: the careful path decides
+        return None
+    return [cells[:, j] for j in text_cols], num.reshape(len(rows), len(num_cols))
+
+
 def _row_kinds(filled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(is_wrench, is_pose) per row: all six wrench cells and no pose cell filled, or the other way round."""
     w_full, w_empty = filled[:, 1:7].all(axis=1), ~filled[:, 1:7].any(axis=1)
@@ -162,9 +189,9 @@ def _wrenches_poses(path: Path, problems: _Problems):
 
 def _static(path: Path, problems: _Problems) -> pd.DataFrame:
     cols = ["parent", "child", "x", "y", "z", "qx", "qy", "qz", "qw"]
-    clean = _clean_csv(path, STATIC_HEADER, 8, text_cols=(0, 1))
+    clean = _small_clean_csv(path, STATIC_HEADER, 8, text_cols=(0, 1))
     if clean is not None:  # an empty numeric cell is NaN on both paths, and not reported here (ingest excludes it)
-        parent, child, num = clean[0].to_numpy(), clean[1].to_numpy(), clean.iloc[:, 2:].to_numpy(dtype=float)
+        (parent, child), num = clean
     else:
         cells = _read_text_csv(path, STATIC_HEADER, 8, problems)
         if cells is None:
