@@ -144,8 +144,9 @@ def _small_clean_csv(path: Path, header: str, ncols: int, text_cols) -> tuple[li
     names = lines[0].split(",")
     if len(names) != ncols or header_mismatch(names, header):
         return None
-    rows = [line.split(",") for line in lines[1:] if line != ""]
-    if not rows or any(len(r) != ncols or not line.strip() for r, line in zip(rows, lines[1:])):
+    data = [line for line in lines[1:] if line != ""]  # empty lines are skipped, as pandas' reader skips them
+    rows = [line.split(",") for line in data]
+    if not rows or any(len(r) != ncols for r in rows) or any(not line.strip() for line in data):
         return None
     cells = np.array([[c.strip() for c in r] for r in rows], dtype=object)
     num_cols = [j for j in range(ncols) if j not in text_cols]
