@@ -299,3 +299,27 @@ def test_ingest_checks_image_headers_and_first_frame_decodes(synth_raw, tmp_path
         assert depth[tid].name in exc.loc[tid, "file"]
     assert "16-bit" in exc.loc[eight_bit, "value"]
     assert list(catalog.load("surfaces", cfg.data)["trial_id"]) == [good]
+
+
+@pytest.mark.parametrize("edit", ["blank line", "whitespace line", "quoted cell", "inf", "empty cell", "non-number"])
+def test_the_static_transforms_fast_path_reads_what_the_careful_path_reads(synth_raw, tmp_path, monkeypatch, edit):
+    """The few-row fast path (line split + pd.to_numeric) gives the table and problems of the careful path on unusual
+    but readable files, or leaves them to it."""
+    from stages.common.raw import csv_layout
+    ids = copy_trials(synth_raw, tmp_path / "raw", n=1)
+    sub, trial = ids[0].split("/")
+    path = tmp_path / "raw" / sub / f"{trial}_static_transforms.csv"
+    text = path.read_text()
+    first, rest = text.split("\n", 1)
+    text = {"blank line": first + "\n\n" + rest, "whitespace line": first + "\n   \n" + rest,
+            "quoted cell": text.replace("world", '"world"', 1), "inf": text.replace(",0,", ",inf,", 1),
+            "empty cell": text.replace(",0,", ",,", 1), "non-number": text.replace(",0,", ",abc,", 1)}[edit]
+    assert text != path.read_text()  # the edit applies to this file
+    path.write_text(text)
+    fast_problems, careful_problems = csv_layout._Problems(), csv_layout._Problems()
+    fast = csv_layout._static(path, fast_problems)
+    monkeypatch.setattr(csv_layout, "_small_clean_csv", lambda *a, **k: None)
+    careful = csv_layout._static(path, careful_problems)
+    pd.testing.assert_frame_equal(fast, careful, check_exact=True)
+    assert list(fast_problems) == list(careful_problems)
+    assert len(fast) == 3 and bool(fast_problems) == (edit == "non-number")  # only a non-number is reported here
