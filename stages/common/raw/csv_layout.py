@@ -104,6 +104,12 @@ def _numeric(cells: np.ndarray, path: Path, problems: _Problems) -> np.ndarray:
     return num
 
 
+def _plain_header(first: str, header: str, ncols: int) -> bool:
+    """The header line exactly as documented, unquoted (what the fast paths accept; the careful path reports the rest)."""
+    names = first.split(",")
+    return '"' not in first and len(names) == ncols and not header_mismatch(names, header)
+
+
 def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFrame | None:
     """Fast path for a file exactly as expected: its data rows, every column but text_cols parsed as float (NaN only
     where empty). None for anything unusual (missing or empty file, header, column count, a cell that is not a
@@ -114,8 +120,7 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
             return None
         with open(path, encoding="utf-8") as f:
             first = f.readline()
-        names = first.rstrip("\r\n").split(",")
-        if '"' in first or len(names) != ncols or header_mismatch(names, header):
+        if not _plain_header(first.rstrip("\r\n"), header, ncols):
             return None
         if text_cols:  # per-column options cost a little more, so only when needed
             dtype = {j: object if j in text_cols else float for j in range(ncols)}
@@ -139,10 +144,7 @@ def _small_clean_csv(path: Path, header: str, ncols: int, text_cols) -> tuple[li
         lines = path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError):
         return None
-    if not lines or any('"' in line for line in lines):
-        return None
-    names = lines[0].split(",")
-    if len(names) != ncols or header_mismatch(names, header):
+    if not lines or not _plain_header(lines[0], header, ncols) or any('"' in line for line in lines):
         return None
     data = [line for line in lines[1:] if line != ""]  # empty lines are skipped, as pandas' reader skips them
     rows = [line.split(",") for line in data]
