@@ -4,6 +4,8 @@ and benchmarks call a stage per key through Stage.call_each, which uses the same
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import importlib
 import sys
 
@@ -84,6 +86,24 @@ def one_thread():
     return _controller[0].limit(limits=1)
 
 
+# Per-key pandas work allocates many short-lived containers. At the collector's default gen-0 threshold (700) a
+# paper-size extraction ran ~1300 collections, 11 of them full ones walking the whole heap: 0.75 s of the run, measured
+# with gc.callbacks; 0.09 s at this threshold. Reference counting still frees everything at once; only reference cycles
+# wait a little longer.
+GC_GEN0_THRESHOLD = 10_000
+
+
+@contextlib.contextmanager
+def fewer_collections():
+    """The cyclic collector's gen-0 threshold raised to GC_GEN0_THRESHOLD while stage work runs, then restored."""
+    old = gc.get_threshold()
+    gc.set_threshold(max(old[0], GC_GEN0_THRESHOLD), *old[1:])
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+
+
 def _rows(df: pd.DataFrame, start: int, stop: int) -> pd.DataFrame:
     """df.iloc[start:stop].reset_index(drop=True), at half its cost: the slice is a new frame (a view, copy-on-write),
     so it takes the new RangeIndex itself instead of being copied once more by reset_index."""
@@ -111,7 +131,7 @@ def run_chunk(item):
     # sums in an order set by its thread count, and dask workers run with 1 thread (distributed even sets
     # OPENBLAS_NUM_THREADS=1 in the environment of the process that starts a cluster), so results would otherwise
     # differ between schedulers in the last bit.
-    with one_thread():
+    with one_thread(), fewer_collections():
         for i, key in enumerate(keys):
             # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
             part = {t: df if offsets[t] is None else _rows(df, offsets[t][i], offsets[t][i + 1])
@@ -126,6 +146,6 @@ def run_sources(item):
     raw = graph.hook("raw")
     module, name, sources, params = item
     run = importlib.import_module(module).run
-    with one_thread():  # as in run_chunk
+    with one_thread(), fewer_collections():  # as in run_chunk
         return merge([call(name, source["path"], lambda s=source: run(raw.read(s, params), params))
                       for source in sources])

@@ -422,7 +422,8 @@ class Runner:
             # The lock file is (re)read only now that this run holds the root: a run that waited for another sees
             # what that one built, instead of redoing it from the copy read before waiting.
             self._reload_lock()
-            return self._run(targets)
+            with fanout.fewer_collections():  # also while tables are concatenated, encoded and saved
+                return self._run(targets)
 
     def _reload_lock(self):
         self.lock = store.load_lock(self.cfg.data)

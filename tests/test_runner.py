@@ -127,6 +127,19 @@ def test_chunked_tasks_give_the_same_bytes_as_one_trial_per_task(synth_raw, tmp_
     assert artifact_hashes(tmp_path / "four2" / "data") == hashes
 
 
+def test_stage_work_runs_with_fewer_collections_and_the_threshold_is_restored():
+    """The collector's gen-0 threshold is raised while stage work runs and put back afterwards, also after an error."""
+    import gc
+    from pipeline import fanout
+    before = gc.get_threshold()
+    with fanout.fewer_collections():
+        assert gc.get_threshold() == (max(before[0], fanout.GC_GEN0_THRESHOLD), *before[1:])
+    with pytest.raises(RuntimeError):
+        with fanout.fewer_collections():
+            raise RuntimeError("a failing stage")
+    assert gc.get_threshold() == before
+
+
 def test_interrupted_run_recovers(synth_raw, tmp_path):
     cmd = [sys.executable, "-m", "pipeline.cli", "run", TARGET, "--raw", str(synth_raw), "--workers", "1",
            "--manifests", str(tmp_path / "man"), "--reports", str(tmp_path / "rep")]
