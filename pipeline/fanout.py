@@ -47,8 +47,8 @@ def keys_of(tables: dict, key: str, driver: str) -> list:
 
 
 def chunk_items(tables: dict, key: str, chunks: list[list]) -> list[tuple[list, dict, dict]]:
-    """(keys, tables, offsets) per chunk: every table holding the key cut to the chunk's rows, in key order (one
-    slice per chunk and table, not one per key), with the offsets of each key's rows; other tables go whole."""
+    """(keys, tables, offsets) per chunk: every table holding the key cut to the chunk's rows (one slice per chunk and
+    table, not one per key), with each key's (starts, stops) in that cut; other tables go whole."""
     groups = {name: (df.groupby(key, sort=False).indices if key in df.columns else None)
               for name, df in tables.items()}
     items = []
@@ -60,17 +60,29 @@ def chunk_items(tables: dict, key: str, chunks: list[list]) -> list[tuple[list, 
                 part[name], offsets[name] = df, None
                 continue
             rows = [idx.get(k, _NO_ROWS) for k in chunk]
-            offsets[name] = np.cumsum([0] + [len(r) for r in rows])
-            rows = np.concatenate(rows)
-            # Tables the runner wrote are already in key order, so this is mostly a contiguous view.
-            if len(rows) == 0 or (np.diff(rows) == 1).all():
-                start = int(rows[0]) if len(rows) else 0
-                part[name] = df.iloc[start:start + len(rows)]
-            else:
-                part[name] = df.take(rows)
-            part[name] = part[name].reset_index(drop=True)
+            part[name], offsets[name] = _cut(df, rows)
         items.append((chunk, part, offsets))
     return items
+
+
+def _cut(df: pd.DataFrame, rows: list[np.ndarray]) -> tuple[pd.DataFrame, tuple[np.ndarray, np.ndarray]]:
+    """The rows of a chunk's keys (rows[i]: key i's row numbers, ascending) as one frame, and each key's (start, stop)
+    in it. Tables the runner wrote are in key order, so this is nearly always one view from the chunk's first row to
+    its last (rows of keys outside the chunk, such as excluded trials, stay in it unread); otherwise the rows are
+    taken in key order."""
+    lens = np.array([len(r) for r in rows], dtype=np.intp)
+    firsts = np.array([r[0] if len(r) else -1 for r in rows], dtype=np.intp)
+    lasts = np.array([r[-1] if len(r) else -1 for r in rows], dtype=np.intp)
+    have = lens > 0
+    if not have.any():
+        return _rows(df, 0, 0), (np.zeros(len(rows), np.intp), np.zeros(len(rows), np.intp))
+    first, last, count = firsts[have], lasts[have], lens[have]
+    if ((last - first + 1) == count).all() and (first[1:] > last[:-1]).all():  # each key one run, runs in key order
+        lo, hi = int(first[0]), int(last[-1]) + 1
+        starts = np.where(have, firsts - lo, 0)
+        return _rows(df, lo, hi), (starts, starts + lens)
+    stops = np.cumsum(lens)
+    return df.take(np.concatenate(rows)).reset_index(drop=True), (stops - lens, stops)
 
 
 _controller: list = [None, -1]  # the process's ThreadpoolController and len(sys.modules) when it was made
@@ -134,7 +146,7 @@ def run_chunk(item):
     with one_thread(), fewer_collections():
         for i, key in enumerate(keys):
             # A key's rows are contiguous in the chunk: slicing is a cheap view (copy-on-write keeps it safe).
-            part = {t: df if offsets[t] is None else _rows(df, offsets[t][i], offsets[t][i + 1])
+            part = {t: df if offsets[t] is None else _rows(df, int(offsets[t][0][i]), int(offsets[t][1][i]))
                     for t, df in tables.items()}
             results.append(call(name, str(key), lambda: run(part, params)))
     return merge(results)
