@@ -140,6 +140,29 @@ def test_stage_work_runs_with_fewer_collections_and_the_threshold_is_restored():
     assert gc.get_threshold() == before
 
 
+def test_each_key_of_a_chunk_sees_exactly_its_own_rows_whatever_the_table_order():
+    """A chunk's cut of a table: one view when the keys' rows are in key order (rows of keys outside the chunk, such
+    as excluded trials, left unread between them), rows taken in key order otherwise; each key gets its rows only."""
+    import numpy as np
+    import pandas as pd
+    from pipeline import fanout
+    rng = np.random.default_rng(0)
+    ordered = pd.DataFrame({"trial_id": np.repeat(["a", "b", "c", "d", "e"], [3, 2, 4, 1, 2]), "v": np.arange(12.0)})
+    shuffled = ordered.iloc[rng.permutation(len(ordered))].reset_index(drop=True)
+    tables = {"ordered": ordered, "shuffled": shuffled, "whole": pd.DataFrame({"x": [1]})}
+    chunk = ["b", "d", "z"]   # c (e.g. an excluded trial) sits between them; z has no rows
+    [(keys, part, offsets)] = fanout.chunk_items(tables, "trial_id", [chunk])
+    assert offsets["whole"] is None and part["whole"] is tables["whole"]
+    assert len(part["ordered"]) == 7    # one view from b's first row (3) to d's (9): c's four rows inside it
+    assert len(part["shuffled"]) == 3   # taken: only the chunk's rows
+    for name in ("ordered", "shuffled"):
+        starts, stops = offsets[name]
+        for i, k in enumerate(keys):
+            got = part[name].iloc[int(starts[i]):int(stops[i])]
+            want = tables[name][tables[name]["trial_id"] == k]
+            assert got["v"].tolist() == want["v"].tolist(), (name, k)
+
+
 def test_interrupted_run_recovers(synth_raw, tmp_path):
     cmd = [sys.executable, "-m", "pipeline.cli", "run", TARGET, "--raw", str(synth_raw), "--workers", "1",
            "--manifests", str(tmp_path / "man"), "--reports", str(tmp_path / "rep")]
