@@ -7,9 +7,6 @@ from __future__ import annotations
 import sys
 import time
 
-import dask
-from dask.diagnostics import Callback
-
 
 class Progress:
     """One status line on a terminal (nothing when stderr is not a terminal, e.g. in CI logs)."""
@@ -33,14 +30,17 @@ class Progress:
             self.stream.flush()
 
 
-class _DaskProgress(Callback):
-    def __init__(self, progress: Progress, sizes: dict):
-        super().__init__()
-        self.progress, self.sizes = progress, sizes
+def _dask_progress(progress: Progress, sizes: dict):
+    """A dask callback that steps the progress line as tasks finish (dask is imported only when a run uses it: the
+    in-process scheduler never does)."""
+    from dask.diagnostics import Callback
 
-    def _posttask(self, key, result, dsk, state, worker_id):
-        if key in self.sizes:
-            self.progress.step(self.sizes[key])
+    class _DaskProgress(Callback):
+        def _posttask(self, key, result, dsk, state, worker_id):
+            if key in sizes:
+                progress.step(sizes[key])
+
+    return _DaskProgress()
 
 
 class Executor:
@@ -71,6 +71,8 @@ class Executor:
             import multiprocessing
             import os
             from concurrent.futures import ProcessPoolExecutor
+
+            import dask
             ctx = multiprocessing.get_context(dask.config.get("multiprocessing.context", "spawn"))
             self._pool = ProcessPoolExecutor(self.workers or os.cpu_count() or 1, mp_context=ctx)
         return self._pool
@@ -98,8 +100,9 @@ class Executor:
                     results.append(func(item))
                     progress.step(n)
                 return results
+            import dask
             tasks = [dask.delayed(func, pure=False)(item) for item in items]
-            with _DaskProgress(progress, {t.key: n for t, n in zip(tasks, sizes)}):
+            with _dask_progress(progress, {t.key: n for t, n in zip(tasks, sizes)}):
                 return list(dask.compute(*tasks, scheduler="processes", pool=self.pool()))
         finally:
             progress.close()
