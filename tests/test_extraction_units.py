@@ -499,3 +499,26 @@ def test_frames_robot_fork_rotation_is_scipys_product_bit_for_bit():
     assert frames._MUL_EXACT == [True]
     one = Rotation.from_euler("xyz", [0.1, 0.2, 0.3])
     assert np.array_equal(frames.robot_fork_rotation(one).as_quat(), (one * frames.FILE_TO_ROBOT_FORK).as_quat())
+
+
+@pytest.mark.parametrize("values", [
+    [1.5, float("nan"), -0.0], [np.float64(2.0), np.float64(-1.0)], [3, 4], [2 ** 63, 1], [np.int64(5)],
+    [True, False], [np.bool_(True)], ["a", "bc"], [b"\x89PNG", b""], [1, 2.5], ["a", None], ["a", float("nan")],
+    [None, None], [np.float32(1.0)], [1, True], [np.int64(1), 2], [(1, 2)],
+])
+def test_frame_columns_have_the_dtypes_and_values_pandas_infers(values):
+    """tables.frame builds plain columns itself (pandas' per-column inference is most of a one-row table's cost); the
+    table must be the one pd.DataFrame(rows) gives, down to the Parquet bytes."""
+    from pipeline import store
+    from stages.common.tables import frame
+    rows = [{"c": v, "k": i} for i, v in enumerate(values)]
+    got, want = frame(rows, ["c", "k"]), pd.DataFrame(rows)
+    assert list(got.dtypes) == list(want.dtypes), values
+    pd.testing.assert_frame_equal(got, want)
+    try:
+        want_bytes = store.parquet_bytes(want)
+    except Exception as exc:  # noqa: BLE001 - a column Arrow cannot store (mixed int and bool): fails alike
+        with pytest.raises(type(exc)):
+            store.parquet_bytes(got)
+    else:
+        assert store.parquet_bytes(got) == want_bytes

@@ -37,9 +37,35 @@ def sort_order(values: np.ndarray) -> np.ndarray | slice:
     return np.argsort(v, kind="stable")
 
 
+# What this pandas infers for a list of str: "str" (Arrow-backed) in pandas 3, object before it.
+_STR_DTYPE = pd.Series(["x"]).dtype
+# Exact value types whose list pandas infers as one plain dtype (a list of Python ints as int64 while they fit).
+_PLAIN = {float: np.float64, np.float64: np.float64, int: np.int64, np.int64: np.int64, bool: np.bool_,
+          np.bool_: np.bool_, bytes: object}
+
+
+def column(values: list):
+    """The array pandas infers for a list (pd.Series(values).dtype), built directly when every value has one and the
+    same plain type (float, int, bool, str or bytes, or numpy's float64, int64, bool): pandas' inference costs about
+    10 us a column whatever its length, most of what a one-row table costs. Any other list is returned as it is, for
+    pandas to infer (mixed types, None or NaN among strings, other numpy types, ints beyond int64)."""
+    if not values:
+        return values
+    t = type(values[0])
+    if t is not str and t not in _PLAIN or any(type(v) is not t for v in values):
+        return values
+    if t is str:
+        return pd.array(values, dtype=_STR_DTYPE) if _STR_DTYPE != object else np.array(values, dtype=object)
+    try:
+        return np.array(values, dtype=_PLAIN[t])
+    except OverflowError:  # an int beyond int64: pandas decides (uint64 or object)
+        return values
+
+
 def frame(rows: list[dict], columns) -> pd.DataFrame:
     """A table of row dicts with exactly these columns, in order, built column by column (several times faster than
-    from the list of dicts; dtypes inferred as pd.DataFrame(rows) does). No rows: the empty table with the columns."""
+    from the list of dicts; dtypes inferred as pd.DataFrame(rows) does, see column()). No rows: the empty table with
+    the columns."""
     if not rows:
         return pd.DataFrame(columns=list(columns))
-    return pd.DataFrame({c: [r[c] for r in rows] for c in columns}, columns=list(columns))
+    return pd.DataFrame({c: column([r[c] for r in rows]) for c in columns}, columns=list(columns))
