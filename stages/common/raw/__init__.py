@@ -55,6 +55,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from stages.common.tables import frame
+
 RAW_TABLES = ["raw_trial", "raw_poses", "raw_wrenches", "raw_static", "raw_camera", "raw_images", "raw_problems"]
 
 # Participant and trial numbers have at most 9 digits, so they fit every integer column (a longer one is unrecognised).
@@ -219,6 +221,5 @@ def read(source: dict, params: dict | None = None):
         else:
             from stages.common.raw import csv_layout as layout
         tables = layout.read(source, params or {})
-    info = {k: source.get(k, "") for k in TRIAL_KEYS}
-    tables["raw_trial"] = pd.DataFrame([info])
+    tables["raw_trial"] = frame([{k: source.get(k, "") for k in TRIAL_KEYS}], TRIAL_KEYS)
     return {name: tables[name] for name in RAW_TABLES}

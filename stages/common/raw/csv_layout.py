@@ -348,9 +348,7 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
         poses = pd.DataFrame(columns=["t", "x", "y", "z", "qx", "qy", "qz", "qw"])
         wrenches = pd.DataFrame(columns=["t"] + WRENCH_COLS)
     t_ref = float(poses["t"].iloc[0]) if len(poses) else (float(wrenches["t"].iloc[0]) if len(wrenches) else None)
-    return {
-        "raw_trial": pd.DataFrame([{k: source[k] for k in ("trial_id", "participant", "food_raw", "trial", "source",
-                                                           "path")}]),
+    return {  # and raw_trial, which raw.read makes from the source for every layout
         "raw_poses": poses,
         "raw_wrenches": wrenches,
         "raw_static": _static(root / sub / f"{trial}_static_transforms.csv", problems),
