@@ -91,8 +91,9 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
             origins = np.column_stack([cols["x"], cols["y"], cols["z"]])
             cols["is_target"][int(np.argmin(np.linalg.norm(origins - tip, axis=1)))] = True
         parts.append(cols)
+    # the dict is in column order, so no columns= (reindexing by it costs more than the rest of this table)
     ff = pd.DataFrame({c: np.concatenate([cols[c] for cols in parts]) for c in COLUMNS} if parts else
-                      {c: [] for c in COLUMNS}, columns=COLUMNS)
+                      {c: [] for c in COLUMNS})
     if ff.empty:
         ff = ff.astype({"item": int, "is_target": bool})
     out = {"food_frames": ff}

@@ -6,8 +6,6 @@ once as a numpy array, and building each output table once, keeps the per-trial 
 """
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pandas as pd
 
@@ -70,11 +68,5 @@ def frame(rows: list[dict], columns) -> pd.DataFrame:
     the columns."""
     if not rows:
         return pd.DataFrame(columns=list(columns))
-    return pd.DataFrame({c: column([r[c] for r in rows]) for c in columns}, columns=_labels(tuple(columns)))
-
-
-@functools.lru_cache(maxsize=256)
-def _labels(columns: tuple) -> pd.Index:
-    """The column labels as one Index, made once per list of names (an Index of str is an Arrow array in pandas 3:
-    making it costs 40-130 us a table). An Index is immutable, so tables may share it."""
-    return pd.Index(list(columns))
+    # the dict is in column order, so no columns= (which costs another 50-130 us a table, to reindex by it)
+    return pd.DataFrame({c: column([r[c] for r in rows]) for c in columns})
