@@ -30,7 +30,12 @@ from pipeline.stage import EXCLUSION_COLUMNS
 
 
 class DatasetError(Exception):
-    """A dataset that cannot be read as configured (a missing folder or file, a missing column); names the path."""
+    """A dataset that cannot be read as configured (a missing folder or file, a missing column); names the path.
+    details: further lines for the user (what was found instead), printed under the message."""
+
+    def __init__(self, message: str, details: list[str] | None = None):
+        super().__init__(message)
+        self.details = list(details or [])
 
 
 def _cache(cache):
@@ -71,6 +76,10 @@ class Dataset:
 
     def check(self) -> None:
         pass
+
+    def warnings(self) -> list[str]:
+        """Problems worth saying before a stage reads it (that do not stop the run)."""
+        return []
 
     def code_modules(self) -> list[str]:
         return []
@@ -227,9 +236,17 @@ class RawSource(Dataset):
 
     def check(self) -> None:
         self._require_dir()
-        if not self.reader().has_recordings(self.root):
+        reader = self.reader()
+        if not reader.has_recordings(self.root):
+            found = reader.explain(self.root) if hasattr(reader, "explain") else []
             raise DatasetError(f"no recordings found under {self.root} (expected subject{{N}}_{{food}}/ folders of "
-                               f"the published layout, or *.mcap recordings); nothing was changed")
+                               f"the published layout, or *.mcap recordings); nothing was changed"
+                               f"{'. Found:' if found else ' (the folder is empty)'}", found)
+
+    def warnings(self) -> list[str]:
+        reader = self.reader()
+        return reader.dataset_problems(self.root) if self.root.is_dir() and hasattr(reader, "dataset_problems") \
+            else []
 
     def load(self) -> list:
         """The recordings found, in discovery order (what a stage reading them fans out over)."""

@@ -8,21 +8,56 @@ import sys
 import time
 
 
-class Progress:
-    """One status line on a terminal (nothing when stderr is not a terminal, e.g. in CI logs)."""
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 else \
+        f"{seconds // 60}:{seconds % 60:02d}"
 
-    def __init__(self, label: str, total: int, stream=None):
-        self.label, self.total, self.done = label, total, 0
+
+class Progress:
+    """Progress of a fan-out: on a terminal one status line, done/total, rate and ETA, redrawn as units finish; in a
+    log or a notebook (not a terminal) a line whenever another 10% is done or 30 s have passed since the last line, once
+the work has taken QUIET_SECONDS.
+    done_before: units already done (taken from the run cache) when it starts; they count as done, not in the rate."""
+
+    EVERY_FRACTION = 0.1
+    EVERY_SECONDS = 30.0
+    QUIET_SECONDS = 3.0   # no lines in a log for work that is over this soon (the stage's "done" line says it all)
+
+    def __init__(self, label: str, total: int, stream=None, done_before: int = 0, clock=time.perf_counter):
+        self.label, self.total, self.done, self.before = label, total, done_before, done_before
         self.stream = stream or sys.stderr
         self.live = hasattr(self.stream, "isatty") and self.stream.isatty()
-        self.t0 = time.perf_counter()
+        self.clock = clock
+        self.t0 = self._last_time = clock()
+        self._last_done = done_before
+        self.lines = 0
+
+    def text(self) -> str:
+        elapsed = max(self.clock() - self.t0, 1e-9)
+        ran = self.done - self.before
+        rate = ran / elapsed
+        pct = 100.0 * self.done / self.total if self.total else 100.0
+        eta = f", ETA {_duration((self.total - self.done) / rate)}" if ran and self.done < self.total else ""
+        return (f"{self.label}: {self.done}/{self.total} ({pct:.0f}%), {rate:.2f}/s, "
+                f"{_duration(elapsed)} elapsed{eta}")
 
     def step(self, n: int = 1) -> None:
         self.done += n
         if self.live:
-            rate = self.done / max(time.perf_counter() - self.t0, 1e-9)
-            self.stream.write(f"\r  {self.label}: {self.done}/{self.total} ({rate:.1f}/s)   ")
+            self.stream.write(f"\r  {self.text()}   ")
             self.stream.flush()
+            return
+        now = self.clock()
+        tenth = max(1, int(self.total * self.EVERY_FRACTION))
+        if now - self.t0 < self.QUIET_SECONDS:
+            return
+        if (self.done // tenth > self._last_done // tenth or now - self._last_time >= self.EVERY_SECONDS
+                or self.done == self.total):
+            self.stream.write(f"  {self.text()}\n")
+            self.stream.flush()
+            self._last_time, self._last_done = now, self.done
+            self.lines += 1
 
     def close(self) -> None:
         if self.live:
@@ -30,14 +65,15 @@ class Progress:
             self.stream.flush()
 
 
-def _dask_progress(progress: Progress, sizes: dict):
-    """A dask callback that steps the progress line as tasks finish (dask is imported only when a run uses it: the
-    in-process scheduler never does)."""
+def _dask_progress(progress: Progress, sizes: dict, index: dict, keep):
+    """A dask callback that hands each finished task's result to keep(i, result) and steps the progress line (dask
+    is imported only when a run uses it: the in-process scheduler never does)."""
     from dask.diagnostics import Callback
 
     class _DaskProgress(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):
             if key in sizes:
+                keep(index[key], result)
                 progress.step(sizes[key])
 
     return _DaskProgress()
@@ -77,11 +113,14 @@ class Executor:
             self._pool = ProcessPoolExecutor(self.workers or os.cpu_count() or 1, mp_context=ctx)
         return self._pool
 
-    def map(self, func, items: list, label: str = "tasks", sizes: list[int] | None = None) -> list:
+    def map(self, func, items: list, label: str = "tasks", sizes: list[int] | None = None, on_result=None,
+            done_before: int = 0, total: int | None = None) -> list:
         """[func(item) for item in items], in parallel, in order. sizes: how many units (trials) each item holds, so
-        progress counts trials when a task is a chunk of them."""
+        progress counts trials when a task is a chunk of them. on_result(i, result) is called in this process as
+        each item finishes (the run cache keeps it). done_before / total: units done before (resumed) and in all."""
         sizes = sizes or [1] * len(items)
-        progress = Progress(label, sum(sizes))
+        progress = Progress(label, total if total is not None else sum(sizes), done_before=done_before)
+        keep = on_result or (lambda i, r: None)
         try:
             desc = self.description
             if not items:
@@ -91,18 +130,23 @@ class Executor:
                 client = self.client()
                 futures = client.map(func, items, pure=False)
                 size = {f.key: n for f, n in zip(futures, sizes)}
+                index = {f.key: i for i, f in enumerate(futures)}
                 for done in as_completed(futures):
+                    if on_result is not None and done.status == "finished":
+                        keep(index[done.key], done.result())
                     progress.step(size[done.key])
                 return client.gather(futures)
             if desc == "synchronous":   # in order, in this process, as dask's synchronous scheduler runs them, but
                 results = []            # without its graph and its import of dask.distributed (~0.1-0.2 s a run)
-                for item, n in zip(items, sizes):
+                for i, (item, n) in enumerate(zip(items, sizes)):
                     results.append(func(item))
+                    keep(i, results[-1])
                     progress.step(n)
                 return results
             import dask
             tasks = [dask.delayed(func, pure=False)(item) for item in items]
-            with _dask_progress(progress, {t.key: n for t, n in zip(tasks, sizes)}):
+            with _dask_progress(progress, {t.key: n for t, n in zip(tasks, sizes)},
+                                {t.key: i for i, t in enumerate(tasks)}, keep):
                 return list(dask.compute(*tasks, scheduler="processes", pool=self.pool()))
         finally:
             progress.close()

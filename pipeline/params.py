@@ -62,24 +62,25 @@ KINDS = {"bool": lambda v: isinstance(v, bool),
          "object": lambda v: isinstance(v, dict), "null": lambda v: v is None}
 
 
-def check(stage: str, name: str, default, value, choices=None, bounds=None, kinds=None) -> None:
-    """Raise ParamError naming stage.param and what was expected, if `value` is not a valid override."""
-    label = f"{stage}.{name}"
+def check(stage: str, name: str, default, value, choices=None, bounds=None, kinds=None, origin: str | None = None) -> None:
+    """Raise ParamError naming stage.param and what was expected, if `value` is not a valid override. origin: where
+    the value was set, as the message names it (default "--set"; e.g. "acqlib.toml line 7: parameters")."""
+    label = f"--set {stage}.{name}" if not origin else f"{origin}.{stage}.{name}"
     if kinds is not None:
         if not any(KINDS[k](value) for k in kinds):
-            raise ParamError(f"--set {label}: expected {' or '.join(kinds)}, got {value!r}")
+            raise ParamError(f"{label}: expected {' or '.join(kinds)}, got {value!r}")
     elif not _fits(default, value):
         got = f"{value!r}" if not isinstance(value, str) else f"the string {value!r}"
-        raise ParamError(f"--set {label}: expected {_kind(default)} (default {default!r}), got {got}")
+        raise ParamError(f"{label}: expected {_kind(default)} (default {default!r}), got {got}")
     if bounds is not None and value is not None and (not isinstance(value, (int, float)) or isinstance(value, bool)):
-        raise ParamError(f"--set {label}: expected a number (default {default!r}), got {value!r}")
+        raise ParamError(f"{label}: expected a number (default {default!r}), got {value!r}")
     if choices is not None and value not in choices:
-        raise ParamError(f"--set {label}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+        raise ParamError(f"{label}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         if bounds is not None:
             lo, hi = bounds
             if (lo is not None and value < lo) or (hi is not None and value > hi):
-                raise ParamError(f"--set {label}: expected a value in [{'-inf' if lo is None else lo}, "
+                raise ParamError(f"{label}: expected a value in [{'-inf' if lo is None else lo}, "
                                  f"{'inf' if hi is None else hi}], got {value!r}")
         elif isinstance(default, (int, float)) and not isinstance(default, bool) and default >= 0 and value < 0:
-            raise ParamError(f"--set {label}: expected a value >= 0 (default {default!r}), got {value!r}")
+            raise ParamError(f"{label}: expected a value >= 0 (default {default!r}), got {value!r}")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline import datasets, fanout, graph, params as param_check, provenance, store, workspace
+from pipeline import cache as run_cache, datasets, fanout, graph, params as param_check, provenance, store, workspace
 from pipeline.catalog import Catalog
 from pipeline.execute import Executor
 from pipeline.stage import EXCLUSION_COLUMNS, Stage, StageError
@@ -32,8 +32,9 @@ class RunConfig:
     found upward from the current directory; with none, only fully explicit paths work."""
     data: Path | None = None                # default: <workspace>/data
     raw: Path | None = None                 # default: <data>/raw
-    reports: Path | None = None             # default: <workspace>/reports
-    manifests: Path | None = None           # default: <workspace>/manifests/runs
+    reports: Path | None = None             # default: <workspace>/reports; with another data root, <data>/reports
+    manifests: Path | None = None           # default: <workspace>/manifests/runs; with another data root,
+                                            # <data>/manifests/runs (two data roots never share pages or manifests)
     scheduler: str | None = None            # a dask.distributed address, or None for local processes
     workers: int | None = None
     overrides: dict = field(default_factory=dict)   # {stage: {param: value}}
@@ -43,6 +44,8 @@ class RunConfig:
     workspace: Path | None = None
     masks: Path | None = None               # optional externally produced instance masks (label PNGs)
     observed_outcomes: Path | None = None   # robot outcomes the on-demand calibrate stage fits (default: the paper's)
+    settings: workspace.Settings | None = None   # the workspace file's parameters and cache limit (default: read it)
+    use_cache: bool = True                  # restore stage outputs (and finished tasks) from the run cache
     # Fan-out granularity: keys (trials) per task, at most chunk_size, but few enough per task that there are at
     # least min_tasks tasks (a stage with few heavy keys, e.g. rollouts' foods, still spreads over the workers).
     # It depends only on the keys, never on the workers, so task boundaries are the same on every scheduler.
@@ -50,6 +53,13 @@ class RunConfig:
     min_tasks: int = 32
 
     def __post_init__(self):
+        if self.data is not None and self.workspace is None:
+            self.workspace = workspace.find()
+        ws_data = Path(self.workspace).resolve() / "data" if self.workspace is not None else None
+        # In a workspace, another data root keeps its own reports and manifests (outside one, every path is explicit)
+        if self.data is not None and ws_data is not None and Path(self.data).resolve() != ws_data:
+            self.reports = self.reports or Path(self.data) / "reports"
+            self.manifests = self.manifests or Path(self.data) / "manifests" / "runs"
         if None in (self.data, self.reports, self.manifests):
             root = workspace.require(self.workspace, "acqlib") if self.workspace is None else Path(self.workspace)
             if not (root / workspace.MARKER).is_file():
@@ -70,6 +80,8 @@ class RunConfig:
         self.raw = Path(self.raw) if self.raw else self.data / "raw"
         self.reports, self.manifests = Path(self.reports), Path(self.manifests)
         self.manual_exclusions = Path(self.manual_exclusions)
+        if self.settings is None:
+            self.settings = workspace.settings(self.workspace)
 
     def where(self) -> dict:
         """The artifact root and the recordings, as a manifest records them."""
@@ -77,6 +89,7 @@ class RunConfig:
 
 
 SHARED = "shared"  # `--set shared.NAME=VALUE` sets a shared value for every stage that reads it
+CONTEXT = "run_context"   # the parameter that tells a report stage what its pages were made from
 
 
 class UsageError(Exception):
@@ -133,6 +146,21 @@ def run_catalog(cfg: RunConfig) -> Catalog:
     return Catalog(cfg.data, cfg.reports, sources=sources, imports=imports)
 
 
+def writes_pages(stage: Stage) -> bool:
+    """Whether a stage writes report pages (declared files under the reports root)."""
+    return any(f.startswith("reports/") for f in stage.files)
+
+
+def run_info(cfg: RunConfig, catalog: Catalog, changed: dict) -> dict:
+    """The engine's part of a run's context (what its pages were made from): the data root, the recordings, the
+    imports, the parameters that differ from the defaults, the commit."""
+    git = provenance.git_state()
+    return {"data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
+            "imports": {n: str(getattr(d, "path", "")) for n, d in catalog.imports.items()},
+            "changed": dict(sorted(changed.items())),
+            "commit": (git or {}).get("commit"), "dirty": (git or {}).get("dirty")}
+
+
 def _sources_read(stages: list[Stage], producer: dict[str, Stage]) -> set[str]:
     """The inputs no stage produces (graph.SOURCES) that these stages read, directly or through their upstream."""
     found, seen, todo = set(), set(), list(stages)
@@ -146,12 +174,60 @@ def _sources_read(stages: list[Stage], producer: dict[str, Stage]) -> set[str]:
     return found
 
 
+def check_values(values: dict, stages: dict, shared_decl: dict, origin=lambda st, p: None, file: bool = False) -> None:
+    """Refuse a parameter value (from --set, or the workspace file) that names no stage or parameter, or has the
+    wrong type or range. stages: {name: Stage}; shared_decl: the shared values' declarations; origin(stage,
+    param) says where it was set (None: --set)."""
+    def where(stage, name):
+        o = origin(stage, name)
+        return f"{o}.{stage}.{name}" if o else f"--set {stage}.{name}"
+
+    def how(stage, name, value):   # how to write the value where it was set
+        return (f"[parameters.{stage}] {name} = {json.dumps(value)}" if file
+                else f"--set {stage}.{name}={json.dumps(value)}")
+
+    for name, value in values.get(SHARED, {}).items():
+        if name not in shared_decl:
+            raise UsageError(f"{where(SHARED, name)}: no shared value {name!r}{_suggest(name, shared_decl)}")
+        d = shared_decl[name]
+        try:
+            param_check.check(SHARED, name, d["default"], value, d.get("choices"), d.get("ranges"), d.get("kinds"),
+                              origin=origin(SHARED, name))
+        except param_check.ParamError as exc:
+            raise UsageError(str(exc)) from None
+    for stage, params in values.items():
+        if stage == SHARED:
+            continue
+        if stage not in stages:
+            first = next(iter(params), "")
+            prefix = f"{origin(stage, first)}.{stage}: " if file else "--set names "
+            raise UsageError(f"{prefix}unknown stage {stage!r}{_suggest(stage, stages)}")
+        st = stages[stage]
+        for name, value in params.items():
+            if name in st.shared:
+                raise UsageError(f"{where(stage, name)} is a shared value, the same for every stage that uses it: "
+                                 f"{how(SHARED, name, value)}")
+            if name not in st.params:
+                near = [s for s in st.shared if s.endswith("_" + name)]   # hold_time -> shared sim_hold_time
+                hint = (f"; it reads the shared value {near[0]}: {how(SHARED, near[0], value)}"
+                        if near else _suggest(name, st.params))
+                raise UsageError(f"{where(stage, name) + ': ' if file else ''}stage {stage} has no parameter "
+                                 f"{name!r}{hint}")
+            try:
+                param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name),
+                                  st.kinds.get(name), origin=origin(stage, name))
+            except param_check.ParamError as exc:
+                raise UsageError(str(exc)) from None
+
+
 # ---------------------------------------------------------------- the runner
 
 class Runner:
-    def __init__(self, cfg: RunConfig, log=print):
+    def __init__(self, cfg: RunConfig, log=print, verbose: bool = False):
         self.cfg = cfg
         self.log = log
+        self.verbose = verbose   # also log the stages that are up to date
+        self._cache_grew = False
         stages = graph.load_stages()
         self.order = [s.name for s in stages]  # recorded in the lock, so the catalog need not import stages
         self._reload_lock()
@@ -163,34 +239,13 @@ class Runner:
         self.by_name = {s.name: s for s in self.stages}
         self.producer = graph.producers(self.stages)
         self.shared = graph.shared_declarations()
-        for name, value in cfg.overrides.get(SHARED, {}).items():
-            if name not in self.shared:
-                raise UsageError(f"no shared value {name!r}{_suggest(name, self.shared)}")
-            d = self.shared[name]
-            try:
-                param_check.check(SHARED, name, d["default"], value, d.get("choices"), d.get("ranges"), d.get("kinds"))
-            except param_check.ParamError as exc:
-                raise UsageError(str(exc)) from None
-        for stage, params in cfg.overrides.items():
-            if stage == SHARED:
-                continue
-            if stage not in self.by_name:
-                raise UsageError(f"--set names unknown stage {stage!r}{_suggest(stage, self.by_name)}")
-            st = self.by_name[stage]
-            for name, value in params.items():
-                if name in st.shared:
-                    raise UsageError(f"{stage}.{name} is a shared value, the same for every stage that uses it: "
-                                     f"--set shared.{name}={json.dumps(value)}")
-                if name not in st.params:
-                    near = [s for s in st.shared if s.endswith("_" + name)]   # hold_time -> shared sim_hold_time
-                    hint = (f"; it reads the shared value {near[0]}: --set shared.{near[0]}={json.dumps(value)}"
-                            if near else _suggest(name, st.params))
-                    raise UsageError(f"stage {stage} has no parameter {name!r}{hint}")
-                try:
-                    param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name),
-                                      st.kinds.get(name))
-                except param_check.ParamError as exc:
-                    raise UsageError(str(exc)) from None
+        self.all_stages = {s.name: s for s in stages}   # the workspace file may set a bypassed stage's parameters
+        settings = cfg.settings
+        check_values(settings.parameters, self.all_stages, self.shared,
+                     lambda st, p: f"{settings.where(st, p)}: parameters", file=True)
+        check_values(cfg.overrides, self.by_name, self.shared)
+        self.run_cache = run_cache.RunCache(cfg.data, settings.cache_max_bytes
+                                            if settings.cache_max_bytes is not None else run_cache.DEFAULT_MAX_BYTES)
         for name in cfg.force:
             if name not in self.by_name:
                 raise UsageError(f"--force names unknown stage {name!r}{_suggest(name, self.by_name)}")
@@ -198,10 +253,67 @@ class Runner:
     # --- graph
 
     def params(self, stage: Stage) -> dict:
-        """Its parameters as this run uses them: defaults, the shared values it reads, then --set overrides."""
-        shared = self.cfg.overrides.get(SHARED, {})
-        return {**stage.full_params(), **{s: shared[s] for s in stage.shared if s in shared},
-                **self.cfg.overrides.get(stage.name, {})}
+        """Its parameters as this run uses them: defaults, the shared values it reads, then the workspace file's
+        values, then --set overrides."""
+        out = stage.full_params()
+        for layer in (self.cfg.settings.parameters, self.cfg.overrides):
+            shared = layer.get(SHARED, {})
+            out.update({s: shared[s] for s in stage.shared if s in shared})
+            out.update(layer.get(stage.name, {}))
+        return out
+
+    def call_params(self, stage: Stage) -> dict:
+        """params(stage), and for a stage that writes report pages (files under "reports/") the run's context under
+        CONTEXT: what the pages were made from (the stage package's "run_context" hook says it in its words). It is a
+        parameter like the others: a page made from other data, parameters or code is stale."""
+        params = self.params(stage)
+        if writes_pages(stage):
+            params[CONTEXT] = self.run_context()
+        return params
+
+    def run_context(self) -> dict:
+        """The data root, the recordings, the parameters that differ from the defaults (and where they were set),
+        the commit, and what the stage package adds from the artifacts (computed once per run, when first needed:
+        after the stages before the first report ran)."""
+        if self._context is None:
+            changed = {}
+            for st in self.stages:
+                sources = self.param_sources(st)
+                values = self.params(st)
+                for name, src in sources.items():
+                    if src == "default":
+                        continue
+                    label = f"shared.{name}" if name in st.shared else f"{st.name}.{name}"
+                    changed[label] = {"value": values[name], "source": "--set" if src == "--set" else "workspace file"}
+            info = run_info(self.cfg, self.catalog, changed)
+            try:
+                describe = graph.hook("run_context")
+            except Exception:  # noqa: BLE001 - a stage package without the hook: the engine's part only
+                describe = None
+
+            def load(name):
+                ds = self.catalog.dataset(name)
+                return ds.load() if ds.exists() else None
+
+            def param(stage, name):
+                return self.params(self.all_stages[stage]).get(name) if stage in self.all_stages else None
+
+            self._context = json.loads(_canonical(describe(info, load, param) if describe else info))
+        return self._context
+
+    def param_sources(self, stage: Stage) -> dict[str, str]:
+        """{param: where its value came from} for every parameter (and shared value) the stage reads: "default", the
+        workspace file and line, or "--set"."""
+        out = {}
+        for name in stage.full_params():
+            group = SHARED if name in stage.shared else stage.name
+            if name in self.cfg.overrides.get(group, {}):
+                out[name] = "--set"
+            elif name in self.cfg.settings.parameters.get(group, {}):
+                out[name] = self.cfg.settings.where(group, name)
+            else:
+                out[name] = "default"
+        return out
 
     def plan(self, targets: list[str] | None) -> list[Stage]:
         """The stages needed for the targets (stage or artifact names), in graph order."""
@@ -265,7 +377,7 @@ class Runner:
             reasons.append("forced")
         if entry.get("code") != self.code_hash(stage):
             reasons.append("code changed")
-        old, new = entry.get("params", {}), json.loads(_canonical(self.params(stage)))
+        old, new = entry.get("params", {}), json.loads(_canonical(self.call_params(stage)))
         changed = sorted(k for k in set(old) | set(new) if _canonical(old.get(k)) != _canonical(new.get(k)))
         if changed:
             reasons.append("params changed: " + ", ".join(changed))
@@ -312,9 +424,38 @@ class Runner:
         per_task = max(1, min(stage.keys_per_task or self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
         return [keys[i:i + per_task] for i in range(0, len(keys), per_task)]
 
-    def _execute(self, stage: Stage, executor: Executor) -> tuple[list[dict], int, int]:
+    def _map_cached(self, stage: Stage, executor: Executor, func, items: list, keys: list[list], label: str,
+                    stage_key: str | None) -> list:
+        """executor.map(func, items), each task's result kept in the run cache as it finishes, and the tasks an
+        interrupted run of the same stage (same code, parameters and inputs) finished taken from there: a rerun
+        resumes at the first unfinished task. keys: the fan-out keys each item holds."""
+        sizes = [len(k) for k in keys]
+        if stage_key is None or len(items) < 2:
+            return executor.map(func, items, sizes=sizes, label=label)
+        tkeys = [run_cache.task_key(stage_key, k) for k in keys]
+        cached = {}
+        for i, tk in enumerate(tkeys):
+            hit = self.run_cache.task_get(stage_key, tk)
+            if hit is not None:
+                cached[i] = hit
+        todo = [i for i in range(len(items)) if i not in cached]
+        if cached:
+            self.log(f"  {stage.name}: resuming: {len(cached)} of {len(items)} tasks finished by an earlier run "
+                     f"are taken from the run cache")
+
+        def keep(j, result):
+            self.run_cache.task_put(stage_key, tkeys[todo[j]], result)
+
+        fresh = executor.map(func, [items[i] for i in todo], sizes=[sizes[i] for i in todo], label=label,
+                             on_result=keep, done_before=sum(sizes[i] for i in cached), total=sum(sizes))
+        out = dict(cached)
+        out.update(zip(todo, fresh))
+        self._tasks_resumed = len(cached)
+        return [out[i] for i in range(len(items))]
+
+    def _execute(self, stage: Stage, executor: Executor, stage_key: str | None = None) -> tuple[list[dict], int, int]:
         """(results, keys, tasks): one result per task (a chunk of keys), in key order."""
-        params = self.params(stage)
+        params = self.call_params(stage)
         if not stage.per_trial:
             return [stage.call(self._load_inputs(stage), params)], 1, 1
         driver = self.input(stage.fan_out_from, stage)
@@ -322,8 +463,9 @@ class Runner:
             chunks = self._chunks(driver.load(), stage)
             items = [(stage.module, stage.name, chunk, params) for chunk in chunks]
             n = sum(map(len, chunks))
-            results = executor.map(fanout.run_sources, items, sizes=[len(c) for c in chunks],
-                                   label=f"{stage.name} ({n} trials, {len(items)} tasks)")
+            results = self._map_cached(stage, executor, fanout.run_sources, items,
+                                       [[s.get("path", "") for s in c] for c in chunks],
+                                       f"{stage.name} ({n} trials, {len(items)} tasks)", stage_key)
         else:
             tables = self._load_inputs(stage)
             key = stage.fan_out_by
@@ -331,36 +473,56 @@ class Runner:
             items = [(stage.module, stage.name, params, chunk, part, offsets)
                      for chunk, part, offsets in fanout.chunk_items(tables, key, self._chunks(keys, stage))]
             n = len(keys)
-            results = executor.map(fanout.run_chunk, items, sizes=[len(it[3]) for it in items],
-                                   label=f"{stage.name} ({n} {key}s, {len(items)} tasks)")
+            results = self._map_cached(stage, executor, fanout.run_chunk, items, [it[3] for it in items],
+                                       f"{stage.name} ({n} {key}s, {len(items)} tasks)", stage_key)
         for r in results:  # what each task returned, checked as Stage.call checks a whole-table result
             stage.check_result(r, whole=False)
         return results, n, len(items)
+
+    def cache_key(self, stage: Stage, code: str | None = None, inputs: dict | None = None) -> str:
+        """The run cache's key of the stage as this run would run it: its code, parameters and input hashes."""
+        code = code or self.code_hash(stage)
+        inputs = inputs if inputs is not None else {n: self.input_hash(n, stage) for n in stage.inputs}
+        return run_cache.key(stage.name, code, json.loads(_canonical(self.call_params(stage))), inputs)
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
         t0 = time.perf_counter()
         # The code and inputs are hashed before the stage runs: an edit made while it runs must leave it stale,
         # not record the new code against outputs of the old.
         code, inputs = self.code_hash(stage), {n: self.input_hash(n, stage) for n in stage.inputs}
-        results, n_keys, n_tasks = self._execute(stage, executor)
+        key = self.cache_key(stage, code, inputs) if self.cfg.use_cache else None
+        self._tasks_resumed = 0
+        results, n_keys, n_tasks = self._execute(stage, executor, key)
         record = {"stage": stage.name, "ran": True, "reasons": reasons, "keys": n_keys, "tasks": n_tasks,
-                  "scheduler": executor.description, "params": self.params(stage), "code": code,
-                  "inputs": inputs, "outputs": {}, "files": {}}
+                  "tasks_resumed": self._tasks_resumed, "scheduler": executor.description,
+                  "params": self.call_params(stage),
+                  "param_sources": {k: v for k, v in self.param_sources(stage).items() if v != "default"},
+                  "code": code, "inputs": inputs, "outputs": {}, "files": {}}
         # (results are checked: undeclared tables or files are errors, never dropped silently)
+        frames = {}
         for name in stage.outputs:
             df = fanout.concat([r.get(name) for r in results])
             if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
                 df = pd.DataFrame(columns=stage.columns.get(name, []))
-            table = self.catalog.dataset(name)
-            record["outputs"][name] = {"hash": table.save(df), "rows": len(df), "path": str(table.path)}
+            frames[name] = df
         exc = fanout.concat([r.get("exclusions") for r in results])
         exc = exc.reindex(columns=EXCLUSION_COLUMNS)
         exc["stage"] = stage.name
         # every column as text, a missing value as "" (cast first: pandas refuses "" as a float column's fill)
         exc = exc.astype(object).where(exc.notna(), "").astype(str)
-        exc_hash = self.catalog.exclusions(stage.name).save(exc)
         record["excluded"] = {"trials": int(exc["trial_id"].nunique()),
                               "by_rule": {k: int(v) for k, v in exc["rule"].value_counts().sort_index().items()}}
+        for name, df in frames.items():
+            table = self.catalog.dataset(name)
+            record["outputs"][name] = {"hash": table.save(df), "rows": len(df), "path": str(table.path)}
+        exc_hash = self.catalog.exclusions(stage.name).save(exc)
+        empty = [name for name in stage.nonempty if not len(frames[name])]
+        if empty:   # its tables are saved, to be read, but not recorded in the lock: the stage stays stale, and fails
+            by_rule = ", ".join(f"{r} {n}" for r, n in sorted(record["excluded"]["by_rule"].items(),  # again
+                                                              key=lambda kv: -kv[1])[:5])
+            raise StageError(stage.name, "", f"{stage.nonempty[empty[0]]}: {record['excluded']['trials']} excluded"
+                             f"{f' ({by_rule})' if by_rule else ''}; nothing after {stage.name} was built or "
+                             f"changed; `acqlib show exclusions` lists the rows")
         for r in results:
             record["files"].update(self.catalog.files.save(dict(sorted((r.get("files") or {}).items()))))
         # Files this stage wrote last time but not now (e.g. the PNGs of trials no longer sampled) would linger
@@ -382,7 +544,56 @@ class Runner:
         for path, digest in written.items():
             self.cache.remember(path, digest)
         store.save_lock(self.cfg.data, self.lock)  # after every stage, so an interrupted run keeps finished stages
+        if key is not None:
+            self._keep(stage, key, record)
         return record
+
+    def _keep(self, stage: Stage, key: str, record: dict) -> None:
+        """Put a stage run that just finished into the run cache (its outputs, exclusion rows and files)."""
+        entry = self.lock["stages"][stage.name]
+        paths = {f"outputs/{n}": (self.catalog.dataset(n).path, h) for n, h in entry["outputs"].items()}
+        paths["exclusions"] = (self.catalog.exclusions(stage.name).path, entry["exclusions"])
+        paths.update({f"files/{rel}": (self.catalog.files.path(rel), h) for rel, h in entry["files"].items()})
+        kept = self.run_cache.put(key, {"stage": stage.name, "lock": entry, "excluded": record["excluded"],
+                                        "rows": {n: o["rows"] for n, o in record["outputs"].items()},
+                                        "wall_time_s": record["wall_time_s"]}, paths)
+        if kept:
+            self.run_cache.tasks_done(key)
+            self._cache_grew = True
+
+    def restore(self, stage: Stage, entry: dict) -> dict | None:
+        """Put a cached run's outputs, exclusion rows and files back (each written atomically, only where the bytes
+        differ) and record it in the lock as if it had just run; None (nothing written) when an object is missing
+        or damaged."""
+        lock_entry = entry["lock"]
+        targets = {self.catalog.dataset(n).path: h for n, h in lock_entry["outputs"].items()}
+        targets[self.catalog.exclusions(stage.name).path] = lock_entry["exclusions"]
+        targets.update({self.catalog.files.path(rel): h for rel, h in lock_entry["files"].items()})
+        data = {}
+        for path, digest in targets.items():
+            if self.cache(path) == digest:
+                continue   # already there, byte for byte
+            blob = self.run_cache.read(digest)
+            if blob is None:
+                return None
+            data[path] = blob
+        for path, blob in data.items():
+            store.write_atomic(path, blob)
+        for path, digest in targets.items():
+            self.cache.remember(path, digest)
+        for rel, digest in (self.lock["stages"].get(stage.name) or {}).get("files", {}).items():
+            if rel not in lock_entry["files"]:
+                self.catalog.files.remove(rel, digest, self.cache)
+        self.lock["stages"][stage.name] = json.loads(json.dumps(lock_entry))
+        store.save_lock(self.cfg.data, self.lock)
+        return {"stage": stage.name, "ran": False, "restored": True, "rows": entry.get("rows", {}),
+                "excluded": entry.get("excluded"), "written": len(data)}
+
+    def cached(self, stage: Stage) -> dict | None:
+        """The run cache's entry for the stage as this run would run it (None: not cached, or caching is off)."""
+        if not self.cfg.use_cache or stage.name in self.cfg.force:
+            return None
+        return self.run_cache.get(self.cache_key(stage))
 
     def _import(self, name: str, source) -> dict:
         """An import (`--schema-csv`) read and saved as the table it stands in for; its manifest entry."""
@@ -430,6 +641,7 @@ class Runner:
         self._lock_text = json.dumps(self.lock, sort_keys=True)
         self.cache = store.HashCache(self.lock)
         self.catalog = run_catalog(self.cfg)  # anew: the sources remember their hashes for one run
+        self._context = None   # the run's context, computed anew once the run holds the root (run_context)
 
     def _forget_tables(self, remaining: list[Stage]) -> None:
         """Drop the tables this run saved (kept to be loaded without a read-back, datasets.Table) that none of the
@@ -446,7 +658,9 @@ class Runner:
         self.lock["order"] = self.order
         started = datetime.now(timezone.utc)
         manifest = {"started": started.isoformat(), **cfg.where(), "targets": targets or [],
-                    "overrides": cfg.overrides, "forced": sorted(cfg.force), "environment": provenance.environment(),
+                    "overrides": cfg.overrides,
+                    "parameters": {"file": str(cfg.settings.path) if cfg.settings.path else None,
+                                   "values": cfg.settings.parameters}, "forced": sorted(cfg.force), "environment": provenance.environment(),
                     "stages": []}
         manifest["stages"].extend(self._import(name, source) for name, source in self.catalog.imports.items())
         executor = Executor(cfg.scheduler, cfg.workers)
@@ -459,10 +673,23 @@ class Runner:
                 # identical bytes does not make this stage stale.
                 reasons = self.stale_reasons(st)
                 if not reasons:
-                    self.log(f"  {st.name}: up to date")
+                    if self.verbose:
+                        self.log(f"  {st.name}: up to date")
                     manifest["stages"].append({"stage": st.name, "ran": False})
                     continue
+                hit = self.cached(st)
+                restored = self.restore(st, hit) if hit else None
+                if restored is not None:
+                    restored["reasons"] = reasons
+                    self.log(f"  {st.name}: restored from the run cache ({'; '.join(reasons)}; "
+                             f"{restored['written']} file(s) written)")
+                    manifest["stages"].append(restored)
+                    continue
                 self.log(f"  {st.name}: running ({'; '.join(reasons)})")
+                for name in st.inputs:
+                    if name in self.catalog.sources:
+                        for warning in self.catalog.sources[name].warnings():
+                            self.log(f"  warning: {warning}")
                 try:
                     record = self.run_stage(st, executor, reasons)
                 except Exception as exc:  # recorded in the manifest, then re-raised with the stage and key
@@ -485,11 +712,18 @@ class Runner:
                 store.save_lock(cfg.data, self.lock)
             manifest["finished"] = datetime.now(timezone.utc).isoformat()
             manifest["executed"] = [s["stage"] for s in manifest["stages"] if s.get("ran")]
+            manifest["restored"] = [s["stage"] for s in manifest["stages"] if s.get("restored")]
+            manifest["planned"] = sum(1 for s in manifest["stages"] if s.get("stage") in self.by_name)
             manifest["status"] = "failed" if failure else "ok" if completed else "interrupted"
             try:
                 manifest["exclusion_summary"] = self.exclusion_summary()
             except Exception:  # noqa: BLE001 - a summary must never hide the run's own outcome
                 manifest["exclusion_summary"] = None
+            if self._cache_grew:
+                try:
+                    self.run_cache.gc()   # keep the cache within its limit, least recently used runs first
+                except OSError:
+                    pass
             cfg.manifests.mkdir(parents=True, exist_ok=True)
             name = f"run-{started.strftime('%Y%m%dT%H%M%S%fZ')}-{os.getpid()}.json"
             store.write_atomic(cfg.manifests / name, json.dumps(manifest, indent=1, default=str).encode())

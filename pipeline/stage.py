@@ -83,6 +83,9 @@ DECLARATION_KEYS = {
     "ranges": "{param: [low, high]}",
     "kinds": "{param: JSON kinds it takes}",
     "versions": "distributions whose version decides the outputs",
+    "nonempty": "{output: what it means when the output has no row} (e.g. no trial accepted): an output left empty "
+                "fails the stage before anything of it is saved but its exclusion rows, so nothing downstream is "
+                "built from no data",
     "on_demand": "true: left out of a run without targets (minutes of work few runs need); `acqlib run NAME` runs it",
 }
 RESULT_KEYS = ("exclusions", "files")
@@ -112,6 +115,7 @@ class Stage:
     versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
     on_demand: bool = False                        # only run when asked for by name (or by what it makes)
     keys_per_task: int | None = None               # most keys per worker task (None: the runner's chunk_size)
+    nonempty: dict = field(default_factory=dict)   # {output: message}: the stage fails when that output has no row
 
     @property
     def per_trial(self) -> bool:  # "fans out by some key"
@@ -178,13 +182,18 @@ class Stage:
         extra = sorted(set(columns) - set(outputs))
         if extra:
             _fail(module_name, f"STAGE columns names {extra[0]!r}, which is not an output")
+        nonempty = dict(spec.get("nonempty", {}))
+        extra = sorted(set(nonempty) - set(outputs))
+        if extra:
+            _fail(module_name, f"STAGE nonempty names {extra[0]!r}, which is not an output")
         return cls(name=name, module=module_name, func=mod.run, inputs=tuple(inputs), outputs=tuple(outputs),
                    params=params, fan_out_by=key, fan_out_from=driver, files=tuple(spec.get("files", ())),
                    columns={k: list(v) for k, v in columns.items()}, shared=tuple(shared),
                    shared_defaults={s: dict(declared[s]) for s in shared},
                    choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
                    kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())),
-                   on_demand=bool(spec.get("on_demand", False)), keys_per_task=per_task)
+                   on_demand=bool(spec.get("on_demand", False)), keys_per_task=per_task,
+                   nonempty=nonempty)
 
     # --- calling a stage on tables (the runner, tests and benchmarks all go through these)
 

@@ -37,4 +37,6 @@ ENGINE_HOOKS = {
     "observed_outcomes_file": "stages.common.sim:observed_outcomes_file",
     # `acqlib synth`
     "synthesize": "stages.common.synth:synthesize",
+    # what a run's report pages were made from (the line each page opens with): (info, load, param) -> dict
+    "run_context": "stages.common.report:run_context",
 }

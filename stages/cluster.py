@@ -30,10 +30,6 @@ MEDOID_COLUMNS = (["action_id"] + SCHEMA_COLUMNS
 ASSIGNMENT_COLUMNS = ["trial_id", "action_id", "distance"]
 
 
-def _empty():
-    return {"medoids": pd.DataFrame(columns=MEDOID_COLUMNS), "assignments": pd.DataFrame(columns=ASSIGNMENT_COLUMNS)}
-
-
 def run(tables, params):
     p = params
     points = tables["schema_points"].reset_index(drop=True)
@@ -42,17 +38,15 @@ def run(tables, params):
     if k is None:
         chosen = elbow[elbow["chosen"].astype(bool)]
         if chosen.empty:
-            return _empty()
+            raise ValueError(f"the elbow table chooses no k ({len(elbow)} rows); --set cluster.k=N chooses one")
         k = int(chosen["k"].iloc[0])
     k = int(k)
 
     # Rows with non-finite features were dropped (and reported) by cluster_sweep; drop the same ones here.
     X = points.reindex(columns=CLUSTER_FEATURES).apply(pd.to_numeric, errors="coerce").to_numpy(float)
     rows = np.flatnonzero(np.isfinite(X).all(axis=1))
-    if not 1 <= k < len(rows):
-        if p["k"] is not None:  # asked for explicitly: an empty library would silently replace a good one
-            raise ValueError(f"k = {k} needs more than {k} clusterable schema points; there are {len(rows)}")
-        return _empty()
+    if not 1 <= k < len(rows):   # an empty library must never replace a good one
+        raise ValueError(f"k = {k} needs more than {k} clusterable schema points; there are {len(rows)}")
     from sklearn.preprocessing import StandardScaler  # imported here: every acqlib command imports every stage
     from sklearn_extra.cluster import KMedoids
     Xs = StandardScaler().fit_transform(X[rows])

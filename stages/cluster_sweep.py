@@ -19,10 +19,10 @@ STAGE = {
     "inputs": ["schema_points"],
     "outputs": ["elbow"],
     "params": {
-        "k_min": 4,
-        "k_max": 60,
-        "compare_pam": False,
-        "knee_S": 1.0,
+        "k_min": 4,             # smallest k swept (also the k used when no elbow is found)
+        "k_max": 60,            # largest k swept (at most the number of schema points - 1)
+        "compare_pam": False,   # also sweep with method "pam", for comparison (the k is still the main method's)
+        "knee_S": 1.0,          # kneedle's sensitivity S (larger: a more pronounced knee is needed)
     },
     "per_trial": False,
     "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state"],
@@ -63,12 +63,14 @@ def run(tables, params):
     })
     X = X[finite]
 
-    # k-medoids needs more points than clusters; an empty sweep is a valid (empty) answer for tiny inputs.
+    # k-medoids needs more points than clusters: fewer than k_min + 1 points can give no library worth the name, and
+    # one built from them must not replace a good one, so the stage fails (nothing downstream is rebuilt).
     ks = list(range(int(p["k_min"]), min(int(p["k_max"]), len(X) - 1) + 1))
     if len(ks) == 0:
-        return {"elbow": pd.DataFrame({c: pd.Series(dtype=t) for c, t in
-                                       zip(ELBOW_COLUMNS, [int, float, str, bool, str])}),
-                "exclusions": exclusions}
+        raise ValueError(f"the elbow sweep (k = {int(p['k_min'])}..{int(p['k_max'])}) needs at least "
+                         f"{int(p['k_min']) + 1} clusterable schema points; there are {len(X)} "
+                         f"(of {len(points)} schema points); record or accept more trials, or lower "
+                         f"cluster_sweep.k_min")
     from sklearn.preprocessing import StandardScaler  # imported here: every acqlib command imports every stage
     Xs = StandardScaler().fit_transform(X)
 

@@ -32,6 +32,7 @@ STAGE = {
     },
     "per_trial": True,
     "trials_from": "trials",
+    "nonempty": {"accepted": "no trial was accepted by exclude"},
     "shared": ["expected_hz"],
 }
 

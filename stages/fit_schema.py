@@ -36,7 +36,11 @@ STAGE = {
         "initial_transform_distance": 0.1,   # m back from the contact position
         "pre_grasp_ft_proportion": 0.5,      # of the max |F| over [start, contact]
         "grasp_ft_proportion": 0.5,          # of the max |F|, |tau| over [contact, extraction]
+        # the fork tip at contact at most this far below the food origin (the plate surface under the piece; the
+        # paper's 407 schema points reach 4.6 cm): deeper is a tracking or food-frame error (contact_below_surface)
+        "max_contact_depth_m": 0.06,
     },
+    "nonempty": {"schema_points": "no schema point was fitted"},
     "per_trial": True,
     "trials_from": "accepted",
     "versions": ["scipy"],
@@ -149,4 +153,10 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     if bad:
         return {"schema_points": _none(), "exclusions": trial_exclusion(
             trial, "non_finite_schema", ",".join(bad), "finite", f"NaN or inf in {len(bad)} schema column(s)")}
+    depth = -row[schema.TARGET_OFFSET[2]]
+    if depth > params["max_contact_depth_m"]:
+        return {"schema_points": _none(), "exclusions": trial_exclusion(
+            trial, "contact_below_surface", f"{depth * 100:.1f} cm below", f"{params['max_contact_depth_m'] * 100:g} cm",
+            f"the fork tip at contact is {depth * 100:.1f} cm below the food origin (the plate surface under the "
+            f"piece), beyond max_contact_depth_m; a tracking or food-frame error")}
     return {"schema_points": frame([row], COLUMNS)}

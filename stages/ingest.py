@@ -66,6 +66,7 @@ STAGE = {
         "repeated_samples": "drop",
     },
     "per_trial": True,
+    "nonempty": {"trials": "no trial was accepted by ingest"},
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
     # a trial needs world -> camera and world -> mouth (the stationary objects' poses)
     "shared": ["world_frame", "camera_frame", "mouth_frame"],
@@ -189,7 +190,9 @@ def _notes(problems: pd.DataFrame) -> list[str]:
     """"rule: value" of every reader problem, in order (the trial's warnings and a fatal problem's reason)."""
     if not len(problems):
         return []
-    return [f"{r}: {v}" for r, v in zip(problems["rule"].to_numpy(), problems["value"].to_numpy())]
+    return [f"{r}: {v}" if str(v) else f"{r}: {f}" if str(f) else str(r)
+            for r, v, f in zip(problems["rule"].to_numpy(), problems["value"].to_numpy(),
+                               problems["file"].to_numpy())]
 
 
 def _reader_exclusion(info, files: dict, problems: pd.DataFrame) -> None:

@@ -26,7 +26,12 @@ STAGE = {
     "inputs": ["trials", "smoothed_poses", "segments", "accepted", "schema_points", "exclusions"],
     "outputs": [],
     "files": [INDEX, "reports/extraction/*.png"],  # the page and one figure per sampled trial
-    "params": {"sample": 6, "seed": 0, "path_steps": 20, "continuity_threshold": 0.75},
+    "params": {
+        "sample": 6,                   # how many accepted trials to draw (or a list of trial ids)
+        "seed": 0,                     # seed of the sample
+        "path_steps": 20,              # samples per phase of the predicted fork path
+        "continuity_threshold": 0.75,  # roll/yaw made continuous across jumps above this share of 2 pi (the reference's)
+    },
     "kinds": {"sample": ["int", "list"]},  # how many trials, or which
     "per_trial": False,
 }
@@ -154,5 +159,5 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
         shown["trial_id"] = shown["trial_id"].map(printable)  # to_html escapes markup but keeps control characters
         sections.append(("Segments of the sampled trials", table_html(shown)))
     sections.append(("Recorded and re-run fork-tip paths", "\n".join(figs) or "<p>no schema points</p>"))
-    files[INDEX] = page("acqlib extraction", sections)
+    files[INDEX] = page("acqlib extraction", sections, params)
     return {"files": files}

@@ -26,7 +26,10 @@ STAGE = {
     "inputs": ["images", "surfaces", "food_frames", "camera", "static_transforms", "trials"],
     "outputs": [],
     "files": [REPORT_PATH, "reports/extraction/food_frames/*.png"],  # the page and each drawn first image
-    "params": {"n_sample": 12, "seed": 0},
+    "params": {
+        "n_sample": 12,   # how many trials' first images to draw
+        "seed": 0,        # seed of the sample
+    },
     "per_trial": False,
     "shared": ["camera_frame", "world_frame"],
 }
@@ -117,5 +120,5 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
          + (": " + html.escape(", ".join(missing[:50])) if missing else "") + ".</p>"),
         (f"First image of {len(figures)} sampled trials", "\n".join(figures) or "<p>No trial to show.</p>"),
     ]
-    return {"files": {REPORT_PATH: page("Plate and food frames", sections), **files}}
+    return {"files": {REPORT_PATH: page("Plate and food frames", sections, params), **files}}
 

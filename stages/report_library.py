@@ -16,7 +16,10 @@ STAGE = {
     "inputs": ["elbow", "medoids", "assignments", "schema_points"],
     "outputs": [],
     "files": [REPORT_PATH],
-    "params": {"path_steps": 20, "fork_axis_length": 0.02},
+    "params": {
+        "path_steps": 20,           # samples per phase of each medoid's drawn fork path
+        "fork_axis_length": 0.02,   # m, length of the drawn handle direction
+    },
     "per_trial": False,
     "versions": ["matplotlib"],
 }
@@ -29,14 +32,34 @@ def elbow_figure(elbow: pd.DataFrame) -> bytes:
     for method, g in elbow.groupby("method", sort=True):
         ax.plot(g["k"], g["inertia"], marker=".", label=f"k-medoids ({method})")
     chosen = elbow[elbow["chosen"].astype(bool)]
-    if len(chosen):
+    if len(chosen) and found_elbow(chosen):
         ax.scatter(chosen["k"], chosen["inertia"], s=120, facecolors="none", edgecolors="k", zorder=3,
                    label=f"elbow k = {int(chosen['k'].iloc[0])}")
+    elif len(chosen):   # no knee: the k used is marked as what it is, never circled as an elbow
+        ax.scatter(chosen["k"], chosen["inertia"], s=80, marker="x", color="tab:red", zorder=3,
+                   label=f"no elbow found: k = {int(chosen['k'].iloc[0])} used ({chosen['chosen_by'].iloc[0]})")
     ax.set_xlabel("k")
     ax.set_ylabel("inertia (sum of distances, standardised)")
     ax.grid(True, which="both", alpha=0.4)
     ax.legend()
     return figure_png(fig)
+
+
+def found_elbow(chosen: pd.DataFrame) -> bool:
+    """Whether the chosen k is a knee the sweep found (kneedle), not a fallback."""
+    return len(chosen) > 0 and str(chosen["chosen_by"].iloc[0]) == "kneedle"
+
+
+def elbow_summary(chosen: pd.DataFrame) -> str:
+    """The chosen k in words: an elbow found, or no elbow and which k was used instead."""
+    if not len(chosen):
+        return ""
+    k, by, method = int(chosen["k"].iloc[0]), str(chosen["chosen_by"].iloc[0]), str(chosen["method"].iloc[0])
+    if found_elbow(chosen):
+        return f"<p>Chosen k = {k} (elbow found by kneedle, method {html.escape(method)}).</p>"
+    return (f"<p><b>No elbow found</b>: the inertia curve has no knee kneedle detects, so k = {k} was used "
+            f"({html.escape(by)}: the sweep's smallest k, method {html.escape(method)}). The library below is not "
+            f"an elbow's; more demonstrations, or <code>--set cluster.k=N</code>, choose k.</p>")
 
 
 def paths_figure(medoids: pd.DataFrame, steps: int, axis_len: float) -> bytes:
@@ -92,8 +115,7 @@ def run(tables, params):
     sections = []
     if len(elbow):
         chosen = elbow[elbow["chosen"].astype(bool)]
-        summary = (f"<p>Chosen k = {int(chosen['k'].iloc[0])} ({html.escape(str(chosen['chosen_by'].iloc[0]))}, "
-                   f"method {html.escape(str(chosen['method'].iloc[0]))}).</p>" if len(chosen) else "")
+        summary = elbow_summary(chosen)
         at_k = elbow[elbow["k"].isin(chosen["k"])][["method", "k", "inertia"]] if len(chosen) else elbow.iloc[:0]
         sections.append(("Elbow", summary + img_tag(elbow_figure(elbow), "elbow") + table_html(at_k)))
     else:
@@ -115,4 +137,4 @@ def run(tables, params):
         sections.append(("Food x action counts", table_html(table, float_format="{:.0f}".format)))
     else:
         sections.append(("Medoids", "<p>No medoids.</p>"))
-    return {"files": {REPORT_PATH: page("Action library: clustering", sections)}}
+    return {"files": {REPORT_PATH: page("Action library: clustering", sections, params)}}

@@ -23,10 +23,10 @@ def run_stage(module, tables, params=None, each=False):
 
 @pytest.fixture(scope="session")
 def synth_raw(tmp_path_factory) -> Path:
-    """The default synthetic dataset in the published layout (seed 0)."""
+    """The small synthetic dataset (30 trials, the first half of the default) in the published layout (seed 0)."""
     from stages.common.synth import synthesize
     out = tmp_path_factory.mktemp("synth") / "raw"
-    synthesize(out, size="default", seed=0)
+    synthesize(out, size="small", seed=0)
     return out
 
 

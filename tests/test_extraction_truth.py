@@ -1,4 +1,4 @@
-"""Extraction against the synthetic ground truth, over the whole seeded default dataset (30 trials, seed 0).
+"""Extraction against the synthetic ground truth, over the whole seeded small dataset (30 trials, seed 0).
 
 The truth (stages/common/synth/truth.py) is the documented rules applied to the noise-free recording and its noise-free
 depth image; the pipeline sees 1 mm / 0.5 deg pose noise and the rendered, noisy depth image. So the tolerances below

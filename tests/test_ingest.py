@@ -9,15 +9,23 @@ import pandas as pd
 import pytest
 
 from conftest import copy_trials, run_stage
-from pipeline import catalog
+from pipeline import catalog, store
 from pipeline.runner import RunConfig, Runner
 from stages.common import frames
 
 
 def ingest(raw, tmp_path, **kw):
+    """Ingest through the runner; (manifest, data root), the manifest None when it excluded every trial (the run
+    fails then, but its tables and exclusion rows are written to be read)."""
+    from pipeline.stage import StageError
     cfg = RunConfig(data=tmp_path / "data", raw=raw, reports=tmp_path / "reports", manifests=tmp_path / "man",
                     workers=1, **kw)
-    return Runner(cfg, log=lambda *a: None).run(["ingest"]), cfg.data
+    try:
+        return Runner(cfg, log=lambda *a: None).run(["ingest"]), cfg.data
+    except StageError as exc:
+        if "no trial was accepted" not in str(exc):
+            raise
+        return None, cfg.data
 
 
 def test_synth_then_ingest_recovers_poses_and_wrenches(synth_raw, tmp_path):
@@ -103,19 +111,25 @@ def test_every_trial_on_disk_is_accounted_for(synth_raw, tmp_path):
     assert len(catalog.load("trials", data)) == len(ids) - 1
 
 
-def test_a_run_where_every_trial_is_excluded_still_finishes(synth_raw, tmp_path):
-    """Bad input loses nothing and breaks nothing downstream: empty tables keep their columns, reports still render."""
+def test_a_run_where_every_trial_is_excluded_fails_and_changes_nothing_downstream(synth_raw, tmp_path):
+    """Bad input loses nothing: the run fails at ingest naming the count and the rule, the exclusion rows are there to
+    read (each value readable), and nothing after ingest is written."""
+    from pipeline.stage import StageError
     ids = copy_trials(synth_raw, tmp_path / "raw", n=2)
     for tid in ids:
         sub, trial = tid.split("/")
-        (tmp_path / "raw" / sub / f"{trial}_static_transforms.csv").write_text("Parent Frame,Child,X,Y,Z,R,P,Yaw\n")
+        (tmp_path / "raw" / sub / f"{trial}_static_transforms.csv").unlink()
     cfg = RunConfig(data=tmp_path / "data", raw=tmp_path / "raw", reports=tmp_path / "reports",
                     manifests=tmp_path / "man", workers=1)
-    Runner(cfg, log=lambda *a: None).run(["schema_points", "report_extraction", "report_food"])
-    assert set(catalog.load("exclusions", cfg.data)["trial_id"]) == set(ids)
-    trials = catalog.load("trials", cfg.data)
-    assert trials.empty and "trial_id" in trials.columns
-    assert catalog.load("schema_points", cfg.data).columns[0] == "trial_id"
+    with pytest.raises(StageError, match=r"no trial was accepted by ingest: 2 excluded \(missing_file 2\)"):
+        Runner(cfg, log=lambda *a: None).run(["schema_points", "report_extraction", "report_food"])
+    exc = catalog.load("exclusions", cfg.data)
+    assert set(exc["trial_id"]) == set(ids)
+    assert all(v.endswith("_static_transforms.csv not found") for v in exc["value"]), exc["value"].tolist()
+    assert "missing_file: ;" not in "".join(exc["reason"]) and all(r.strip(" ;:") for r in exc["reason"])
+    assert catalog.load("trials", cfg.data).empty   # to be read, but ingest stays stale: it fails again next time
+    assert not (cfg.data / "smoothed_poses.parquet").exists() and not (cfg.data / "schema_points.parquet").exists()
+    assert not (cfg.reports).exists() and "ingest" not in store.load_lock(cfg.data)["stages"]
 
 
 def test_zero_norm_quaternion_is_an_exclusion_not_a_crash(synth_raw, tmp_path):

@@ -27,7 +27,7 @@ def test_report_page(tables):
     html = out["files"][report_library.REPORT_PATH].decode()
     assert html.startswith("<!doctype html>")
     k = int(tables["elbow"].loc[tables["elbow"]["chosen"], "k"].item())
-    assert f"Chosen k = {k}" in html
+    assert f"Chosen k = {k} (elbow found by kneedle" in html
     assert len(re.findall(r'<img alt="[^"]*" src="data:image/png;base64,', html)) == 3
     for heading in ("Elbow", "Medoid fork paths (food frame)", "Cluster sizes", "Food x action counts"):
         assert f"<h2>{heading}</h2>" in html
@@ -47,3 +47,13 @@ def test_report_without_medoids_does_not_raise(tables):
              "elbow": tables["elbow"].iloc[:0]}
     html = run_stage(report_library, empty, {})["files"][report_library.REPORT_PATH].decode()
     assert "No medoids" in html and "No sweep" in html
+
+
+def test_no_elbow_is_said_in_words_and_never_circled_as_an_elbow(tables):
+    elbow = tables["elbow"].copy()
+    elbow["chosen"] = elbow["k"] == elbow["k"].min()
+    elbow["chosen_by"] = elbow["chosen"].map({True: "fallback_k_min", False: ""})
+    html = run_stage(report_library, {**tables, "elbow": elbow}, {})["files"][report_library.REPORT_PATH].decode()
+    assert "<b>No elbow found</b>" in html and "elbow found by kneedle" not in html
+    assert report_library.found_elbow(elbow[elbow["chosen"]]) is False
+    assert report_library.found_elbow(tables["elbow"][tables["elbow"]["chosen"].astype(bool)]) is True

@@ -33,7 +33,7 @@ N_TRIALS = 3
 
 
 def write_both(tmp, n):
-    cam, trials = generate.generate_trials("default", seed=0)
+    cam, trials = generate.generate_trials("small", seed=0)
     csv_dir, mcap_dir = tmp / "csv", tmp / "mcap"
     csv_writer.write_camera(csv_dir, cam)
     ids = []

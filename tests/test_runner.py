@@ -68,15 +68,21 @@ def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_p
     assert after["smoothed_poses.parquet"][1] != before["smoothed_poses.parquet"][1]
 
 
-def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path):
+def _artifacts(root):
+    return {k: v for k, v in tree_state(root).items() if not k.startswith(".acqlib-cache/")}
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path, use_cache):
     make(tmp_path, raw4).run([TARGET])
-    before = tree_state(tmp_path / "data")
+    before = _artifacts(tmp_path / "data")
     (tmp_path / "data" / "wrenches.parquet").unlink()
     status = dict(make(tmp_path, raw4).status([TARGET]))
     assert "output wrenches missing" in status["ingest"]
-    manifest = make(tmp_path, raw4).run([TARGET])
-    assert manifest["executed"] == ["ingest"]  # rebuilt bytes are identical, so nothing downstream reruns
-    after = tree_state(tmp_path / "data")
+    manifest = make(tmp_path, raw4, use_cache=use_cache).run([TARGET])
+    # restored from the run cache (one file written), or rebuilt; the bytes are identical, so nothing downstream reruns
+    assert (manifest["restored"], manifest["executed"]) == ((["ingest"], []) if use_cache else ([], ["ingest"]))
+    after = _artifacts(tmp_path / "data")
     assert after["wrenches.parquet"][1] == before["wrenches.parquet"][1]
     unchanged = {k: v for k, v in before.items() if k not in ("wrenches.parquet", "acqlib.lock.json")}
     assert {k: after[k] for k in unchanged} == unchanged

@@ -144,7 +144,8 @@ def test_schema_csv_entry_point_end_to_end_through_the_cli(tmp_path):
     assert (tmp_path / "reports" / "library.html").stat().st_size > 1000
     assert len(catalog.load("schema_points", tmp_path / "data")) == 407
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=600)
-    assert again.returncode == 0 and "1 stage(s) executed: schema_csv;" in again.stdout, again.stdout
+    # the import is read again, and no stage reruns: one line
+    assert again.returncode == 0 and again.stdout.startswith("nothing to do: all 3 stage(s) up to date"), again.stdout
     [first, _] = sorted((tmp_path / "man").glob("run-*.json"))
     rec = json.loads(first.read_text())["stages"][0]
     assert rec["stage"] == "schema_csv" and rec["inputs"] == {"schema_csv": str(REFERENCE / "action_schema_data.csv")}

@@ -20,7 +20,7 @@ REF_CSV = reference.path("action_schema_data.csv")
 
 @pytest.fixture(scope="module")
 def data(synth_raw):
-    """The session's default dataset (conftest: synthesize(size="default", seed=0)) and its summary, restated from
+    """The session's small dataset (conftest: synthesize(size="small", seed=0)) and its summary, restated from
     the ground truth as synthesize() computes it (one synthesis per session, not two)."""
     out = synth_raw
     gt = {n: pd.read_csv(out / "ground_truth" / n) for n in generate.GT_FILES}

@@ -171,6 +171,48 @@ def has_recordings(raw_dir) -> bool:
     return bool(layout["csv"] or layout["mcap"])
 
 
+def dataset_problems(raw_dir) -> list[str]:
+    """Problems of the dataset as a whole, named once before any trial is read: the CSV layout's one camera file
+    missing (every CSV trial would be excluded for it)."""
+    layout = scan(raw_dir)
+    if layout["csv"] and INTRINSICS not in layout["files"]:
+        return [f"{Path(raw_dir) / INTRINSICS} is missing: the CSV layout's camera intrinsics, one file for the whole "
+                f"dataset, so all {len(layout['csv'])} CSV trials will be excluded for it (missing_file); put it there"]
+    return []
+
+
+_LOOSE_SUBJECT = re.compile(r"^subject[_\-\s]*0*(\d{1,9})[_\-\s]+(.+)$", re.IGNORECASE)
+
+
+def explain(raw_dir, limit: int = 10) -> list[str]:
+    """Why nothing under raw_dir is a recording: each entry found and the layout rule it fails, at most `limit`
+    lines (a listing: no file is opened)."""
+    raw_dir = Path(raw_dir)
+    layout = scan(raw_dir)
+    why = dict(layout["unrecognised"])
+    lines = []
+    for e in _entries(raw_dir):
+        name = e.name + ("/" if _is_dir(e) else "")
+        if e.name in why:
+            hint = ""
+            if (m := _LOOSE_SUBJECT.match(e.name)) and parse_subject(e.name) is None:
+                hint = f" (did you mean subject{int(m.group(1))}_{m.group(2)}?)"
+            lines.append(f"{name}: {why[e.name]}{hint}")
+        elif _is_dir(e) and SUBJECT_LIKE.match(e.name):
+            inner = [(rel, w) for rel, w in layout["unrecognised"] if rel.startswith(e.name + "/")]
+            if inner:
+                lines += [f"{rel}: {w}" for rel, w in inner]
+            else:
+                lines.append(f"{name}: no trial in it (expected {{trial}}_wrenches_poses.csv, {{trial}}/ or *.mcap)")
+        elif _is_dir(e):
+            lines.append(f"{name}: not a subject{{N}}_{{food}} folder of the published layout, so not looked into")
+        elif e.name != INTRINSICS:
+            lines.append(f"{name}: not camera_intrinsics.csv, a *.mcap recording or a subject{{N}}_{{food}}/ folder")
+    if len(lines) > limit:
+        lines = lines[:limit - 1] + [f"... and {len(lines) - limit + 1} more"]
+    return lines
+
+
 def discover(raw_dir) -> list[dict]:
     """Every trial on disk (and every unrecognised entry), sorted by trial_id then source and path."""
     from stages.common.raw import mcap_layout

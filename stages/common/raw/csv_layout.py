@@ -63,7 +63,7 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
     """The CSV's data rows as a 2-D array of strings (empty cells ""), header row checked; None when the file cannot
     be used at all. Row r of the array is line r + 2 of the file."""
     if not path.exists():
-        problems.add(path, "missing_file")
+        problems.add(path, "missing_file", f"{path.name} not found")
         return None
     if not is_regular(path):  # never opened: a FIFO would block forever
         problems.add(path, "not_regular_file", not_regular_kind(path))

@@ -11,7 +11,8 @@ strips, a dark mat, far background at the top edge, a napkin, irregular crusted 
 records poses at 110 Hz (measured ~110 Hz; wrenches 100 Hz); "clean" is the earlier scene at 50 Hz, byte-identical to
 what earlier versions wrote. synthesize(scene=..., pose_hz=...) chooses.
 
-Sizes: "default" = 3 participants x 5 foods x 2 trials (30; two folder spellings are aliases: chicken, mashedpotato);
+Sizes: "default" = 6 participants x 5 foods x 2 trials (60; two folder spellings are aliases: chicken, mashedpotato),
+"small" = its first 3 participants (30, the default before; the tests use it);
 "paper" = 9 participants x 13 foods with each participant's own folder spellings from the paper CSV and one trial more
 per (participant, food) than the paper kept (524). A seeded ~7% of trials get one tracking gap of 0.82-0.9 s inside the
 action window (the 0.5 s tracking-loss rule must exclude them); the others only have gaps <= 0.2 s.
@@ -54,7 +55,11 @@ STAMP_UNIT = 1e-9               # image file stems are integer nanoseconds (as t
 BASE_TIME_MS = 1637700000000    # Nov 2021, like the study
 LONG_DROPOUT_FRACTION = 0.07
 DEFAULT_FOODS = ["broccoli", "fries", "jello", "chicken", "mashedpotato"]   # two folder spellings are aliases
-DEFAULT_PARTICIPANTS = [1, 2, 3]
+# The embedded default: enough demonstrations that the elbow sweep finds a real knee (kneedle, not the k_min fallback
+# that 30 trials gave), few enough that the whole default run stays within 3 minutes on 2 cores. "small" is the
+# first half of it (participants 1-3: the former default, which the tests use).
+DEFAULT_PARTICIPANTS = [1, 2, 3, 4, 5, 6]
+SMALL_PARTICIPANTS = [1, 2, 3]
 DEFAULT_TRIALS = 2
 MOUTH_OFFSET = (0.40, 0.42)     # horizontal distance toward the participant, height above the table (m)
 
@@ -68,10 +73,11 @@ def load_reference(path: Path | None = None) -> pd.DataFrame:
 
 def trial_plan(size: str, ref: pd.DataFrame, rng: np.random.Generator) -> list[tuple[int, str, int]]:
     """(participant, food folder spelling, trial number) for every trial of a size."""
-    if size == "default":
-        return [(p, f, k) for p in DEFAULT_PARTICIPANTS for f in DEFAULT_FOODS for k in range(1, DEFAULT_TRIALS + 1)]
+    if size in ("default", "small"):
+        people = DEFAULT_PARTICIPANTS if size == "default" else SMALL_PARTICIPANTS
+        return [(p, f, k) for p in people for f in DEFAULT_FOODS for k in range(1, DEFAULT_TRIALS + 1)]
     if size != "paper":
-        raise ValueError(f"unknown size {size!r} (default | paper)")
+        raise ValueError(f"unknown size {size!r} (default | small | paper)")
     plan = []
     for p in range(1, 10):
         rows = ref[ref["Participant"] == p]

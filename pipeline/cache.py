@@ -1,0 +1,158 @@
+"""The run cache: a stage's outputs kept by the hash of what made them (its code, parameters and input hashes), as
+DVC's run cache keeps them, so going back to parameters already run restores their outputs instead of recomputing.
+
+Layout under the artifact root:
+    .acqlib-cache/objects/ab/abcd...   file contents, named by their sha256 (the hash the lock file records)
+    .acqlib-cache/runs/KEY.json        one stage run: its lock entry (output, exclusion and file hashes) and rows
+    .acqlib-cache/tasks/KEY/N.pkl      the results of a fanned-out stage's finished tasks, N = the task's position,
+                                       so an interrupted stage resumes at its first unfinished task
+
+Every file is written atomically (store.write_atomic), an entry after the objects it names, so a run killed at any
+moment leaves at most unreferenced objects. The cache is bounded (max_bytes): the entries used least recently go
+first (`acqlib gc`, and after every run).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import shutil
+from pathlib import Path
+
+from pipeline import store
+
+CACHE_DIR = ".acqlib-cache"
+DEFAULT_MAX_BYTES = 2 * 1024 ** 3
+
+
+def key(stage: str, code: str, params: dict, inputs: dict) -> str:
+    """The hash of what makes a stage's outputs."""
+    text = json.dumps({"stage": stage, "code": code, "params": params, "inputs": inputs}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def task_key(stage_key: str, keys: list) -> str:
+    """A task of a stage run: the stage's key and the fan-out keys the task holds."""
+    return hashlib.sha256(json.dumps([stage_key, [str(k) for k in keys]]).encode()).hexdigest()[:32]
+
+
+class RunCache:
+    def __init__(self, data_root: Path, max_bytes: int = DEFAULT_MAX_BYTES):
+        self.root = Path(data_root) / CACHE_DIR
+        self.max_bytes = int(max_bytes)
+
+    # --- stage runs
+
+    def _object(self, digest: str) -> Path:
+        return self.root / "objects" / digest[:2] / digest
+
+    def _entry(self, k: str) -> Path:
+        return self.root / "runs" / f"{k}.json"
+
+    def get(self, k: str) -> dict | None:
+        """The cached run with key k, when it and every object it names exist; it counts as used now."""
+        path = self._entry(k)
+        try:
+            entry = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        if not all(self._object(d).is_file() for d in entry.get("objects", {}).values()):
+            return None
+        os.utime(path)   # least recently used goes first
+        return entry
+
+    def put(self, k: str, entry: dict, paths: dict[str, tuple[Path, str]]) -> bool:
+        """Keep a stage run: entry (JSON), paths = {name: (file, its sha256)}. A file whose bytes no longer hash to
+        what was recorded (edited meanwhile) makes the run uncacheable: nothing is kept."""
+        objects = {}
+        for name, (path, digest) in paths.items():
+            target = self._object(digest)
+            if not target.is_file():
+                try:
+                    data = Path(path).read_bytes()
+                except OSError:
+                    return False
+                if store.sha256(data) != digest:
+                    return False
+                store.write_atomic(target, data)
+            objects[name] = digest
+        store.write_atomic(self._entry(k), json.dumps({**entry, "objects": objects}, sort_keys=True).encode())
+        return True
+
+    def read(self, digest: str) -> bytes | None:
+        """An object's bytes, checked against its name (None if missing or damaged)."""
+        try:
+            data = self._object(digest).read_bytes()
+        except OSError:
+            return None
+        return data if store.sha256(data) == digest else None
+
+    # --- the tasks of a fanned-out stage
+
+    def _tasks(self, stage_key: str) -> Path:
+        return self.root / "tasks" / stage_key
+
+    def task_get(self, stage_key: str, tkey: str):
+        path = self._tasks(stage_key) / f"{tkey}.pkl"
+        try:
+            return pickle.loads(path.read_bytes())
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+            return None
+
+    def task_put(self, stage_key: str, tkey: str, result) -> None:
+        store.write_atomic(self._tasks(stage_key) / f"{tkey}.pkl", pickle.dumps(result, protocol=5))
+
+    def tasks_done(self, stage_key: str) -> None:
+        """Drop a stage run's task results once the whole run is kept."""
+        shutil.rmtree(self._tasks(stage_key), ignore_errors=True)
+
+    # --- size
+
+    def usage(self) -> dict:
+        files = [p for p in self.root.rglob("*") if p.is_file()] if self.root.is_dir() else []
+        return {"bytes": sum(p.stat().st_size for p in files),
+                "runs": len(list((self.root / "runs").glob("*.json"))) if (self.root / "runs").is_dir() else 0}
+
+    def gc(self, max_bytes: int | None = None, keep: set[str] = frozenset()) -> dict:
+        """Evict the least recently used runs until the cache holds at most max_bytes (default: its limit), then delete
+        objects no run names and task results of runs that are not resumable any more (none are kept across a gc
+        with max_bytes 0). keep: object hashes never deleted (the live artifacts need none, but a caller may ask).
+        Returns {"removed_runs", "freed_bytes", "bytes"}."""
+        limit = self.max_bytes if max_bytes is None else int(max_bytes)
+        before = self.usage()["bytes"]
+        runs_dir = self.root / "runs"
+        entries = sorted(runs_dir.glob("*.json"), key=lambda p: p.stat().st_mtime_ns) if runs_dir.is_dir() else []
+        named = {}
+        for p in entries:
+            try:
+                named[p] = set(json.loads(p.read_text()).get("objects", {}).values())
+            except (OSError, ValueError):
+                named[p] = set()
+        sizes = {}
+        objects_dir = self.root / "objects"
+        if objects_dir.is_dir():
+            for o in objects_dir.glob("*/*"):
+                sizes[o.name] = o.stat().st_size
+        tasks_dir = self.root / "tasks"
+        task_bytes = sum(p.stat().st_size for p in tasks_dir.rglob("*") if p.is_file()) if tasks_dir.is_dir() else 0
+        if limit <= 0 and tasks_dir.is_dir():
+            shutil.rmtree(tasks_dir, ignore_errors=True)
+            task_bytes = 0
+
+        def total(live):
+            used = set().union(*(named[p] for p in live)) if live else set()
+            return sum(sizes.get(d, 0) for d in used) + task_bytes
+
+        live = list(entries)
+        removed = 0
+        while live and total(live) > limit:
+            victim = live.pop(0)
+            victim.unlink(missing_ok=True)
+            removed += 1
+        used = set().union(*(named[p] for p in live)) if live else set()
+        for digest in sizes:
+            if digest not in used and digest not in keep:
+                self._object(digest).unlink(missing_ok=True)
+        after = self.usage()["bytes"]
+        return {"removed_runs": removed, "freed_bytes": before - after, "bytes": after}

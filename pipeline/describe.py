@@ -1,0 +1,93 @@
+"""Describing the stage graph for people: a line on every parameter (read from its declaration's comment), and the
+graph in Graphviz dot.
+
+A parameter's description is the comment on its line of the STAGE dict (`"k": None,  # None = the elbow's k`), else
+the comment lines right above it; a parameter with neither is listed without one.
+"""
+from __future__ import annotations
+
+import ast
+import io
+import sys
+import tokenize
+from pathlib import Path
+
+
+def _comments(source: str) -> dict[int, str]:
+    """{line: comment text} of every comment in the source."""
+    out = {}
+    try:
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+            if tok.type == tokenize.COMMENT:
+                out[tok.start[0]] = tok.string.lstrip("#").strip()
+    except (tokenize.TokenError, IndentationError):
+        pass
+    return out
+
+
+def _params_node(tree: ast.Module) -> ast.Dict | None:
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "STAGE" for t in node.targets) \
+                and isinstance(node.value, ast.Dict):
+            for k, v in zip(node.value.keys, node.value.values):
+                if isinstance(k, ast.Constant) and k.value == "params" and isinstance(v, ast.Dict):
+                    return v
+    return None
+
+
+def module_param_docs(source: str) -> dict[str, str]:
+    """{param: one-line description} from the comments of a stage module's STAGE["params"]."""
+    tree = ast.parse(source)
+    node = _params_node(tree)
+    if node is None:
+        return {}
+    comments = _comments(source)
+    lines = source.splitlines()
+    out = {}
+    for k in node.keys:
+        if not isinstance(k, ast.Constant) or not isinstance(k.value, str):
+            continue
+        text = comments.get(k.lineno)
+        if text is None:   # the comment block right above the key
+            above, n = [], k.lineno - 1
+            while n >= 1 and lines[n - 1].strip().startswith("#"):
+                above.insert(0, comments.get(n, ""))
+                n -= 1
+            text = " ".join(above)
+        if text:
+            out[k.value] = " ".join(text.split())
+    return out
+
+
+def param_docs(stages) -> dict[tuple[str, str], str]:
+    """{(stage, param): description} for every stage's parameters that have one."""
+    out = {}
+    for st in stages:
+        mod = sys.modules.get(st.module)
+        if mod is None or not getattr(mod, "__file__", None):
+            continue
+        for name, text in module_param_docs(Path(mod.__file__).read_text()).items():
+            if name in st.params:
+                out[(st.name, name)] = text
+    return out
+
+
+def dot(stages) -> str:
+    """The graph in Graphviz dot: a box per stage, an ellipse per artifact, an edge per read and write."""
+    def q(s):
+        return '"' + str(s).replace('"', r'\"') + '"'
+    lines = ["digraph acqlib {", "  rankdir=LR;", "  node [fontname=Helvetica, fontsize=10];"]
+    produced = {o for st in stages for o in st.outputs}
+    artifacts = sorted(produced | {i for st in stages for i in st.inputs})
+    for a in artifacts:
+        style = "" if a in produced else ", style=dashed"
+        lines.append(f"  {q('a:' + a)} [label={q(a)}, shape=ellipse{style}];")
+    for st in stages:
+        extra = ", style=dashed" if st.on_demand else ""
+        lines.append(f"  {q('s:' + st.name)} [label={q(st.name)}, shape=box{extra}];")
+        for i in st.inputs:
+            lines.append(f"  {q('a:' + i)} -> {q('s:' + st.name)};")
+        for o in st.outputs:
+            lines.append(f"  {q('s:' + st.name)} -> {q('a:' + o)};")
+    lines.append("}")
+    return "\n".join(lines) + "\n"
