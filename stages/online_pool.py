@@ -8,10 +8,17 @@ one perturbed piece (pose, size, friction) that every action met. That makes it 
   top-down RGB-D image rendered in PyBullet (TINY renderer) from a camera above the plate, of that trial's food
   instance before the utensil moves (the simulator's build_scene for the rollout's seed); `view_png` holds the image
   of trial 0 (for the report);
+- `context_training`, one row per (food, render): the same features of `training_renders` further instances of each
+  food, with seeds of their own (stable_seed(sim_seed, food, "context_training", i)), never a pool trial's. They are
+  the classified template's training set (SCONE: a classifier trained on the training foods' observations, here the
+  renders of each simulated food that is also a demonstration food) and the held-out data of the separability figure;
 - `online_pool`, one row per (food, action, trial): success, failure, and the haptic post hoc features
   (stages.common.contexts.HAPTIC_FEATURES) of that rollout's `contact_trace` (the F/T trace after first contact).
   `contact` is False when the trace is empty (the fork never touched the food) or absent (a rollouts table from a
   simulator without contact traces: then every post hoc feature is 0 and `haptic_source` says "missing").
+  The post hoc features are those of the trace as ada_feeding crops HapticNet's input (posthoc_crop
+  "ada_feeding", contexts.hapticnet_crop: from one sample before |fz| passes 10% of its peak); `posthoc_ok` is
+  False where that crop fails, and the post hoc policy then refuses the trial as ada_feeding does ("Bad Posthoc").
 
 One task per food (partition_by "food").
 """
@@ -26,27 +33,33 @@ from stages.common.sim._pb import p   # pybullet, its start-up banner silenced
 
 from stages.common import contexts
 from stages.common.sim import executor, world
+from stages.common.sim.executor import stable_seed
 from stages.common.sim.settings import SIM_SHARED
 
 STAGE = {
     "name": "online_pool",
     "inputs": ["rollouts", "template_rollouts", "food_models"],
-    "outputs": ["visual_contexts", "online_pool"],
+    "outputs": ["visual_contexts", "online_pool", "context_training"],
     "partition_by": "food",
     "trials_from": "food_models",
     "params": {
         "image_size": 200,          # px, square
         "camera_height": 0.35,      # m above the table, looking straight down at the plate centre
         "fov_deg": 40.0,
-        "z_threshold": 0.5,         # N of |fz| that marks contact (the paper's z-force cut)
+        "posthoc_crop": "ada_feeding",  # "ada_feeding": HapticNet's crop (10% of the peak |fz|; a failed crop
+                                        # refuses the update, contexts.hapticnet_crop); "z_threshold": |fz| > z_threshold
+        "z_threshold": 0.5,         # N of |fz| that marks contact (posthoc_crop "z_threshold")
         "window": 0.2,              # s of trace after the cut
+        "training_renders": 10,     # further seeded instances per food, rendered only: the food classifier's data
     },
     "shared": SIM_SHARED,           # the simulator's settings, to rebuild each rollout's scene as rollouts built it
 }
 NEAR, FAR = 0.01, 1.0
-POOL_COLUMNS = (["food", "action", "kind", "trial", "seed", "success", "failure", "contact", "haptic_source"]
+POOL_COLUMNS = (["food", "action", "kind", "trial", "seed", "success", "failure", "contact", "posthoc_ok",
+                 "haptic_source"]
                 + contexts.HAPTIC_FEATURES)
 VISUAL_COLUMNS = ["food", "trial", "seed"] + contexts.VISUAL_FEATURES + ["mask_pixels", "view_png"]
+TRAINING_COLUMNS = ["food", "render", "seed"] + contexts.VISUAL_FEATURES + ["mask_pixels"]
 
 
 def render_top(cid: int, size: int, height: float, fov_deg: float):
@@ -63,7 +76,8 @@ def render_top(cid: int, size: int, height: float, fov_deg: float):
 
 
 def visual_rows(food: str, model: dict, trials: pd.DataFrame, prm: dict) -> list[dict]:
-    """Render each trial's food instance (the simulator's scene for the rollout's seed); its visual context."""
+    """Render each trial's food instance (the simulator's scene for the rollout's seed); its visual context.
+    `trials` has columns trial and seed; the image of the lowest trial is kept as `view_png`."""
     sim = executor.params_from(prm)
     colour = list(model.get("color", contexts.APPEARANCE.get(food, contexts.DEFAULT_COLOR)))[:3] + [1.0]
     settled = executor.settled_pile(food, model, sim)   # the pile every rollout of a particle food starts from
@@ -92,15 +106,24 @@ def visual_rows(food: str, model: dict, trials: pd.DataFrame, prm: dict) -> list
 
 
 def pool_rows(r: pd.DataFrame, prm: dict) -> pd.DataFrame:
+    if prm["posthoc_crop"] not in ("ada_feeding", "z_threshold"):
+        raise ValueError(f"online_pool.posthoc_crop must be 'ada_feeding' or 'z_threshold' (got {prm['posthoc_crop']!r})")
     has_trace = "contact_trace" in r.columns
-    feats, contact = [], []
+    feats, contact, ok = [], [], []
     for cell in (r["contact_trace"] if has_trace else [None] * len(r)):
-        f, c = contexts.haptic_features(contexts.trace_array(cell), float(prm["z_threshold"]), float(prm["window"]))
+        tr = contexts.trace_array(cell)
+        f, c = contexts.haptic_features(tr, float(prm["z_threshold"]), float(prm["window"]))
+        if prm["posthoc_crop"] == "ada_feeding":
+            f, o = contexts.posthoc_features(tr, float(prm["window"]))
+        else:
+            o = c
         feats.append(f)
         contact.append(c)
+        ok.append(o)
     out = r[["food", "action", "kind", "trial", "seed", "success", "failure"]].copy()
     out["success"] = out["success"].astype(bool)
     out["contact"] = contact
+    out["posthoc_ok"] = ok
     out["haptic_source"] = "contact_trace" if has_trace else "missing"
     out[contexts.HAPTIC_FEATURES] = np.array(feats).reshape(len(r), len(contexts.HAPTIC_FEATURES))
     return out
@@ -110,22 +133,29 @@ def run(tables, params):
     prm = {**STAGE["params"], **(params or {})}
     r = pd.concat([t for t in (tables["rollouts"], tables["template_rollouts"]) if len(t)], ignore_index=True) \
         if len(tables["template_rollouts"]) else tables["rollouts"]
-    vis, pools, excl = [], [], []
+    vis, pools, excl, train = [], [], [], []
     for fm in tables["food_models"].sort_values("food").to_dict("records"):
         food = fm["food"]
         mine = r[r["food"] == food]
         if not len(mine):
             continue
         trials = mine.drop_duplicates("trial").sort_values("trial")
+        n_train = int(prm["training_renders"])
+        extra = pd.DataFrame({"trial": range(n_train), "seed": [
+            int(stable_seed(int(prm["sim_seed"]), food, "context_training", i).generate_state(1)[0])
+            for i in range(n_train)]})
         try:
             vis += visual_rows(food, json.loads(fm["params_json"]), trials, prm)
+            train += [{**{k: v for k, v in r.items() if k not in ("trial", "view_png")}, "render": r["trial"]}
+                      for r in visual_rows(food, json.loads(fm["params_json"]), extra, prm)]
         except Exception as e:  # a food that cannot be rendered has no context: it leaves the online experiment
             excl.append({"trial_id": food, "rule": "render", "file": "", "value": np.nan, "threshold": np.nan,
                          "reason": f"{type(e).__name__}: {e}"})
             continue
         pools.append(pool_rows(mine, prm))
     pool = pd.concat(pools, ignore_index=True) if pools else pd.DataFrame(columns=POOL_COLUMNS)
-    out = {"visual_contexts": pd.DataFrame(vis, columns=VISUAL_COLUMNS), "online_pool": pool[POOL_COLUMNS]}
+    out = {"visual_contexts": pd.DataFrame(vis, columns=VISUAL_COLUMNS), "online_pool": pool[POOL_COLUMNS],
+           "context_training": pd.DataFrame(train, columns=TRAINING_COLUMNS)}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)
     return out

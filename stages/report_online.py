@@ -1,9 +1,11 @@
 """Stage report_online: reports/online.html, the simulated Experiment 2 and SCONE's template baselines.
 
-Learning curves (success per round with Wilson 95% intervals for every policy, the user benchmark and the oracle),
-the round each policy reaches the benchmark and stops, per food the round it converged, templates against medoids
-against baselines in Experiment 1, the classified template's mapping, the visual contexts, and the learned weights;
-with the paper's Experiment 2 numbers side by side.
+Per policy the round-1 success, the run's benchmark and near-optimum rounds and the final success, each with its
+interval across the runs (independent replicates: each run its own bootstrap pool); the optimum with its arm chosen
+on held-out instances; learning curves as small multiples (one panel per policy, its band across runs); SCONE's
+classified template (the classifier's cross-validated accuracy and confusion matrices, and what its predictions
+cost); how well the visual contexts separate the foods; per food the round it converged; Experiment 1's best action
+per family (coverage in hindsight); the contexts and the learned weights; the paper's Experiment 2 side by side.
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from stages.common.report import plt
 STAGE = {
     "name": "report_online",
     "inputs": ["online_rounds", "online_policies", "online_foods", "library_comparison", "online_template_map",
-               "visual_contexts", "online_weights", "online_pool"],
+               "visual_contexts", "online_weights", "online_pool", "online_classifier", "classified_outcomes",
+               "context_separability"],
     "outputs": [],
     "files": ["reports/online.html"],
     "params": {
@@ -35,22 +38,67 @@ COLOURS = {"linucb": "tab:blue", "linucb_posthoc": "tab:purple", "epsilon_greedy
 
 
 def _curves(rounds: pd.DataFrame, policies: pd.DataFrame, bench: float) -> bytes:
-    fig, ax = plt.subplots(figsize=(9, 4.5))
-    for pol in policies["policy"]:
+    """Small multiples: one panel per policy with its band across runs, the optimum's band and the benchmark; a
+    last panel with every mean curve, no bands."""
+    pols = list(policies["policy"])
+    n = len(pols) + 1
+    cols = 4 if n > 4 else n
+    rows_ = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows_, cols, figsize=(3.4 * cols, 2.8 * rows_), sharex=True, sharey=True,
+                             squeeze=False)
+    p0 = policies.iloc[0]
+    opt, lo, hi = float(p0["optimum"]), float(p0["optimum_low"]), float(p0["optimum_high"])
+    for ax, pol in zip(axes.flat, pols):
         r = rounds[rounds["policy"] == pol].sort_values("round")
-        c = COLOURS.get(pol)
-        ax.plot(r["round"], r["rate"], "o-" if pol != "oracle" else "s--", ms=3, color=c, label=pol)
-        ax.fill_between(r["round"], r["wilson_low"], r["wilson_high"], color=c, alpha=0.12, lw=0)
-    ax.axhline(bench, color="r", ls="--", lw=1, label=f"user benchmark {bench:.0%}")
-    opt = policies["optimum"].iloc[0] if len(policies) else np.nan
-    if np.isfinite(opt):
-        ax.axhline(opt, color="k", ls=":", lw=1, label=f"optimum (oracle mean) {opt:.0%}")
-    ax.set_xlabel("round (one trial of every food)")
-    ax.set_ylabel("success per round (Wilson 95%)")
-    ax.set_ylim(0, 1.02)
-    ax.set_xticks(sorted(rounds["round"].unique()))
-    ax.legend(fontsize=8, loc="lower right", ncol=2)
-    ax.set_title("Online action selection, replayed in simulation (mean over runs)")
+        c = COLOURS.get(pol, "tab:blue")
+        if np.isfinite(opt):
+            ax.axhspan(lo, hi, color="k", alpha=0.08, lw=0)
+            ax.axhline(opt, color="k", ls=":", lw=1)
+        ax.axhline(bench, color="r", ls="--", lw=1)
+        ax.fill_between(r["round"], r["low"], r["high"], color=c, alpha=0.25, lw=0)
+        ax.plot(r["round"], r["rate"], "o-", ms=3, color=c)
+        ax.set_title(pol, fontsize=10)
+        ax.set_ylim(0, 1.02)
+    last = axes.flat[len(pols)]
+    for pol in pols:
+        r = rounds[rounds["policy"] == pol].sort_values("round")
+        last.plot(r["round"], r["rate"], "-", lw=1.5, color=COLOURS.get(pol), label=pol)
+    last.axhline(bench, color="r", ls="--", lw=1)
+    last.set_title("all policies: means", fontsize=10)
+    last.legend(fontsize=6, loc="lower right")
+    for ax in axes.flat[n:]:
+        ax.axis("off")
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success per round")
+    for ax in axes[-1, :]:
+        ax.set_xlabel("round")
+    runs = int(rounds["runs"].max())
+    fig.suptitle(f"Mean over {runs} runs; band: 2.5-97.5th percentile across runs (n = {runs}: each run its own "
+                 f"bootstrap pool, food order and policy draws); grey: optimum (held-out oracle) and its band; red: "
+                 f"benchmark {bench:.0%}", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    return report.figure_png(fig)
+
+
+def _confusion(conf: pd.DataFrame, split: str, title: str) -> bytes | None:
+    c = conf[conf["split"] == split]
+    if not len(c):
+        return None
+    m = c.pivot_table(index="true", columns="predicted", values="count", aggfunc="sum", fill_value=0)
+    share = m.div(m.sum(axis=1), axis=0)
+    fig, ax = plt.subplots(figsize=(1.6 + 0.38 * m.shape[1], 1.4 + 0.26 * m.shape[0]))
+    ax.imshow(share.values, cmap="Blues", vmin=0, vmax=1, aspect="auto")
+    for i in range(m.shape[0]):
+        for j in range(m.shape[1]):
+            if m.values[i, j]:
+                ax.text(j, i, str(int(m.values[i, j])), ha="center", va="center", fontsize=7,
+                        color="white" if share.values[i, j] > 0.6 else "black")
+    ax.set_xticks(range(m.shape[1]), m.columns, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(m.shape[0]), m.index, fontsize=8)
+    ax.set_xlabel("predicted training food")
+    ax.set_ylabel("true food")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
     return report.figure_png(fig)
 
 
@@ -92,29 +140,37 @@ def _weights(w: pd.DataFrame, policy: str) -> bytes | None:
 
 
 def _fmt_round(v) -> str:
-    return "never" if not v or not np.isfinite(v) else f"{v:g}"
+    return "never" if v is None or not np.isfinite(v) or v <= 0 else f"{v:g}"
+
+
+def _pct(v) -> str:
+    return "" if v is None or not np.isfinite(v) else f"{v:.0%}"
+
+
+def _iv(r, key: str, pct: bool = True) -> str:
+    f = _pct if pct else _fmt_round
+    mid = r[f"{key}_rate"] if f"{key}_rate" in r else r[key]
+    return f"{f(mid)} [{f(r[f'{key}_low'])}, {f(r[f'{key}_high'])}]"
 
 
 def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -> pd.DataFrame:
     paper = prm["paper"]
-    rows = []
     m = pol.set_index("policy")
     if main not in m.index:
         main = m.index[0]
     r = m.loc[main]
-    rows.append({"claim": "success in round 1", "paper": f"about {paper['round1']:.0%}",
-                 "here": f"{r['first_round_rate']:.0%} [{r['first_round_low']:.0%}, {r['first_round_high']:.0%}]"})
-    rows.append({"claim": "round the 80% benchmark is reached (mean curve)",
-                 "paper": f"by round {paper['benchmark_round']}",
-                 "here": _fmt_round(r["benchmark_round"])
-                 + f" (median run: {_fmt_round(r['median_run_benchmark_round'])})"})
-    rows.append({"claim": "the optimum (best medoid per food, known in advance)",
-                 "paper": f"{paper['optimum']:.1%} (Experiment 1)", "here": f"{r['optimum']:.1%} (oracle policy)"})
-    rows.append({"claim": f"near the optimum (first round at {prm['near_optimum']:.0%} of it)",
-                 "paper": f"by round {paper['near_optimum_round']}", "here": _fmt_round(r["near_optimum_round"])})
-    rows.append({"claim": "final success", "paper": "above 90% in the last round (the stop rule)",
-                 "here": f"round {int(r['rounds'])}: {r['final_rate']:.0%} [{r['final_low']:.0%}, "
-                         f"{r['final_high']:.0%}]"})
+    rows = [{"claim": "success in round 1", "paper": f"about {paper['round1']:.0%}", "here": _iv(r, "first_round")},
+            {"claim": "round the 80% benchmark is reached", "paper": f"by round {paper['benchmark_round']}",
+             "here": f"median run {_iv(r, 'benchmark_round', False)} ({_pct(r['runs_reaching_benchmark'])} of runs); "
+                     f"mean curve: {_fmt_round(r['mean_curve_benchmark_round'])}"},
+            {"claim": "the optimum (best medoid per food)", "paper": f"{paper['optimum']:.1%} (Experiment 1)",
+             "here": f"{r['optimum']:.1%} [{r['optimum_low']:.1%}, {r['optimum_high']:.1%}] (arm chosen on held-out "
+                     f"instances); in-sample {r['in_sample_optimum']:.1%}"},
+            {"claim": f"near the optimum (first round at {prm['near_optimum']:.0%} of it)",
+             "paper": f"by round {paper['near_optimum_round']}",
+             "here": f"median run {_iv(r, 'near_optimum_round', False)}"},
+            {"claim": "final success", "paper": "above 90% in the last round (the stop rule)",
+             "here": f"round {int(r['rounds'])}: {_iv(r, 'final')}"}]
     f = foods[(foods["policy"] == main) & foods["learnable"]]
     if len(f):
         within = int(((f["convergence_round"] <= paper["food_convergence_rounds"])
@@ -147,53 +203,68 @@ def _views(vis: pd.DataFrame) -> str:
 
 
 def _intro(pol, foods, vis, pool, params, main) -> tuple[str, str]:
-    """The comparison with the paper's Experiment 2, with what the runs were and, if so, why no curve can reach the
-    benchmark."""
     bench = float(params["benchmark"])
     src = sorted(set(pool["haptic_source"])) if len(pool) else []
     runs = int(pol["runs"].max())
     n_inst = int(vis.groupby("food")["trial"].nunique().min()) if len(vis) else 0
-    intro = (f"<p>{runs} seeded runs of up to {int(pol['rounds'].max())} rounds, one trial of each of "
-             f"{foods['food'].nunique()} foods per round, replayed from the Experiment 1 pool ({n_inst} food "
-             f"instances per food, every action simulated on each). Arms: the library's medoids. Intervals are "
-             f"Wilson 95% over all runs' trials of a round (n = runs x foods); one run (n = foods, as in the paper's "
-             f"figure) would have the wider interval of the `one_run_*` columns. Haptic post hoc context from: "
-             f"{', '.join(src) or 'none'}.</p>")
+    ok = f"{pool.loc[pool['kind'] == 'medoid', 'posthoc_ok'].mean():.0%}" if "posthoc_ok" in pool else "n/a"
+    intro = (f"<p>{runs} runs of {int(pol['rounds'].max())} rounds, one trial of each of {foods['food'].nunique()} "
+             f"foods per round, replayed from the Experiment 1 pool ({n_inst} food instances per food, every action "
+             f"simulated on each). <b>Replicates:</b> each run replays its own bootstrap resample of every food's "
+             f"instances, with its own food order and policy draws. <b>Intervals</b> are the 2.5th-97.5th "
+             f"percentiles of the runs' values (n = {runs} runs): the spread of one run's figure, which is what the "
+             f"paper's single run shows; they also hold the pool's sampling error, since every run resamples it. "
+             f"<b>Optimum</b>: the oracle, whose arm for a trial is the food's best on its other instances (never the "
+             f"one it is scored on); the in-sample optimum (best arm chosen and scored on the same pool) is "
+             f"optimistic. Arms: the library's medoids. Haptic post hoc context from: {', '.join(src) or 'none'}, "
+             f"cropped as ada_feeding crops HapticNet's input; the crop succeeded on {ok} of medoid rollouts, and "
+             f"the post hoc policy is not updated on the others (ada_feeding's \"Bad Posthoc\").</p>")
+    m = pol.set_index("policy")
+    if {"linucb", "linucb_posthoc"} <= set(m.index) and "vs_linucb" in m.columns:
+        r = m.loc["linucb_posthoc"]
+        verdict = ("helps" if r["vs_linucb_low"] > 0 else "hurts" if r["vs_linucb_high"] < 0 else
+                   "does not help" if r["vs_linucb"] <= 0 else "may help (one run's difference can be either sign)")
+        intro += (f"<p><b>Post hoc context {verdict} here</b> (this pool): over all rounds linucb_posthoc succeeds "
+                  f"{100 * r['vs_linucb']:+.1f} points against linucb in the same runs "
+                  f"[{100 * r['vs_linucb_low']:+.1f}, {100 * r['vs_linucb_high']:+.1f}] (n = {runs} runs), lower "
+                  f"in {_pct(r['worse_than_linucb'])} of them.</p>")
     opt = float(pol["optimum"].iloc[0])
-    if np.isfinite(opt) and opt < bench:
-        intro += (f"<p><b>The optimum here (the oracle, the best medoid of each food) is {opt:.0%}, below the "
-                  f"{bench:.0%} benchmark: no policy's mean curve can reach the benchmark on this library and "
-                  f"simulator; compare the rounds to {float(params['near_optimum']):.0%} of the optimum "
-                  f"instead.</b></p>")
+    above = [p for p in m.index if p != "oracle" and m.loc[p, "final_rate"] > opt]
+    if above:
+        intro += (f"<p>{', '.join(above)} end above the held-out optimum: a learner replaying the pool learns the "
+                  f"pool's own best arms, while the held-out oracle chooses on {n_inst - 1} instances per food and can "
+                  f"miss them. With few instances the held-out optimum is pessimistic and the in-sample one "
+                  f"({float(pol['in_sample_optimum'].iloc[0]):.0%}) optimistic; more instances "
+                  f"(<code>--set rollouts.trials=10</code>) narrow the gap.</p>")
+    best = float(pol["in_sample_optimum"].iloc[0])
+    if np.isfinite(best) and best < bench:
+        intro += (f"<p><b>Even the in-sample optimum here, the best any policy can do on this pool, is {best:.0%}, "
+                  f"below the {bench:.0%} benchmark: no policy's mean curve can reach the benchmark on this library "
+                  f"and simulator.</b></p>")
     return ("Compared with the paper (Experiment 2)", intro + report.table_html(_paper_tables(pol, foods, params, main)))
 
 
-def _pct(v) -> str:
-    return "" if not np.isfinite(v) else f"{v:.0%}"
-
-
 def _policies(pol, params) -> tuple[str, str]:
-    """Per policy: round 1, the benchmark and stop rounds, the final round."""
+    runs = int(pol["runs"].max())
     ptab = pd.DataFrame({
         "policy": pol["policy"],
-        "round 1": [f"{a:.0%} [{b:.0%}, {c:.0%}]" for a, b, c in
-                    zip(pol["first_round_rate"], pol["first_round_low"], pol["first_round_high"])],
-        "benchmark: mean curve": pol["benchmark_round"].map(_fmt_round),
-        "benchmark: median run (share of runs)": [f"{_fmt_round(a)} ({_pct(b)})" for a, b in
-                                                  zip(pol["median_run_benchmark_round"],
-                                                      pol["runs_reaching_benchmark"])],
-        "near optimum": pol["near_optimum_round"].map(_fmt_round),
-        "stop rule: median run (share)": [f"{_fmt_round(a)} ({_pct(b)})" for a, b in
-                                          zip(pol["median_stop_round"], pol["runs_stopping"])],
-        "final round": [f"{a:.0%} [{b:.0%}, {c:.0%}]" for a, b, c in
-                        zip(pol["final_rate"], pol["final_low"], pol["final_high"])],
-        "all rounds": pol["overall_rate"].map(_pct)})
-    return ("Policies: benchmark round, stop round, final success",
-            "<p>Rounds: the first round whose mean success (over runs) reaches the benchmark; the median over "
-            "runs of each run's first such round, with the share of runs that got there; near optimum: first "
-            "round at "
-            f"{float(params['near_optimum']):.0%} of the oracle's success; stop: a round above 90% (the "
-            "paper's stop rule).</p>" + report.table_html(ptab))
+        "round 1": [_iv(r, "first_round") for _, r in pol.iterrows()],
+        "benchmark round (runs reaching)": [f"{_iv(r, 'benchmark_round', False)} ({_pct(r['runs_reaching_benchmark'])})"
+                                            for _, r in pol.iterrows()],
+        "near-optimum round (runs reaching)": [f"{_iv(r, 'near_optimum_round', False)} "
+                                               f"({_pct(r['runs_near_optimum'])})" for _, r in pol.iterrows()],
+        "final round": [_iv(r, "final") for _, r in pol.iterrows()],
+        "all rounds": [_iv(r, "overall") for _, r in pol.iterrows()],
+        "stop rule (runs)": [f"{_fmt_round(a)} ({_pct(b)})" for a, b in zip(pol["stop_round"], pol["runs_stopping"])]})
+    r0 = pol.iloc[0]
+    return ("Policies: each figure with its interval across runs",
+            f"<p>Each cell: mean (success) or median (round) over the {runs} runs, [2.5th, 97.5th percentile] across "
+            f"them (n = {runs} runs; what varies: the run's bootstrap pool, food order, instances drawn, policy "
+            f"draws). Rounds are each run's first round at the benchmark ({float(params['benchmark']):.0%}) or at "
+            f"{float(params['near_optimum']):.0%} of the optimum; \"never\": not within the rounds played; in "
+            f"brackets the share of runs that got there. Optimum (held-out oracle): <b>{r0['optimum']:.1%} "
+            f"[{r0['optimum_low']:.1%}, {r0['optimum_high']:.1%}]</b>; in-sample optimum "
+            f"{r0['in_sample_optimum']:.1%}. Stop rule: a round above 90%.</p>" + report.table_html(ptab))
 
 
 def _convergence(pol, foods) -> tuple[str, str]:
@@ -214,28 +285,78 @@ def _convergence(pol, foods) -> tuple[str, str]:
             + report.table_html(tab))
 
 
-def _families_section(cmp, bench) -> tuple[str, str]:
+def _families_section(cmp, bench, pol) -> tuple[str, str]:
     allrows = cmp[cmp["food"] == "(all)"][["family", "actions", "foods_covered", "foods", "n", "successes", "rate",
                                             "wilson_low", "wilson_high"]]
-    return ("Does clustering buy anything over one averaged action per food?",
-            "<p>Experiment 1 by family: per food its best action; '(all)' pools the best-per-food trials "
-            "(the paper's 94.6% row) and counts the foods whose best action reaches the benchmark "
-            "(coverage). Templates are SCONE's: the mean of each training food's schema points.</p>"
-            + report.table_html(allrows) + report.img_tag(_families(cmp, bench), "families"))
+    m = pol.set_index("policy")
+    base = "".join(f"<li>{p}: all rounds {_iv(m.loc[p], 'overall')}, final round {_iv(m.loc[p], 'final')}</li>"
+                   for p in ("random_template", "classified_template", "linucb", "oracle") if p in m.index)
+    return ("Experiment 1 by family: coverage in hindsight, not SCONE's baselines",
+            "<p>Per food the family's best action, chosen on the same trials it is scored on (Wilson 95%, n = that "
+            "action's rollouts on the food); '(all)' pools the best-per-food trials (the paper's 94.6% row) and "
+            "counts the foods whose best action reaches the benchmark. Templates are SCONE's (the mean of each "
+            "training food's schema points). The templates' row measures how well the template library "
+            "<i>covers</i> the foods when the right template is known in hindsight, as the medoids' row does for the "
+            "medoids: neither is a policy, and a difference between them is a difference in coverage. SCONE's two "
+            "template baselines are policies, and their own outcomes in the online runs are:</p><ul>" + base
+            + "</ul>" + report.table_html(allrows) + report.img_tag(_families(cmp, bench), "families"))
+
+
+def _classifier_section(conf, outcomes, tm) -> list[tuple[str, str]]:
+    cv = conf[conf["split"] == "cv"]
+    n = int(cv["count"].sum())
+    acc = float(cv.loc[cv["true"] == cv["predicted"], "count"].sum() / n) if n else np.nan
+    classes = sorted(set(cv["true"]) | set(conf.loc[conf["split"] == "test", "predicted"]))
+    twins = tm[tm["training_food"] != ""]
+    test_acc = float(twins["correct"].mean()) if len(twins) else np.nan
+    text = (f"<p>SCONE's Classified Template: a classifier trained on the training foods' observations picks the "
+            f"template of the training food it predicts, and it can be wrong (SCONE's sago). Here: a logistic "
+            f"regression on the visual features (standardised), trained on the renders of the {len(classes)} "
+            f"demonstration foods that the simulator also models ({', '.join(classes)}), at seeds that are no pool "
+            f"instance's. <b>Cross-validated accuracy on the training renders: {_pct(acc)}</b> (n = {n} renders, "
+            f"stratified folds). On the pool instances of the test foods that are training foods: {_pct(test_acc)} "
+            f"(n = {len(twins)}). The other test foods have no training food of their own, so any prediction is a "
+            f"wrong category, as sago was in SCONE; the demonstration foods the simulator does not model (no render, "
+            f"so no training data) can never be predicted. Only the visual context is used: SCONE's interaction "
+            f"trace comes from a probing step the online experiment does not have.</p>")
+    out = [("Classified template: the classifier", text)]
+    for split, title in (("cv", "cross-validated, training renders"), ("test", "test foods' pool instances")):
+        png = _confusion(conf, split, f"confusion matrix: {title} (counts)")
+        if png:
+            out[-1] = (out[-1][0], out[-1][1] + report.img_tag(png, f"confusion {split}"))
+    if len(outcomes):
+        out.append(("Classified template: what its predictions cost",
+                    "<p>Per test food: its own training food (blank: none), the share of its instances classified "
+                    "as it, the training food predicted most, and the classified template's success over the "
+                    "online trials, split by right and wrong predictions; own_template_rate: the pool success of "
+                    "the food's own template.</p>" + report.table_html(outcomes)))
+    return out
+
+
+def _separability(sep) -> tuple[str, str]:
+    return ("How well the visual context separates the foods",
+            "<p>Cross-validated accuracy of the food (logistic regression on standardised features, stratified "
+            "folds) over every food's pool instances and training renders, per feature set. The simulator renders "
+            "each food in one colour, so colour alone separates them: what the linear learner needs besides is a "
+            "context in which the foods share a positive part (here: CIELAB histograms, texture and depth profile "
+            "scaled to [0, 1]) rather than z-scores, which make different foods' contexts nearly orthogonal.</p>"
+            + report.table_html(sep))
 
 
 def _contexts(vis, pool) -> list[tuple[str, str]]:
-    """What the policies see: the visual context, and the haptic post hoc context of the medoid rollouts."""
-    vtab = vis.groupby("food")[contexts.VISUAL_FEATURES].mean().reset_index()
+    vtab = vis.groupby("food")[contexts.BASIC_VISUAL + ["lab_l", "lab_a", "lab_b", "grad_mean", "edge_density",
+                                                       "height_p50_mm"]].mean().reset_index()
     out = [("Visual context (top-down RGB-D, rendered before acting)",
-            _views(vis) + "<p>Mean over the food's instances:</p>" + report.table_html(vtab))]
+            _views(vis) + "<p>Mean over the food's instances (a few of the features):</p>" + report.table_html(vtab))]
     if len(pool):
         med = pool[pool["kind"] == "medoid"]
-        htab = med.groupby("food").agg(contact=("contact", "mean"), **{c: (c, "mean") for c in
-                                                                      contexts.HAPTIC_FEATURES}).reset_index()
-        out.append(("Haptic post hoc context (F/T just after first contact, medoid actions)",
-                    "<p>Mean over every medoid rollout of the food; contact: share of rollouts whose trace "
-                    "crossed the z-force threshold.</p>" + report.table_html(htab)))
+        extra = {"posthoc_ok": ("posthoc_ok", "mean")} if "posthoc_ok" in med else {}
+        htab = med.groupby("food").agg(contact=("contact", "mean"), **extra,
+                                       **{c: (c, "mean") for c in contexts.HAPTIC_FEATURES}).reset_index()
+        out.append(("Haptic post hoc context (F/T after contact, medoid actions)",
+                    "<p>Mean over every medoid rollout of the food; contact: share whose trace passed |fz| > 0.5 N; "
+                    "posthoc_ok: share whose ada_feeding crop succeeded (the others are refused).</p>"
+                    + report.table_html(htab)))
     return out
 
 
@@ -247,16 +368,17 @@ def run(tables, params):
     main = str(params["main_policy"])
     if not len(rounds):
         sections = [("No online runs", "<p>The online experiment produced no trials (see the exclusions).</p>")]
-        return {"files": {"reports/online.html": report.page("acqlib: online action selection", sections)}}
+        return {"files": {"reports/online.html": report.page("acqlib: online action selection", sections, params)}}
     sections = [_intro(pol, foods, vis, pool, params, main),
-                ("Learning curves", report.img_tag(_curves(rounds, pol, bench), "learning curves")),
                 _policies(pol, params),
+                ("Learning curves", report.img_tag(_curves(rounds, pol, bench), "learning curves")),
+                *_classifier_section(tables["online_classifier"], tables["classified_outcomes"], tm),
+                _separability(tables["context_separability"]),
                 _convergence(pol, foods),
-                _families_section(cmp, bench),
-                ("Classified template: which template each test food gets", report.table_html(tm)),
+                _families_section(cmp, bench, pol),
                 *_contexts(vis, pool)]
     for policy in (main, "linucb"):
         png = _weights(w, policy)
         if png:
             sections.append((f"Learned linear model: {policy}", report.img_tag(png, policy)))
-    return {"files": {"reports/online.html": report.page("acqlib: online action selection (Experiment 2)", sections)}}
+    return {"files": {"reports/online.html": report.page("acqlib: online action selection (Experiment 2)", sections, params)}}

@@ -10,6 +10,14 @@ Visual context (before acting), from a top-down RGB-D image of the plate rendere
     height_mm               95th percentile of the food's height above the plate floor, from the depth buffer
     height_spread_mm        standard deviation of that height over the mask (granular piles and layers are rough)
     blobs                   connected components of the mask (cv2), a pile of grains is many
+  Added for a linear learner and the food classifier (OpenCV, CIELAB: a perceptual colour space):
+    lab_l, lab_a, lab_b, lab_l_sd  mean L*, a*, b* of the mask and the spread of L* (shading of a rough surface)
+    lab_{l,a,b}_h0..5       the mask's histogram of each CIELAB channel, 6 bins over the 8-bit range, shares of the mask
+    grad_mean               mean Sobel gradient magnitude of L* inside the eroded mask (texture: grains, strands)
+    edge_density            Canny edge pixels per pixel of the eroded mask
+    solidity, compactness   mask area / its convex hull's; perimeter^2 / (4 pi area) (1 for a disc)
+    height_p10_mm, height_p50_mm, height_max_mm, flat_fraction  the depth profile: height percentiles over the mask,
+                            its maximum, and the share of the mask under 2 mm (a leaf lies flat)
   A food's appearance (its colour) is not physics, so it lives here (APPEARANCE), not in the food models; a model
   that carries a "color" [r, g, b] (0..1) uses its own.
 
@@ -37,7 +45,16 @@ from __future__ import annotations
 
 import numpy as np
 
-VISUAL_FEATURES = ["mean_r", "mean_g", "mean_b", "area_cm2", "elongation", "height_mm", "height_spread_mm", "blobs"]
+BASIC_VISUAL = ["mean_r", "mean_g", "mean_b", "area_cm2", "elongation", "height_mm", "height_spread_mm", "blobs"]
+HIST_BINS = 6
+LAB_HIST = [f"lab_{c}_h{i}" for c in "lab" for i in range(HIST_BINS)]
+TEXTURE_DEPTH = ["grad_mean", "edge_density", "solidity", "compactness", "height_p10_mm", "height_p50_mm",
+                 "flat_fraction", "height_max_mm"]
+VISUAL_FEATURES = BASIC_VISUAL + ["lab_l", "lab_a", "lab_b", "lab_l_sd"] + TEXTURE_DEPTH + LAB_HIST
+# What a policy sees (online.context): "basic" the 8 hand-made features as z-scores; "lab_texture_depth" the CIELAB
+# histograms with texture and depth profile, min-max scaled to [0, 1] over the pool (not centred, so that two foods'
+# contexts share a positive part and a failure on one food informs the others, as raw one-hot food indicators do).
+CONTEXT_SETS = {"basic": (BASIC_VISUAL, "zscore"), "lab_texture_depth": (LAB_HIST + TEXTURE_DEPTH, "minmax")}
 HAPTIC_FEATURES = ["peak_force", "rise_slope", "torque_ratio", "mean_fz", "fz_fraction", "duration"]
 TRACE_COLUMNS = ["t", "fx", "fy", "fz", "tx", "ty", "tz"]
 
@@ -81,10 +98,27 @@ def visual_features(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray, plat
     lam1, lam2 = (mu20 + mu02) / 2 + common, max(0.0, (mu20 + mu02) / 2 - common)
     elongation = 1.0 - np.sqrt(lam2 / lam1) if lam1 > 0 else 0.0
     h = np.clip(plate_depth_m - depth_m[m], 0.0, None) * 1000.0
-    blobs, _ = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    m8 = m.astype(np.uint8)
+    blobs, _ = cv2.connectedComponents(m8, connectivity=8)
+    basic = [*colour, area_cm2, elongation, float(np.percentile(h, 95)), float(h.std()), float(blobs - 1)]
+    lab8 = cv2.cvtColor(np.ascontiguousarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2LAB)   # L*255/100, a+128, b+128
+    lab = lab8[m].astype(float)
+    L = lab8[..., 0].astype(float) * (100.0 / 255.0)
+    hist = [cv2.calcHist([lab8], [c], m8, [HIST_BINS], [0, 256]).ravel() / n for c in range(3)]
+    inner = cv2.erode(m8, np.ones((3, 3), np.uint8)).astype(bool)   # the mask's rim is an edge of the silhouette
+    grad = np.hypot(cv2.Sobel(L, cv2.CV_64F, 1, 0, ksize=3), cv2.Sobel(L, cv2.CV_64F, 0, 1, ksize=3))
+    edges = cv2.Canny(np.ascontiguousarray(rgb, dtype=np.uint8), 30, 90) > 0
+    n_in = int(inner.sum())
+    contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    hull = cv2.contourArea(cv2.convexHull(np.vstack(contours)))
+    perimeter = sum(cv2.arcLength(c, True) for c in contours)
+    extra = [lab[:, 0].mean() * 100.0 / 255.0, lab[:, 1].mean() - 128.0, lab[:, 2].mean() - 128.0,
+             float(L[m].std()),
+             float(grad[inner].mean()) if n_in else 0.0, float((edges & inner).sum() / n_in) if n_in else 0.0,
+             n / max(hull, 1.0), perimeter ** 2 / (4 * np.pi * n),
+             float(np.percentile(h, 10)), float(np.percentile(h, 50)), float((h < 2.0).mean()), float(h.max())]
     # rounded: the last bits of a float sum are noise, not information, and must not change the artifact's bytes
-    return np.round(np.array([*colour, area_cm2, elongation, float(np.percentile(h, 95)), float(h.std()),
-                              float(blobs - 1)]), 6)
+    return np.round(np.array(basic + extra + list(np.concatenate(hist))), 6)
 
 
 # ---------------------------------------------------------------- haptic post hoc features
@@ -110,8 +144,13 @@ def haptic_features(trace: np.ndarray, z_threshold: float = 0.5, window: float =
     above = np.flatnonzero(np.abs(tr[:, 3]) > z_threshold)
     if not len(above):
         return np.zeros(len(HAPTIC_FEATURES)), False
-    t0 = tr[above[0], 0]
-    w = tr[(tr[:, 0] >= t0) & (tr[:, 0] <= t0 + window)]
+    return _window_features(tr[above[0]:], window), True
+
+
+def _window_features(tr: np.ndarray, window: float) -> np.ndarray:
+    """HAPTIC_FEATURES of the first `window` s of a trace that starts at contact."""
+    t0 = tr[0, 0]
+    w = tr[tr[:, 0] <= t0 + window]
     f = np.linalg.norm(w[:, 1:4], axis=1)
     tq = np.linalg.norm(w[:, 4:7], axis=1)
     k = int(np.argmax(f))
@@ -120,7 +159,78 @@ def haptic_features(trace: np.ndarray, z_threshold: float = 0.5, window: float =
     fz = np.abs(w[:, 3])
     mean_f = float(f.mean())
     return np.array([float(f[k]), float(slope), float(tq.max() / f[k]) if f[k] > 0 else 0.0, float(fz.mean()),
-                     float(fz.mean() / mean_f) if mean_f > 0 else 0.0, float(w[-1, 0] - w[0, 0])]), True
+                     float(fz.mean() / mean_f) if mean_f > 0 else 0.0, float(w[-1, 0] - w[0, 0])])
+
+
+def hapticnet_crop(fz, force_thresh: float = 0.1, force_inc: float = 0.01, min_len: int = 20,
+                   recurse_pad: int = 10, lookahead: tuple = (15, 30), start: int = 0):
+    """ada_feeding's HapticNet crop of an F/T trace's z force: (first index, end) or None when the crop fails.
+
+    A port of crop() in personalrobotics/ada_feeding, ada_feeding_action_select/ada_feeding_action_select/adapters/
+    models/hapticnet.py (commit c92db46; CropConfig lines 38-50, crop() lines 53-129; from posthoc_learn's
+    haptic.py, after Bhattacharjee et al. 2019): the contact threshold is force_thresh (10%) of the trace's peak
+    |fz| (line 81); the crop starts one sample before |fz| first exceeds it and ends where it falls back below with
+    no return within the lookahead samples; a crop of min_len samples or fewer is searched again with the threshold
+    raised by force_inc (the loop keeps its state between passes, as there); no crossing at all is a failed crop
+    ("cropping failed", lines 117-119: None, which HapticNetAdapter.get_posthoc turns into an empty feature vector and
+    policy_service.py's report_callback into "Bad Posthoc", the policy not updated); a crop whose |fz| range is under
+    half the trace's is noise and the search goes on recurse_pad samples after it (lines 121-125). The crop kept runs
+    from its start to the end of the trace (lines 127-129).
+    Three repairs: a trace with no crossing longer than min_len samples fails the crop (the original raises the
+    threshold for ever); the original's recursion passes start_idx to enumerate(), which renumbers the samples instead of
+    skipping them (here the search starts at `start`); and a crossing at the very first sample starts the crop there
+    (the original's idx - 1 = -1 reads as "no crop": a robot's trace has its approach before contact, the simulated
+    trace starts at contact)."""
+    z = np.abs(np.asarray(fz, dtype=float))
+    if z.size == 0 or start >= z.size:
+        return None
+    zmax, zmin = float(z.max()), float(z.min())
+    thr = force_thresh * zmax
+    flag, init, end = False, -1, -1
+    while abs(end - init) <= min_len:
+        # one pass of the original's sample loop, vectorised: the state (flag, init, end) carries over
+        above = z > thr
+        ahead = np.zeros(z.size, bool)
+        for la in lookahead:
+            if la < z.size:
+                ahead[:z.size - la] |= z[la:] >= thr
+        falls = ~above & ~ahead                        # below, and no return within the lookahead: a true dip
+        lo = start                                     # a crop still open from the last pass can end anywhere
+        if not flag:
+            up = np.flatnonzero(above[start:])
+            lo = None
+            if len(up):
+                i0 = start + int(up[0])
+                init, flag, lo = max(i0 - 1, start), True, i0 + 1
+        if flag and lo is not None:
+            dips = np.flatnonzero(falls[lo:])
+            if len(dips):
+                end, flag = lo + int(dips[0]), False
+        if init < 0:
+            break
+        thr += force_inc
+        if thr >= zmax:        # no crossing longer than min_len samples: the original loops for ever here
+            return None
+    if init < 0:
+        return None
+    seg = z[init:end] if end > init else z[init:]     # end -1: the crop ran to the end of the trace
+    if seg.size and float(seg.max() - seg.min()) < 0.5 * (zmax - zmin):
+        if end <= init:                                   # noise to the very end: nothing further to search
+            return None
+        return hapticnet_crop(z, force_thresh, force_inc, min_len, recurse_pad, lookahead, end + recurse_pad)
+    return init, int(z.size)
+
+
+def posthoc_features(trace: np.ndarray, window: float = 0.2) -> tuple[np.ndarray, bool]:
+    """The post hoc features (HAPTIC_FEATURES) of the trace cropped as ada_feeding crops HapticNet's input, and
+    whether the crop succeeded (False: ada_feeding refuses the report, "Bad Posthoc")."""
+    tr = np.asarray(trace, dtype=float)
+    if tr.ndim != 2 or tr.shape[0] == 0 or tr.shape[1] != 7 or not np.isfinite(tr).all():
+        return np.zeros(len(HAPTIC_FEATURES)), False
+    cut = hapticnet_crop(tr[:, 3])
+    if cut is None:
+        return np.zeros(len(HAPTIC_FEATURES)), False
+    return _window_features(tr[cut[0]:], window), True
 
 
 # ---------------------------------------------------------------- scaling
