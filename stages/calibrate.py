@@ -1,7 +1,8 @@
 """Calibration: fit the food parameters no datasheet gives to observed robot outcomes, within physical bounds.
 
 An on-demand stage (STAGE["on_demand"]): a run without targets leaves it out, because the project ships its result
-(stages/common/sim/calibration.toml, which load_foods applies). Run it by name, one task per observed food:
+(stages/common/sim/calibration.toml, which food_models applies only with outcome_calibration=true: by default no
+outcome enters the food models, and the findings stay predictions). Run it by name, one task per observed food:
 
     acqlib run calibrate                              # the paper's baseline outcomes (Sec. 5.2) on your library
     acqlib run calibrate --observed MY.csv            # your own robot trials (same columns)
@@ -53,7 +54,7 @@ STAGE = {
     "trials_from": "observed_outcomes",
     "params": {"bound": 3.0, "grid": 5, "prior": 0.01},
     "shared": SIM_SHARED,   # the rollouts' simulator settings and seeds
-    "on_demand": True,      # minutes of rollouts; the default run uses the shipped calibration.toml
+    "on_demand": True,      # minutes of rollouts; an option, never part of the default run
 }
 COLUMNS = ["food", "actions", "aggregate", "n", "observed_low", "observed_high", "source", "hold", "pierce",
            "hold_bounds", "pierce_bounds", "rate_prior", "residual_prior", "rate_fitted", "residual_fitted",

@@ -24,7 +24,7 @@ from stages.common.sim import paper
 
 STAGE = {
     "name": "coverage",
-    "inputs": ["rollouts", "actions"],
+    "inputs": ["rollouts", "actions", "food_models"],
     "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "validation_findings"],
     "params": {"z": 1.959963984540054, "benchmark": 0.8, "acceptable": 0.7, "k_min": 4},
 }
@@ -57,7 +57,10 @@ def run(tables, params):
     cf = _foods(cov, float(params["benchmark"]), z)
     ca = _actions(cov, cf, acts, ids, float(params["benchmark"]), float(params["acceptable"]))
     bk = _by_k(cov, acts, int(params["k_min"]), float(params["benchmark"]), z)
-    fnd = paper.findings(cov, cf, bk, ids, float(params["benchmark"]), float(params["acceptable"]))
+    # the optional outcome calibration makes the baselines' parts of the findings inputs, not predictions
+    fm = tables.get("food_models")
+    calibrated = fm is not None and any('"calibration"' in str(j) for j in fm["params_json"])
+    fnd = paper.findings(cov, cf, bk, ids, float(params["benchmark"]), float(params["acceptable"]), calibrated)
     return {"coverage": cov.drop(columns="_order"), "coverage_foods": cf, "coverage_actions": ca,
             "coverage_by_k": bk, "validation_findings": fnd}
 

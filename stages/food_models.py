@@ -1,6 +1,9 @@
 """Stage food_models: the simulator's food models (stages/common/sim/foods.toml) as a table, one row per food.
 
-The whole data file is the stage's params, so editing it changes the params hash and reruns the grid.
+The whole data file is the stage's params, so editing it changes the params hash and reruns the grid. The food models
+are physics only: the optional outcome calibration (stages/common/sim/calibration.toml, written by
+`python3 -m stages.calibrate --write` from the paper's baseline outcomes) is applied only with
+`--set food_models.outcome_calibration=true`, never by default, so every finding stays a prediction.
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ STAGE = {
     "name": "food_models",
     "inputs": [],
     "outputs": ["food_models"],
-    "params": {"foods": sim_foods.load_foods()},
+    "params": {"foods": sim_foods.load_foods(), "outcome_calibration": False},
 }
 
 REQUIRED = {
@@ -47,8 +50,11 @@ def _problem(name: str, m) -> str | None:
 
 def run(tables, params):
     rows, excl = [], []
-    for name in sorted(params["foods"]):
-        m = params["foods"][name]
+    foods = params["foods"]
+    if params.get("outcome_calibration"):
+        foods = sim_foods.calibrated(foods, sim_foods.CALIBRATION_TOML)
+    for name in sorted(foods):
+        m = foods[name]
         try:
             why = _problem(name, m) or _row(name, m)
         except (TypeError, ValueError, KeyError, IndexError) as exc:  # a value of the wrong kind in the data file

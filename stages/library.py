@@ -8,8 +8,8 @@ Outputs
   scalar first [w, x, y, z]), baselines first.
 
 Profiles: "robot" (the default, what a robot should load) applies the authors' adjustments before their robot runs
-(in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, optionally a fixed
-pre_offset), so every field is a finite number; the paper's medoid grasp torques (0.004-0.019 N*m) would trip on F/T
+(in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, the fixed
+pre_offset (0, 0, -0.03) of their first robot library), so every field is a finite number; the paper's medoid grasp torques (0.004-0.019 N*m) would trip on F/T
 sensor noise. "paper" exports the medoids unchanged and leaves the thresholds the schema does not define as .nan (no
 threshold). The adjustments touch the medoids only: the baselines already are robot actions. Every number in the YAML
 is written with YAML_DIGITS significant digits.
@@ -28,7 +28,7 @@ from stages.common.actions import (  # noqa: F401 - also library.ACTION_COLUMNS,
 )
 from stages.common.schema import (
     APPROACH_ROTATION, CLUSTER_FEATURES, EXTRACTION_LINEAR, INITIAL_ROTATION, INITIAL_TRANSLATION, SCHEMA_COLUMNS,
-    approach_angle,
+    TARGET_OFFSET, approach_angle,
 )
 
 CSV_PATH = "library/action_library.csv"
@@ -41,12 +41,13 @@ STAGE = {
     "files": [CSV_PATH, YAML_PATH],
     "params": {
         "profile": "robot",                    # "robot" | "paper"
-        "utensil": "fork",
+        "utensil": "fork",                     # "fork" | "spoon": the utensil the robot file names
         # The robot file's baseline approach force for VS and TV; the paper's text says 15 N.
         "baseline_vertical_pre_force": 20.0,
         "baseline_tilted_pre_force": 15.0,     # TA, the same in the robot file and the paper
-        # Robot-profile adjustments (the authors' changes before running the medoids on the robot).
-        "robot_pre_offset": None,              # e.g. [0, 0, -0.03] as in their first robot library; None = keep
+        # Robot-profile adjustment: the pre_offset of the authors' first robot library for every medoid (m, food
+        # frame; the robot's food frame is the mask's centre at its mean depth); None keeps the demonstrated ones.
+        "robot_pre_offset": [0.0, 0.0, -0.03],
     },
     "per_trial": False,
     "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
@@ -61,6 +62,7 @@ def baseline_rows(p) -> pd.DataFrame:
         r = dict.fromkeys(SCHEMA_COLUMNS, 0.0)
         r.update(zip(INITIAL_TRANSLATION, b["pre_pos"]))
         r.update(zip(INITIAL_ROTATION, euler_from_wxyz(b["pre_quat"])[0]))
+        r.update(zip(TARGET_OFFSET, b["pre_offset"]))
         r[APPROACH_ROTATION[2]] = approach_angle(b["pre_pos"])
         r["Pre_Grasp_Force_Threshold"] = float(p["baseline_vertical_pre_force"] if b["vertical"]
                                                else p["baseline_tilted_pre_force"])
@@ -134,6 +136,8 @@ def run(tables, params):
     if p["profile"] not in ("paper", "robot"):
         raise ValueError(f"unknown library profile {p['profile']!r} (use 'paper' or 'robot')")
     medoids = tables["medoids"]
+    if medoids.empty:   # a baselines-only "robot-ready" file must never be written (over a good one or at all)
+        raise ValueError("no medoids to build the library from (0 clusters); the library needs at least one")
     actions = pd.concat([baseline_rows(p), medoid_rows(medoids)], ignore_index=True)
     actions["utensil"] = p["utensil"]
     actions = apply_profile(actions, p)[ACTION_COLUMNS]

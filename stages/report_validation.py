@@ -124,12 +124,16 @@ def _findings(fnd: pd.DataFrame) -> str:
     applicable = fnd["reproduced"] != "n/a"
     cal = fnd["basis"].str.contains("calibrated on")
     pred_only = fnd["basis"] == "prediction"
+    basis = (f"All {int(pred_only.sum())} are predictions: no robot outcome entered the food models, whose only "
+             "fitted constant (the arm's compliance) comes from the demonstrations' recorded forces."
+             if not cal.any() else
+             f"Of the {int(pred_only.sum())} that are predictions only (never an input to the food models), "
+             f"{int((yes & pred_only).sum())} reproduced; of the {int(cal.sum())} that rest partly on the baseline "
+             f"outcomes the optional outcome calibration fitted (3, 4, 5; their library parts are predictions), "
+             f"{int((yes & cal).sum())}.")
     intro = (f"<p><b>{int(yes.sum())} of {int(applicable.sum())}</b> findings of the paper's Experiment 1 "
-             f"(Sec. 5.2) reproduced. Of the {int(pred_only.sum())} that are predictions only (never an input to the "
-             f"food models), {int((yes & pred_only).sum())} reproduced; of the {int(cal.sum())} that rest partly on "
-             f"the baseline outcomes the food models were calibrated on (3, 4, 5; their library parts are "
-             f"predictions), {int((yes & cal).sum())}. A rate is the best action's successes out of its trials, "
-             f"with a Wilson 95% interval.</p>")
+             f"(Sec. 5.2) reproduced. {basis} A rate is the best action's successes out of its trials, with a "
+             f"Wilson 95% interval.</p>")
     t = fnd.rename(columns={"why_not": "why not"})
     # a fixed table id: pandas' Styler otherwise draws a random one, and the page would differ run to run
     style = t.style.set_uuid("findings").hide(axis="index").map(
@@ -159,8 +163,8 @@ def _in_food_motion(r: pd.DataFrame, cov: pd.DataFrame, actions: pd.DataFrame, p
                f"ended, which is mostly on the plate (a median peak plate force of {plate.median():.0f} N). "
                if len(down) and len(plate) else "")
             + (f"The fork meets the plate much stiffer than sim_plate_stiffness ({k:.0f} N/m), which applies at "
-               "each of the tines' contact points (about 25 kN/m at the default 10000 N/m, 11-13 kN/m at 1000, "
-               "measured for VS and TV), through a rigid drive: at the default a 30 N threshold is reached within "
+               "each of the tines' contact points (65-80 kN/m at the default 10000 N/m, measured for VS and TV), "
+               "through a rigid drive: at the default a 30 N threshold is reached within "
                "a millimetre or two. In the demonstrations the fork travelled that far "
                "with at most twice the threshold's force, so their fork and hand yielded far more. "
                "sim_arm_stiffness puts a compliance in series with every contact."
@@ -179,24 +183,26 @@ def _limits(fm: pd.DataFrame, actions: pd.DataFrame, params: dict) -> str:
     min_mass = 1e6 * float(params.get("sim_min_mass", 0.0002))   # mg
     for food, m in sorted(models.items()):
         if m.get("form") == "piece" and m.get("shape") == "sphere":
-            angle = float(np.degrees(np.arctan(float(m["friction"]) * world.PLATE_FRICTION)))
+            angle = float(np.degrees(np.arctan(float(m["friction"]))))
             steep = int((off_vertical > angle).sum())
-            items.append(f"{food}: a round piece is pushed away, not pierced, by an approach more than {angle:.0f} "
-                         f"degrees off vertical (its friction angle on the plate: {m['friction']} x the plate's "
-                         f"{world.PLATE_FRICTION}, as Bullet combines them); {steep} of the {len(lib)} library "
-                         "actions approach at a steeper angle. What holds a real one on the plate (a flattened contact "
-                         "patch, a tine tip catching its surface) is not modelled.")
+            items.append(f"{food}: a round piece pushed through its plate contact slides once the push is more than "
+                         f"{angle:.0f} degrees off vertical (its friction angle on the plate, food-plate friction "
+                         f"{m['friction']}); {steep} of the {len(lib)} library actions start at a steeper angle, "
+                         "and the robot's aim (the mask's centre at its mean depth plus the action's pre_offset) "
+                         "decides whether their line meets the piece head-on or at its flank. What holds a real one "
+                         "on the plate (a flattened contact patch, a tine tip catching its surface) is not modelled.")
         # a continuous food modelled as clusters (spheres); a noodle (capsule) is the paper's own 200 mg example
         if m.get("form") == "particles" and m.get("shape") == "sphere" and 1e6 * float(m["mass"]) >= min_mass:
             items.append(f"{food}: one cluster ({1e6 * float(m['mass']):.0f} mg) already reaches the "
                          f"{min_mass:.0f} mg a success needs, so any action that brings up one cluster succeeds; "
                          "compare the acquired mass, not the rate.")
         if m.get("sheet"):
-            items.append(f"{food}: the leaf is caught when the tines drag across it with a lateral force of at "
-                         f"least its wedge force ({float(m.get('wedge_force', 0.0)):.2f} N). That friction reading "
-                         "depends on the time step: for the paper's action 0 its filtered peak was 0.07-0.11 N at "
-                         "1/240 s and 0.48-0.83 N at 1/960 s (measured 2026-12-20), and at the finer step TA and most "
-                         "medoids catch the leaf. The baselines' 0% holds at the default step only.")
+            items.append(f"{food}: the leaf is caught when tines sliding across it (at least sim_wedge_speed at the "
+                         f"contact) press on it sideways with its wedge force "
+                         f"({float(m.get('wedge_force', 0.0)):.2f} N); a straight press does not catch it. An approach "
+                         "tilted like TA's slides its tines over the leaf on the way down and catches it too, which "
+                         "the paper's robot did not; the leaf's curl, which lets real tines slip over it, is not "
+                         "modelled.")
     items.append("Not modelled: a food deforming beyond its contact compliance (a pressed leaf or grain sinks into "
                  "the plate's soft contact instead), a leaf's curl and wrinkles, juice and adhesion, a piece cut "
                  "apart anywhere but at its part bond, and the arm's dynamics beyond sim_arm_stiffness.")
@@ -214,7 +220,13 @@ def _calibration(fm: pd.DataFrame) -> str:
                          "simulated, hand-set": c.get("simulated_prior"),
                          "simulated, fitted": c.get("simulated_fitted"), "residual": c.get("residual")})
     if not rows:
-        return "<p>The food models are the hand-set values of foods.toml (no calibration applied).</p>"
+        return ("<p>No outcome was fitted: the food models are the hand-set physical values of foods.toml, and "
+                "the one fitted constant, the arm's compliance at the fork tip (sim_arm_stiffness), comes from the "
+                "demonstrations' recorded forces (stages/common/sim/force_fit.py: the human schema points replayed "
+                "on their own foods, their simulated grasp peaks matched to the recorded ones). The outcome "
+                "calibration on the paper's baseline results stays an option "
+                "(<code>--set food_models.outcome_calibration=true</code> after "
+                "<code>python3 -m stages.calibrate --write</code>), reported separately.</p>")
     fitted = {r["food"] for r in rows}
     rest = sorted(set(fm["food"]) - fitted)
     return ("<p>Fitted by <code>python3 -m stages.calibrate</code> to the paper's baseline outcomes only (Sec. 5.2: "
@@ -286,4 +298,4 @@ def run(tables, params):
     if params.get("frames", True):
         sections.append(("Rendered rollouts (start | contact | grasp | extraction | after hold)", _frames(tables, params)))
     sections.append(("Coverage table", _scroll(report.table_html(cov))))
-    return {"files": {"reports/validation.html": report.page("Validation in simulation", sections)}}
+    return {"files": {"reports/validation.html": report.page("Validation in simulation", sections, params)}}

@@ -43,21 +43,22 @@ def test_residual_and_factors():
     assert s["size"] == m["sandwich"]["size"] and sp["friction"] == m["spinach"]["friction"]
 
 
-def test_shipped_calibration_is_applied_by_default():
-    cal = foods.CALIBRATION_TOML
-    if not cal.is_file():
-        pytest.skip("no shipped calibration")
-    hand, calibrated = foods.load_foods(calibration=None), foods.load_foods()
-    fitted = [f for f in calibrated if "calibration" in calibrated[f]]
-    assert fitted and set(fitted) <= set(calibrate.read_observed()["food"])
-    for f in fitted:
-        c = calibrated[f]["calibration"]
-        assert 1 / 3 - 1e-5 <= c["hold"] <= 3 + 1e-5 and 1 / 3 - 1e-5 <= c["pierce"] <= 3 + 1e-5
-        src = calibrated[f]["layers"][0] if calibrated[f]["form"] == "layers" else calibrated[f]
-        ref = hand[f]["layers"][0] if hand[f]["form"] == "layers" else hand[f]
-        assert src["hold_per_cm"] == pytest.approx(ref["hold_per_cm"] * c["hold"])
+def test_outcome_calibration_is_an_option_never_the_default(tmp_path, monkeypatch):
+    """The food models are physics by default (issue 29): no outcome factor is applied unless
+    food_models.outcome_calibration is set, and then exactly the calibration file's factors."""
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
-    assert "calibration" in json.loads(fm.set_index("food").loc[fitted[0], "params_json"])
+    assert not any("calibration" in json.loads(j) for j in fm["params_json"])
+    cal = tmp_path / "calibration.toml"
+    cal.write_text('[jello]\nhold = 0.5\npierce = 2.0\nobserved = "test"\n')
+    monkeypatch.setattr(foods, "CALIBRATION_TOML", cal)
+    on = food_models.run({}, food_models.STAGE["params"] | {"outcome_calibration": True})["food_models"]
+    jello = json.loads(on.set_index("food").loc["jello", "params_json"])
+    hand = foods.load_foods()["jello"]
+    assert jello["calibration"]["hold"] == 0.5
+    assert jello["hold_per_cm"] == pytest.approx(0.5 * hand["hold_per_cm"])
+    assert jello["pierce_force"] == pytest.approx(2.0 * hand["pierce_force"])
+    others = on[on["food"] != "jello"]["params_json"]
+    assert not any("calibration" in json.loads(j) for j in others)
 
 
 def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):

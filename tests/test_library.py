@@ -11,6 +11,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from conftest import run_stage
+from pipeline.stage import StageError
 from stages import cluster, library, reference
 from stages.common.schema import (
     CLUSTER_FEATURES, EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR, INITIAL_ROTATION,
@@ -75,7 +76,9 @@ def test_actions_table_contract(paper, medoids):
         np.testing.assert_allclose(r[INITIAL_TRANSLATION].to_numpy(float), pos, atol=1e-7)
         q = Rotation.from_euler("XYZ", r[INITIAL_ROTATION].to_numpy(float)).as_quat()[[3, 0, 1, 2]]
         assert same_rotation(q, quat)
-        assert (r[TARGET_OFFSET] == 0).all() and (r[GRASP_LINEAR + GRASP_ANGULAR] == 0).all()
+        # the robot file's pre_offsets (acquisition_library.yaml): below the robot's food frame at the mask's depth
+        file_offset = {"VS": [0, 0, -0.025], "TV": [0, 0, -0.04], "TA": [-0.01, 0, -0.025]}[name]
+        assert list(r[TARGET_OFFSET]) == file_offset and (r[GRASP_LINEAR + GRASP_ANGULAR] == 0).all()
         assert r["Grasp_Duration"] == 0 and r["Extraction_Duration"] == 1.0
         assert list(r[EXTRACTION_LINEAR]) == [0, 0, 0.08] and (r[EXTRACTION_ANGULAR] == 0).all()
         assert r["Pre_Grasp_Force_Threshold"] == force
@@ -166,7 +169,7 @@ def test_robot_profile_adjusts_medoids_only(paper, robot, medoids):
     acts = load_yaml(robot)
     assert all(a["grasp_torque"] == 1.0 and a["ext_force"] == 50.0 and a["pre_torque"] == 4.0 for a in acts[3:])
     # Without a fixed offset the medoids keep their own target offsets.
-    kept = run_stage(library, {"medoids": medoids}, {"profile": "robot"})["actions"]
+    kept = run_stage(library, {"medoids": medoids}, {"profile": "robot", "robot_pre_offset": None})["actions"]
     np.testing.assert_array_equal(kept.iloc[3:][TARGET_OFFSET].to_numpy(float), medoids[TARGET_OFFSET].to_numpy(float))
 
 
@@ -196,10 +199,9 @@ def test_vertical_pre_force_param(medoids):
     assert "VS/TV pre_force: 15 N" in out["files"][library.YAML_PATH].decode()
 
 
-def test_empty_medoids_gives_baselines_only(medoids):
-    out = run_stage(library, {"medoids": medoids.iloc[:0]}, {})
-    assert list(out["actions"]["action"]) == ["VS", "TV", "TA"]
-    assert len(load_yaml(out)) == 3
+def test_empty_medoids_are_refused_not_a_baselines_only_library(medoids):
+    with pytest.raises(StageError, match="no medoids"):
+        run_stage(library, {"medoids": medoids.iloc[:0]}, {})
 
 
 def test_default_export_is_robot_ready(medoids):

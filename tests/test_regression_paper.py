@@ -108,8 +108,11 @@ def test_deterministic_and_bad_rows_excluded(points):
     assert not set(ex["trial_id"]) & set(c1["assignments"]["trial_id"])
 
 
-def test_tiny_input_does_not_raise(points):
-    out = run_stage(cluster_sweep, {"schema_points": points.iloc[:3]}, {})
-    assert out["elbow"].empty
-    c = run_stage(cluster, {"schema_points": points.iloc[:3], "elbow": out["elbow"]}, {})
-    assert c["medoids"].empty and c["assignments"].empty
+def test_tiny_input_is_an_error_naming_the_count(points):
+    """Too few points for the sweep give no library worth the name: an error, never an empty elbow that a
+    baselines-only library would be built from."""
+    from pipeline.stage import StageError
+    with pytest.raises(StageError, match="needs at least 5 clusterable schema points; there are 3"):
+        run_stage(cluster_sweep, {"schema_points": points.iloc[:3]}, {})
+    with pytest.raises(StageError, match="k = 4 needs more than 4 clusterable schema points; there are 3"):
+        run_stage(cluster, {"schema_points": points.iloc[:3], "elbow": points.iloc[:0]}, {"k": 4})

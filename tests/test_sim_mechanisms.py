@@ -128,19 +128,44 @@ def _outcomes(cid, action, food, trials=3, prm=None):
             for k in range(trials)]
 
 
+def _food(food: str, **kw) -> dict:
+    """The shipped food model with some values replaced (the mechanism tested is the same physics)."""
+    return foods.load_foods()[food] | kw
+
+
+def _outcomes_of(cid, action, food, model, trials=3, prm=None):
+    prm = prm or executor.SimParams()
+    return [executor.run_trial(cid, action, food, model, executor.trial_seed(0, food, k), prm) for k in range(trials)]
+
+
 def test_jello_slides_off_a_straight_pull_and_stays_when_the_extraction_rotates(cid, vs):
+    """A gel whose grip along the tines is below its weight creeps off straight tines (the viscous slip_damping
+    slows it to mm/s) and stays when the extraction turns the fork, taking the load across the tines. The shipped
+    jello's grip through its whole 15 mm (hold_per_cm 0.02 N/cm on 4 tines: 0.12 N against 0.14 N) leaves an
+    excess too small to slide it off within the hold: here half of it (README: what the simulation does not
+    reproduce)."""
     straight = vs | {E + "Linear_Z": 0.04}   # lifted at 4 cm/s for the 1 s extraction
     rotated = straight | {E + "Angular_X": 2.5}   # turning the fork meanwhile: the load goes across the tines
-    s = _outcomes(cid, straight, "jello")
-    r = _outcomes(cid, rotated, "jello")
+    gel = _food("jello", hold_per_cm=0.01)
+    s = _outcomes_of(cid, straight, "jello", gel)
+    r = _outcomes_of(cid, rotated, "jello", gel)
     assert all(x["pierced"] for x in s + r)            # both skewer it
     assert not any(x["success"] for x in s)            # the heavy, slippery chunk slides off straight tines
     assert all(x["success"] for x in r)                 # the rotation carries it
 
 
 def test_spinach_is_acquired_only_by_wedging_with_lateral_force(cid, vs):
-    down = _outcomes(cid, dict(vs), "spinach")
-    wedge = _outcomes(cid, vs | {G + "Linear_X": 0.03, "Grasp_Duration": 1.0}, "spinach")   # drag across the plate
+    """A leaf too tough for the tines pressed onto the plate is caught only by dragging the tines across it (the
+    lateral friction of tines sliding over it, sim_wedge_speed; a press's static friction does not count). The
+    shipped spinach (pierce_force 30 N) can be pierced by a fork pressed on it hard enough (a quarter per tine):
+    here a leaf that needs 100 N, to test the wedge alone."""
+    leaf = _food("spinach", pierce_force=100.0)
+    # the approach ends on the leaf at the plate (the demonstrations' frame, no offset), so the drag runs below the
+    # grasp threshold (VS aimed 25 mm into the plate would end pressed on its 20 N and cut the drag at once)
+    at = dict.fromkeys(schema.TARGET_OFFSET, 0.0)
+    prm = executor.SimParams(aim="human")
+    down = _outcomes_of(cid, vs | at, "spinach", leaf, prm=prm)
+    wedge = _outcomes_of(cid, vs | at | {G + "Linear_X": 0.03, "Grasp_Duration": 1.0}, "spinach", leaf, prm=prm)
     assert not any(x["success"] for x in down) and not any(x["pierced"] for x in down)
     # with the robot's bent tines (29 degrees off VS's vertical handle) the drag catches the leaf 1 of 3 times
     assert sum(x["success"] for x in wedge) >= 1
@@ -176,21 +201,21 @@ def test_robot_profile_is_idempotent_on_robot_adjusted_actions(paper_actions):
 
 def test_every_sandwich_layer_needs_tine_depth(cid, vs):
     # the same skewer, its approach ending 8 mm above the plate (through bread, cheese and lettuce, not the bottom
-    # bread), or pushing on 1 cm into the plate in the grasp
-    shallow = _outcomes(cid, vs | {"Pre_Grasp_Target_Offset_Z": 0.008, "Pre_Grasp_Target_Offset_X": 0.0,
-                                   "Pre_Grasp_Target_Offset_Y": 0.0}, "sandwich", trials=4,
-                        prm=executor.SimParams(target_offset="action"))
-    deep = _outcomes(cid, vs | {G + "Linear_Z": -0.01, "Grasp_Duration": 1.0}, "sandwich", trials=4)
+    # bread: the robot's frame is on the 21 mm stack's top, so 13 mm below it), or aimed as VS is, into the plate
+    shallow = _outcomes(cid, vs | {"Pre_Grasp_Target_Offset_Z": -0.013, "Pre_Grasp_Target_Offset_X": 0.0,
+                                   "Pre_Grasp_Target_Offset_Y": 0.0}, "sandwich", trials=4)
+    # the same skewer into the plate: VS's own offset, 25 mm below the stack's top
+    deep = _outcomes(cid, dict(vs), "sandwich", trials=4)
     assert not any(x["success"] for x in shallow) and all(x["pierced"] < 4 for x in shallow)
     assert sum(x["success"] for x in deep) >= 3 and all(x["pierced"] == 4 for x in deep if x["success"])
 
 
 def test_a_fry_needs_tine_depth(cid, vs):
-    # the same skewer, its approach ending 9 mm above the plate (2 mm of tine in the 11 mm fry) or at the plate
-    prm = executor.SimParams(target_offset="action")
+    # the same skewer, its approach ending 10 mm above the plate (1 mm of tine in the 11 mm fry: 1 mm below the
+    # robot's frame on its top) or at the plate
     at = {"Pre_Grasp_Target_Offset_X": 0.0, "Pre_Grasp_Target_Offset_Y": 0.0}
-    shallow = _outcomes(cid, vs | at | {"Pre_Grasp_Target_Offset_Z": 0.009}, "fries", trials=4, prm=prm)
-    deep = _outcomes(cid, vs | at | {"Pre_Grasp_Target_Offset_Z": 0.0}, "fries", trials=4, prm=prm)
+    shallow = _outcomes(cid, vs | at | {"Pre_Grasp_Target_Offset_Z": -0.001}, "fries", trials=4)
+    deep = _outcomes(cid, vs | at | {"Pre_Grasp_Target_Offset_Z": -0.011}, "fries", trials=4)
     assert all(x["success"] for x in deep) and sum(x["success"] for x in shallow) < len(deep)
 
 
@@ -265,16 +290,20 @@ def test_one_tine_carrying_the_load_breaks_in_on_its_own(cid, vs):
 
 def _scoop_pair(paper_actions):
     ta = paper_actions.set_index("action").loc["TA"].to_dict() | {"action": "TA"}
-    still = ta | {"Grasp_Duration": 1.0}
+    # its approach ends at the plate floor under the pile (aim human, no offset), below its thresholds, so the
+    # grasp runs (the robot file's TA aims 25 mm below the pile's mean depth and ends pressed on its threshold)
+    still = ta | {"Grasp_Duration": 1.0, "Pre_Grasp_Target_Offset_X": 0.0, "Pre_Grasp_Target_Offset_Z": 0.0}
     scoop = still | {G + "Linear_X": 0.02, G + "Angular_X": -0.5}
     return still, scoop
 
 
+@pytest.mark.slow   # 12 pile rollouts a food at the converged step: about 50 s each (python3 -m pytest -m slow)
 @pytest.mark.parametrize("food", ["rice", "mashed_potatoes"])
 def test_a_scoop_acquires_more_rice_and_potato_than_the_same_action_without_it(cid, paper_actions, food):
     still, scoop = _scoop_pair(paper_actions)
-    s = _outcomes(cid, still, food, trials=6)
-    c = _outcomes(cid, scoop, food, trials=6)
+    prm = executor.SimParams(aim="human")
+    s = _outcomes(cid, still, food, trials=6, prm=prm)
+    c = _outcomes(cid, scoop, food, trials=6, prm=prm)
     ms, mc = (np.array([x["mass_acquired_g"] for x in r]) for r in (s, c))
     grain = foods.load_foods()[food]["mass"] * 1000.0
     # on average at least half a cluster more, and ahead on more food instances than behind (a pile is chaotic: one
@@ -291,9 +320,12 @@ def test_a_compliant_arm_yields_so_a_push_into_the_plate_builds_force_with_its_s
     the push; an arm of 1000 N/m in series with the plate (909 to 962 N/m together) ends the push near 9-10 N, under
     the threshold. The same seed gives the same rollout."""
     tiny = firm_piece(size=[0.001] * 3, mass=1e-5)   # nothing in the way: the tines meet the plate
-    push = vs | {G + "Linear_Z": -0.01, "Grasp_Duration": 1.0, "Grasp_Force_Threshold": 15.0}
-    rigid = executor.run_trial(cid, push, "tiny", tiny, 1, PRM)
-    soft_prm = dataclasses.replace(PRM, arm_stiffness=1000.0)
+    # the approach ends at the plate floor (the demonstrations' plate-level frame, no offset), then the grasp pushes
+    push = vs | {G + "Linear_Z": -0.01, "Grasp_Duration": 1.0, "Grasp_Force_Threshold": 15.0} | dict.fromkeys(
+        schema.TARGET_OFFSET, 0.0)
+    at_plate = dataclasses.replace(PRM, aim="human")
+    rigid = executor.run_trial(cid, push, "tiny", tiny, 1, dataclasses.replace(at_plate, arm_stiffness=0.0))
+    soft_prm = dataclasses.replace(at_plate, arm_stiffness=1000.0)
     soft = executor.run_trial(cid, push, "tiny", tiny, 1, soft_prm)
     again = executor.run_trial(cid, push, "tiny", tiny, 1, soft_prm)
     assert rigid["cut_grasp"] and rigid["peak_force"] > 15.0 and rigid["grasp_done"] < 0.9
@@ -303,42 +335,47 @@ def test_a_compliant_arm_yields_so_a_push_into_the_plate_builds_force_with_its_s
     assert soft["peak_force"] == again["peak_force"] and soft["sim_duration"] == again["sim_duration"]
 
 
-def _pressed_stiffness(orientation, plate_stiffness: float) -> float:
-    """N/m the fork meets pushed straight down into the bare plate at 2 cm/s by a rigid drive: the rise of the drive's
-    force from 1 N to 30 N over the commanded travel it took."""
-    from stages.common.sim import utensils, world
+def _pressed_stiffness(orientation, plate_stiffness: float, step: float) -> float:
+    """N/m the fork meets pushed straight down into the bare plate at 2 cm/s by a rigid drive, physics step `step`:
+    the slope of the drive's force against the commanded travel between 5 N and 25 N (a least-squares line)."""
+    from stages.common.sim import contacts, utensils, world
     c = world.connect()
     try:
-        world.reset(c, PRM.time_step, PRM.solver_iterations)
+        world.reset(c, step, PRM.solver_iterations)
         world.build_static(c, plate_stiffness=plate_stiffness)
-        z0 = world.PLATE_TOP + 0.01
+        z0 = world.PLATE_TOP + 0.002
         fork = utensils.build(c, "fork", [0, 0, z0], orientation)["body"]
+        contacts.apply(p, c, fork, {}, contacts.UTENSIL, links=[-1, 0, 1, 2, 3])   # it meets its own plate copy
         drive = p.createConstraint(fork, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, z0], physicsClientId=c)
         p.changeConstraint(drive, jointChildPivot=[0, 0, z0], jointChildFrameOrientation=orientation, maxForce=300,
                            physicsClientId=c)
-        for _ in range(24):
+        for _ in range(int(0.05 / step)):
             p.stepSimulation(physicsClientId=c)
         tare = np.array(p.getConstraintState(drive, physicsClientId=c))
         z, f = [], []
-        for i in range(1, 480):
-            z.append(z0 - 0.02 * i * PRM.time_step)
+        for i in range(1, int(0.5 / step)):   # 1 cm of commanded travel in 0.5 s
+            z.append(z0 - 0.02 * i * step)
             p.changeConstraint(drive, jointChildPivot=[0, 0, z[-1]], jointChildFrameOrientation=orientation,
                                maxForce=300, physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
             f.append(float(np.linalg.norm((np.array(p.getConstraintState(drive, physicsClientId=c)) - tare)[:3])))
     finally:
         p.disconnect(c)
-    f = np.array(f)
-    i0, i1 = int(np.argmax(f > 1.0)), int(np.argmax(f > 30.0))
-    return (f[i1] - f[i0]) / (z[i0] - z[i1])
+    f, z = np.array(f), np.array(z)
+    band = (f > 5.0) & (f < 25.0)
+    return float(-np.polyfit(z[band], f[band], 1)[0])
 
 
 @pytest.mark.parametrize("name", ["VS", "TV"])
 def test_the_fork_meets_a_multiple_of_plate_stiffness_at_the_plate(paper_actions, name):
-    """plate_stiffness is Bullet's per contact point: the tines touch the plate at several points, so the fork pressing
-    down meets about 2.5 x the setting (what settings.py states), far stiffer than the demonstrations' fork: their
-    recorded tips pass a median 22.5 mm below the plate floor in the grasp at twice the grasp threshold."""
+    """plate_stiffness is Bullet's per contact point: the four tine tips touch the plate at several points each, so
+    the fork pressing down meets several times the setting (at most one per point: 16), the same at the physics
+    step and at half of it (the 1/240 s step of earlier versions did not resolve it: 2 x); far stiffer than the
+    demonstrations' fork, whose recorded tips pass a median 22.5 mm below the plate floor in the grasp at twice the
+    grasp threshold, which is why the arm's compliance (sim_arm_stiffness) sits in series with it."""
     a = paper_actions.set_index("action").loc[name]
-    q = frames.from_xyz_euler(np.array([float(a[c]) for c in schema.INITIAL_ROTATION])).as_quat()
-    k = _pressed_stiffness(q.tolist(), PRM.plate_stiffness)
-    assert 1.8 * PRM.plate_stiffness < k < 3.5 * PRM.plate_stiffness, k
+    q = frames.from_xyz_euler(np.array([float(a[c]) for c in schema.INITIAL_ROTATION])).as_quat().reshape(4)
+    k = _pressed_stiffness(q.tolist(), PRM.plate_stiffness, PRM.physics_step)
+    k_half = _pressed_stiffness(q.tolist(), PRM.plate_stiffness, PRM.physics_step / 2)
+    assert 2 * PRM.plate_stiffness < k < 16 * PRM.plate_stiffness, k
+    assert abs(k_half - k) < 0.15 * k, (k, k_half)

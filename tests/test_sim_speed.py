@@ -57,10 +57,9 @@ def _approach_steps(monkeypatch) -> list[int]:
 
 
 def test_a_settled_pile_skips_the_free_approach_and_the_old_spin_bound_skips_nothing(acts, monkeypatch):
-    """A settled pile's grains keep turning at a few mrad/s (their surface moves far below skip_still): with the
-    default skip_spin the free-space approach is skipped; with the old bound (0.001 rad/s) a pile never counts as
-    still, so the rollout is exactly the one that simulates every approach step. Rice (grains turning at ~0.002
-    rad/s) and mashed potato (~0.007 rad/s, under the default 0.01) both."""
+    """A settled pile's grains keep turning at up to 0.02 rad/s (their surface moves far below skip_still): with the
+    default skip_spin (0.03) the free-space approach is skipped; with a bound of 0.001 rad/s a pile never counts as
+    still, so the rollout is exactly the one that simulates every approach step. Rice and mashed potato both."""
     steps = _approach_steps(monkeypatch)
     for food in ("rice", "mashed_potatoes"):
         fast = _rows(food, acts["VS"])

@@ -126,7 +126,8 @@ def test_small_grid_end_to_end(acts):
     # the in-food paragraph: how far the library's grasp moves the fork down, and the plate the fork meets
     a1 = sub.set_index("action").loc["A1"]
     down = -1000.0 * float(a1["Grasp_In_Food_Twist_Linear_Z"]) * float(a1["Grasp_Duration"])
-    assert f"command the fork a median {down:.0f} mm down".encode() in page and b"(about 25 kN/m" in page, down
+    assert f"command the fork a median {down:.0f} mm down".encode() in page, down
+    assert b"The arm yields with sim_arm_stiffness = 2000 N/m" in page   # the fitted compliance, in series
 
 
 def test_bad_action_row_is_excluded(acts):
@@ -169,7 +170,8 @@ def test_best_foods_lists_every_food_at_the_best_rate_and_findings_have_nine_row
     f = out["validation_findings"].set_index("finding")
     assert list(f.index) == list(range(1, 10)) and set(f["reproduced"]) <= {"yes", "no", "n/a"}
     assert f.loc[5, "reproduced"] == "no"                    # only jello observed, and VS is 0 there: spinach missing
-    assert f.loc[5, "basis"] == "calibrated on" and f.loc[2, "basis"] == "prediction"
+    # no outcome is an input by default: every finding is a prediction
+    assert f.loc[5, "basis"] == "prediction" and f.loc[2, "basis"] == "prediction"
 
 
 def test_contact_trace_layout(acts):
@@ -261,16 +263,16 @@ def test_sim_settings_load_no_pybullet():
 def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     """The limits section is read from the food models and the actions: a round piece's friction angle on the plate
     against the library's approach angles, a continuous food whose one cluster already makes a success, and the
-    leaf's wedge rule."""
+    leaf's wedge and pierce rules."""
     from stages.common import schema
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
     page = report_validation._limits(fm, acts, _params(report_validation))
     lib = acts[acts["kind"] != "baseline"]
     xyz = lib[schema.INITIAL_TRANSLATION].to_numpy(float)
     off = np.degrees(np.arctan2(np.hypot(xyz[:, 0], xyz[:, 1]), xyz[:, 2]))
-    grape_angle = np.degrees(np.arctan(0.5 * 0.5))   # the grape's friction 0.5 x the plate's 0.5
-    assert "grape: a round piece is pushed away, not pierced, by an approach more than 14 degrees" in page
-    assert f"{int((off > grape_angle).sum())} of the {len(lib)} library actions approach at a steeper" in page
+    grape_angle = np.degrees(np.arctan(0.5))   # the grape-plate pair's friction, 0.5, as Bullet now applies it
+    assert "grape: a round piece pushed through its plate contact slides once the push is more than 27 degrees" in page
+    assert f"{int((off > grape_angle).sum())} of the {len(lib)} library actions start at a steeper" in page
     assert "mashed_potatoes: one cluster (240 mg) already reaches the 200 mg" in page
     assert "rice: one cluster" not in page and "noodles: one cluster" not in page   # 40 mg clusters; a real noodle
     assert "spinach: the leaf is caught" in page and page.count("<li>") == 5   # donut, grape, potato, spinach, the rest

@@ -25,16 +25,18 @@ EXTRA_THRESHOLDS = ["Pre_Grasp_Torque_Threshold", "Extraction_Force_Threshold", 
 # cluster_size: how many demonstrations the medoid stands for (NaN for baselines); coverage_by_k drops small ones first.
 ACTION_COLUMNS = ["action", "kind", "source_trial_id", "utensil", "cluster_size"] + SCHEMA_COLUMNS + EXTRA_THRESHOLDS
 
-# The three baseline skewers as in ada_feeding's acquisition_library.yaml (quaternions w, x, y, z).
+# The three baseline skewers as in ada_feeding's acquisition_library.yaml (quaternions w, x, y, z), with its
+# pre_offsets (the target below the food frame's origin, which the robot puts at the mask's mean depth).
 # Their thresholds (grasp force 15 N, grasp torque 4, approach / extraction torque 4, extraction force 50) are the
 # robot file's.
 BASELINES = [
     {"action": "VS", "name": "vertical skewer", "pre_pos": [0.0, 0.0, 1.0],
-     "pre_quat": [0.0, 0.7071068, -0.7071068, 0.0], "vertical": True},
+     "pre_quat": [0.0, 0.7071068, -0.7071068, 0.0], "pre_offset": [0.0, 0.0, -0.025], "vertical": True},
     {"action": "TV", "name": "tines vertical", "pre_pos": [0.0, 0.0, 1.0],
-     "pre_quat": [-0.174941, 0.6851245, 0.6851245, -0.174941], "vertical": True},
+     "pre_quat": [-0.174941, 0.6851245, 0.6851245, -0.174941], "pre_offset": [0.0, 0.0, -0.04], "vertical": True},
     {"action": "TA", "name": "tilted angle", "pre_pos": [-0.4949747468305832, 0.0, 0.6363961030678928],
-     "pre_quat": [0.1379497, 0.6935199, 0.6935199, 0.1379497], "vertical": False},
+     "pre_quat": [0.1379497, 0.6935199, 0.6935199, 0.1379497], "pre_offset": [-0.01, 0.0, -0.025],
+     "vertical": False},
 ]
 BASELINE_GRASP_FORCE = 15.0
 BASELINE_GRASP_TORQUE = 4.0
@@ -76,6 +78,8 @@ def apply_profile(actions: pd.DataFrame, p) -> pd.DataFrame:
     w = a.loc[med, GRASP_ANGULAR].to_numpy(float)
     total_deg = np.degrees(np.abs(w) * a.loc[med, "Grasp_Duration"].to_numpy(float)[:, None])
     a.loc[med, GRASP_ANGULAR] = np.where(total_deg <= float(p["robot_min_rotation_deg"]), 0.0, w)
+    # the authors' fixed pre_offset for every medoid (a demonstration's offset describes its own food frame; the
+    # robot's frame sits at the mask's mean depth); None keeps the demonstrated offsets
     if p.get("robot_pre_offset") is not None:
         a.loc[med, TARGET_OFFSET] = np.asarray(p["robot_pre_offset"], dtype=float)[None, :].repeat(med.sum(), 0)
     return a

@@ -5,9 +5,13 @@ foods: food models from foods.toml, built as rigid pieces, layers or particle cl
 executor: runs one schema action on one food with the schema's semantics and judges it by the paper's criteria.
   Entry points: build_scene (the world with one seeded food instance, as a rollout starts: e.g. to render a camera
   image before acting), settled_pile (a particle food's pile), trial_seed, run_trial, run_food.
+contacts: the contact pairs (tine-food, food-plate, food-food, tine-plate) and the per-body values that make Bullet's
+  combination rules give exactly them.  perception: the robot stack's food frame from a top-down depth image.
+force_fit: the arm's compliance fitted to the demonstrations' recorded forces (no outcome used).
 paper: the paper's Experiment 1 findings as checks, and its Cluster IDs for its medoids.
-foods.toml holds the hand-set food models, calibration.toml the factors stages/calibrate.py fitted to the baseline
-outcomes of observed_baselines_corl23.csv (applied by load_foods).
+foods.toml holds the hand-set food models; stages/calibrate.py --write puts factors fitted to the baseline outcomes
+of observed_baselines_corl23.csv in calibration.toml, which food_models applies only when asked
+(outcome_calibration).
 settings: SimParams, the simulator's settings, declared once; they are the pipeline's shared values sim_* and
   robot_* (stages/__init__.py SHARED). The package imports none of its modules at import, so reading settings loads no pybullet.
 """

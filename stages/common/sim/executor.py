@@ -1,8 +1,8 @@
 """Execute one schema action on one food in PyBullet and judge it by the paper's criteria.
 
 Semantics are stages.common.schema's: the utensil starts at the initial transform in the food frame, moves in a
-straight line at constant orientation toward the target (the food origin, or origin + the action's target offset
-with target_offset="action"), then the grasp twist and
+straight line at constant orientation toward the target (the food frame's origin plus the action's pre_offset; the
+food frame is the robot stack's, perceived from a top-down depth image: perception.py), then the grasp twist and
 the extraction twist are applied from the pose where the previous phase ended (schema.apply_twist: linear in the
 approach frame, angular XYZ-Euler rates in the utensil frame), then the utensil holds still and the food is judged.
 
@@ -33,7 +33,7 @@ from stages.common.sim._pb import p
 
 from stages.common import frames, schema
 from stages.common.sim import foods as foods_mod
-from stages.common.sim import utensils, world
+from stages.common.sim import contacts, perception, utensils, world
 # SimParams and the robot profile are declared once, in settings (the pipeline's shared values sim_* and robot_*).
 from stages.common.sim.settings import SimParams, params_from  # noqa: F401  (re-exported: executor.SimParams)
 
@@ -108,12 +108,15 @@ class _Trial:
         self.peak_force = 0.0
         self.peak_torque = 0.0
         self.peak_plate = 0.0
+        self.peak_axial = 0.0                # largest filtered axial tip force of one tine (what pierces), N
+        self.peak_lateral = 0.0              # largest filtered lateral tine force on a piece (what wedges), N
         self.tare = np.zeros(6)
         self.w = np.zeros(6)                 # filtered F/T reading
         self.alpha = prm.time_step / (prm.ft_filter + prm.time_step) if prm.ft_filter > 0 else 1.0
         self.axial: dict[int, dict] = {}     # filtered axial tip force of each tine (link -> N), per body
         self.lateral: dict[int, float] = {}
         self.drive = None
+        self.last_target = None              # the drive's target at the end of the last control step (substeps)
         self.arm_yield = np.zeros(3)         # the arm's deflection at the tip (m, world), arm_stiffness > 0
         self.t = 0.0
         self.max_lifted = 0.0
@@ -131,11 +134,16 @@ class _Trial:
         self.cmd = (T[:3, 3], list(q))
         self._drive()
 
-    def _drive(self):
-        """The drive's target: the commanded pose, its tip moved by the arm's yield (arm_stiffness > 0)."""
+    def _target(self):
         pos, q = self.cmd
-        if self.prm.arm_stiffness > 0:
-            pos = pos + self.arm_yield
+        return (pos + self.arm_yield if self.prm.arm_stiffness > 0 else np.asarray(pos, dtype=float)), q
+
+    def _drive(self):
+        """The drive's target: the commanded pose, its tip moved by the arm's yield (arm_stiffness > 0). With
+        substeps the target is reached in shares within the next control step (physics)."""
+        pos, q = self._target()
+        if max(1, int(self.prm.substeps)) > 1 and self.last_target is not None:
+            return
         p.changeConstraint(self.drive, jointChildPivot=pos.tolist(), jointChildFrameOrientation=q,
                            maxForce=self.prm.drive_force, physicsClientId=self.cid)
 
@@ -150,11 +158,28 @@ class _Trial:
             self.arm_yield += b * (-self.w[:3] / k - self.arm_yield)
             self._drive()
 
+    def physics(self) -> np.ndarray:
+        """One control step of physics: `substeps` steps, the drive's target moved a share each from where it was
+        (a robot's controller interpolates too); returns the drive's mean wrench over them (the sensor averages)."""
+        cid, n = self.cid, max(1, int(self.prm.substeps))
+        if n == 1:
+            p.stepSimulation(physicsClientId=cid)
+            return np.array(p.getConstraintState(self.drive, physicsClientId=cid))
+        pos, q = self._target()
+        last = self.last_target if self.last_target is not None else pos
+        acc = np.zeros(6)
+        for i in range(1, n + 1):
+            p.changeConstraint(self.drive, jointChildPivot=(last + (pos - last) * (i / n)).tolist(),
+                               jointChildFrameOrientation=q, maxForce=self.prm.drive_force, physicsClientId=cid)
+            p.stepSimulation(physicsClientId=cid)
+            acc += p.getConstraintState(self.drive, physicsClientId=cid)
+        self.last_target = pos
+        return acc / n
+
     def step(self):
         cid = self.cid
-        p.stepSimulation(physicsClientId=cid)
+        w = self.physics() - self.tare
         self.t += self.prm.time_step
-        w = np.array(p.getConstraintState(self.drive, physicsClientId=cid)) - self.tare
         self.w += self.alpha * (w - self.w)
         wf, wt = self.w[:3], self.w[3:]
         f, tq = math.sqrt(wf.dot(wf)), math.sqrt(wt.dot(wt))   # = np.linalg.norm, without its overhead
@@ -181,6 +206,8 @@ class _Trial:
             filt = self._filter_tines(b, per_body.get(b, []))
             if b in self.grips:
                 continue
+            self.peak_axial = max(self.peak_axial, max(filt.values(), default=0.0))
+            self.peak_lateral = max(self.peak_lateral, self.lateral[b])
             body = self.by_id[b]
             if body.sheet:
                 if self.lateral[b] >= body.wedge_force:
@@ -219,10 +246,22 @@ class _Trial:
                 tip = float((np.array(c[5]) - pf) @ axis) >= -self.prm.tip_zone
                 head_on = abs(float(n @ axis)) >= self._cos_cone
                 ax = abs(float((fn * n + lat) @ axis)) if tip and head_on else 0.0
-                per_body.setdefault(b, []).append((link, ax, float(np.linalg.norm(lat - (lat @ n) * n)),
-                                                   max(0.0, -float(c[8])) if ax > 0 else 0.0))
+                fric = float(np.linalg.norm(lat - (lat @ n) * n))
+                if self.by_id[b].sheet and not self._sliding(b, np.array(c[5]), pf, n):
+                    fric = 0.0   # a leaf is wedged by tines dragged across it, not by friction of a press
+                per_body.setdefault(b, []).append((link, ax, fric, max(0.0, -float(c[8])) if ax > 0 else 0.0))
         self.peak_plate = max(self.peak_plate, plate_force)
         return per_body
+
+    def _sliding(self, b, point, pf, n) -> bool:
+        """Whether the tine slides across the body at a contact point (relative tangential speed >= wedge_speed):
+        the lateral force that wedges a leaf is the friction of tines dragged across it; pressing it into the plate
+        makes friction too (the solver's static friction), which must not catch it."""
+        (vf, wf), (vb, wb) = (p.getBaseVelocity(x, physicsClientId=self.cid) for x in (self.fork, b))
+        pb = np.array(p.getBasePositionAndOrientation(b, physicsClientId=self.cid)[0])
+        v = (np.array(vf) + np.cross(wf, point - pf)) - (np.array(vb) + np.cross(wb, point - pb))
+        vt = v - (v @ n) * n
+        return float(vt @ vt) >= self.prm.wedge_speed ** 2
 
     def _filter_tines(self, b, cs) -> dict:
         """Each tine breaks in on its own share of the axial force, against pierce_force / 4. The share follows
@@ -308,6 +347,7 @@ class _Trial:
             rel_p, rel_q = self._relative(b, pf_t, qf)   # slip: re-anchor where the piece now is
             p.changeConstraint(g["c"], jointChildPivot=rel_p, jointChildFrameOrientation=rel_q,
                                physicsClientId=cid)
+            g["slipped"] = not regained   # a slipping grip is not at rest (at_rest), however slow the slide
         axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
         fn = math.sqrt(f.dot(f))
         cap = axial
@@ -404,6 +444,11 @@ class _Trial:
                                                    for s in self.static):
                 continue
             return False
+        slipping = [g for g in self.grips.values() if g.get("slipped")]
+        for g in slipping:   # it slid since the last check: a gel creeping down the tines below rest_speed
+            g["slipped"] = False
+        if slipping:
+            return False
         for b, g in self.grips.items():
             if not self._steady(("grip", b), p.getConstraintState(g["c"], physicsClientId=cid), g["cap"]):
                 return False
@@ -471,6 +516,7 @@ def _free_steps(tr: _Trial, approach: np.ndarray, line: np.ndarray, fr: np.ndarr
     p.resetBasePositionAndOrientation(fork, T[:3, 3].tolist(), q.tolist(), physicsClientId=cid)
     v = line * (fr[free] - fr[free - 1]) / dt
     p.resetBaseVelocity(fork, v.tolist(), [0.0, 0.0, 0.0], physicsClientId=cid)
+    tr.last_target = None   # moved, not driven there: no interpolation from where the drive was
     tr.command(T, q)
     tr.t += free * dt
     return free
@@ -483,7 +529,7 @@ def build_scene(cid: int, food_name: str, model: dict, seed: int, prm: SimParams
     Returns (static bodies, Food, T_world_food: the annotated food frame, perturbation). Entry point for anything
     that needs the scene of a rollout without running it (e.g. rendering a camera image before acting); particle
     foods need their settled pile (settled_pile)."""
-    world.reset(cid, prm.time_step, prm.solver_iterations)
+    world.reset(cid, prm.physics_step, prm.solver_iterations)
     static = world.build_static(cid, visual=visual, plate_stiffness=prm.plate_stiffness)
     particles = model["form"] == "particles"
     if particles and settled is None:
@@ -491,11 +537,23 @@ def build_scene(cid: int, food_name: str, model: dict, seed: int, prm: SimParams
     rng = np.random.default_rng(stable_seed(seed))
     pert = sample_perturbation(rng, prm, particles)
     food = foods_mod.build_food(cid, food_name, model, (pert["piece_dx"], pert["piece_dy"], pert["piece_yaw"]),
-                                pert["size_scale"], pert["friction_scale"], settled=settled, visual=visual)
-    # the annotated food frame: centre of the footprint on the plate floor, +Z up, X along the major axis
-    yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
-    T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"], pert["piece_dy"] + pert["frame_dy"],
-                                           world.PLATE_TOP], frames.z_rotation(yaw_f))[0]
+                                pert["size_scale"], pert["friction_scale"], settled=settled, visual=visual,
+                                plate_stiffness=prm.plate_stiffness)
+    world.apply_contacts(cid, static, food.contact)
+    if prm.aim == "robot":
+        # the robot's food frame, from a depth image taken before acting; frame_* is the perception's error
+        origin, yaw = perception.frame_from_mask(perception.food_mask(cid, [b.id for b in food.bodies],
+                                                                             contacts.FOOD))
+        T_world_food = frames.make_transforms(origin + [pert["frame_dx"], pert["frame_dy"], 0.0],
+                                              frames.z_rotation(yaw + pert["frame_dyaw"]))[0]
+    elif prm.aim in ("plate", "human"):
+        # the annotated food frame: centre of the footprint on the plate floor, +Z up, X along the major axis
+        yaw_f = (0.0 if particles else pert["piece_yaw"]) + pert["frame_dyaw"]
+        T_world_food = frames.make_transforms([pert["piece_dx"] + pert["frame_dx"],
+                                               pert["piece_dy"] + pert["frame_dy"], world.PLATE_TOP],
+                                              frames.z_rotation(yaw_f))[0]
+    else:
+        raise ValueError(f"unknown aim {prm.aim!r}")
     return static, food, T_world_food, pert
 
 
@@ -511,13 +569,15 @@ class _Rollout:
         init = self.vec(schema.INITIAL_TRANSLATION)
         self.T_start = self.T_world_food @ frames.make_transforms(
             init, frames.from_xyz_euler(self.vec(schema.INITIAL_ROTATION)))[0]
-        offset = np.nan_to_num(self.vec(schema.TARGET_OFFSET)) if prm.target_offset == "action" else np.zeros(3)
+        offset = np.nan_to_num(self.vec(schema.TARGET_OFFSET)) if prm.aim != "plate" else np.zeros(3)
         self.target = frames.apply(self.T_world_food, offset[None])[0]
         self.T_world_approach = self.T_world_food @ frames.make_transforms(np.zeros(3), frames.z_rotation(
             schema.approach_angle(init)))[0]
         T_start = self.T_start
         ut = utensils.build(cid, str(action.get("utensil", "fork") or "fork"), T_start[:3, 3].tolist(),
                             frames.rotation_of(T_start).as_quat().tolist(), visual=render_frames)
+        contacts.apply(p, cid, ut["body"], self.food.contact["utensil"], contacts.UTENSIL,
+                       links=[-1, *ut["tines"]])
         tr = self.tr = _Trial(cid, self.food, ut, prm, self.static)
         tr.drive = p.createConstraint(tr.fork, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
                                       T_start[:3, 3].tolist(), physicsClientId=cid)
@@ -528,6 +588,7 @@ class _Rollout:
         self.frames: list = []
         self.cut: dict[str, bool] = {}      # phase -> ended on a force/torque threshold
         self.done: dict[str, float] = {}    # phase -> fraction of its commanded motion that ran
+        self.phase_peak: dict[str, float] = {}   # phase -> peak F/T force (N) while it ran
         self.T_cur = T_start
 
     def vec(self, cols) -> np.ndarray:
@@ -545,10 +606,10 @@ class _Rollout:
         n_settle = max(1, int(round(self.prm.settle_time / dt)))
         tare = []
         for k in range(n_settle):
-            p.stepSimulation(physicsClientId=self.cid)
+            w = tr.physics()
             tr.t += dt
             if k >= n_settle - 5:
-                tare.append(p.getConstraintState(tr.drive, physicsClientId=self.cid))
+                tare.append(w)
         tr.tare = np.mean(tare, axis=0)
         self.snap("start")
 
@@ -562,6 +623,7 @@ class _Rollout:
             self.tr.command(T, q)
             self.T_cur = T
             f, tq = self.tr.step()
+            self.phase_peak[name] = max(self.phase_peak.get(name, 0.0), f)
             done += 1
             if f > fmax or tq > tmax:
                 self.cut[name] = True
@@ -647,10 +709,12 @@ class _Rollout:
         phases = [k for k in ("approach", "grasp", "extraction") if cut.get(k)]
         out = {"success": bool(success), "failure": failure, "mass_acquired_g": 1000.0 * mass,
                "item_mass_g": 1000.0 * food.item_mass, "peak_force": tr.peak_force, "peak_torque": tr.peak_torque,
-               "peak_plate_force": tr.peak_plate, "threshold_phase": "+".join(phases) if phases else "none",
+               "peak_plate_force": tr.peak_plate, "peak_tine_axial": tr.peak_axial,
+               "peak_tine_lateral": tr.peak_lateral, "threshold_phase": "+".join(phases) if phases else "none",
                "cut_approach": bool(cut.get("approach")), "cut_grasp": bool(cut.get("grasp")),
                "cut_extraction": bool(cut.get("extraction")),
-               "grasp_done": float(self.done.get("grasp", np.nan)), "sim_duration": tr.t, "pierced": len(tr.pierced),
+               "grasp_done": float(self.done.get("grasp", np.nan)),
+               "peak_grasp_force": float(self.phase_peak.get("grasp", np.nan)), "sim_duration": tr.t, "pierced": len(tr.pierced),
                "broken": bool(tr.broken),
                "contact_trace": np.asarray(tr.trace, dtype=float).reshape(-1), **self.pert}
         if self.render:
@@ -677,16 +741,16 @@ def settled_pile(food_name: str, model: dict, prm: SimParams) -> np.ndarray | No
     Cached per process: the same food, model and step always give the same pile, whichever task asks first."""
     if model["form"] != "particles":
         return None
-    key = repr((food_name, sorted(model.items()), prm.time_step, prm.plate_stiffness, prm.particle_settle_time,
+    key = repr((food_name, sorted(model.items()), prm.physics_step, prm.plate_stiffness, prm.particle_settle_time,
                 prm.solver_iterations))
     if key not in _PILES:
         cid = world.connect()
         try:
-            world.reset(cid, prm.time_step, prm.solver_iterations)
-            world.build_static(cid, plate_stiffness=prm.plate_stiffness)
+            world.reset(cid, prm.physics_step, prm.solver_iterations)
+            static = world.build_static(cid, plate_stiffness=prm.plate_stiffness)
             _PILES[key] = foods_mod.settle_particles(
-                cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]), prm.time_step,
-                prm.particle_settle_time)
+                cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]), prm.physics_step,
+                prm.particle_settle_time, static=static, plate_stiffness=prm.plate_stiffness)
         finally:
             p.disconnect(cid)
     return _PILES[key].copy()

@@ -9,20 +9,27 @@ from pathlib import Path
 import numpy as np
 from stages.common.sim._pb import p
 
-from stages.common.sim import world
+from stages.common.sim import contacts, world
 
 FOODS_TOML = Path(__file__).with_name("foods.toml")
-# Fitted factors (stages/calibrate.py) on the hand-set hold strength and pierce force; applied by default.
+# Factors fitted to the baselines' robot outcomes (stages/calibrate.py --write) on the hand-set hold strength and
+# pierce force: an option (food_models.outcome_calibration), never the default, so findings stay predictions.
 CALIBRATION_TOML = Path(__file__).with_name("calibration.toml")
 COLORS = {"piece": [0.9, 0.6, 0.2, 1], "layers": [0.95, 0.85, 0.6, 1], "particles": [0.97, 0.97, 0.9, 1]}
 
 
-def load_foods(path: Path | str = FOODS_TOML, calibration: Path | str | None = CALIBRATION_TOML) -> dict:
-    """The food models: foods.toml, with the calibrated factors applied (calibration=None: the hand-set values).
+def load_foods(path: Path | str = FOODS_TOML, calibration: Path | str | None = None) -> dict:
+    """The food models: foods.toml (calibration: a calibration.toml whose factors to apply, e.g. CALIBRATION_TOML).
     A calibrated food carries {"calibration": {"hold": h, "pierce": p, ...}}."""
     with open(path, "rb") as f:
         foods = tomllib.load(f)
-    if calibration is not None and Path(calibration).is_file():
+    return calibrated(foods, calibration) if calibration is not None else foods
+
+
+def calibrated(foods: dict, calibration: Path | str) -> dict:
+    """The food models with a calibration file's factors applied (a missing file: unchanged)."""
+    foods = dict(foods)
+    if Path(calibration).is_file():
         with open(calibration, "rb") as f:
             cal = tomllib.load(f)
         for name, c in sorted(cal.items()):
@@ -75,6 +82,10 @@ class Food:
     cohesion: list[tuple[int, int, float]] = field(default_factory=list)   # (constraint id, _, strength)
     parts: int = 1
     bond_bodies: list[tuple[int, int]] = field(default_factory=list)   # particles: the two bodies of each bond
+    # contacts.body_values of the scene: what the food's bodies carry, and what the utensil and both plates must
+    # carry for the declared pairs (contacts.pairs) to come out of Bullet's combination rules
+    contact: dict = field(default_factory=dict)
+    pairs: dict = field(default_factory=dict)
 
 
 def inside(points: np.ndarray, b: Body, caught: bool = False, margin: float = 0.0) -> np.ndarray:
@@ -120,14 +131,21 @@ def _shape(cid, shape, half, visual, color):
     return col, vis
 
 
-def _make(cid, shape, half, mass, pos, orn, friction, stiffness, visual, color, rolling=0.003):
+def _make(cid, shape, half, mass, pos, orn, dyn: dict, visual, color):
     col, vis = _shape(cid, shape, half, visual, color)
     bid = p.createMultiBody(mass, col, vis, basePosition=list(pos), baseOrientation=list(orn), physicsClientId=cid)
-    # critically damped contact for the piece's own mass
-    p.changeDynamics(bid, -1, lateralFriction=friction, rollingFriction=rolling, spinningFriction=rolling,
-                     restitution=0.0, contactStiffness=stiffness, contactDamping=2.0 * np.sqrt(stiffness * mass),
-                     physicsClientId=cid)
+    contacts.apply(p, cid, bid, dyn, contacts.FOOD)
     return bid
+
+
+def _reference_mass(m: dict, scale: float) -> float:
+    """The mass of the body whose contacts the pairs' damping is computed for: the piece (a half of a two-part
+    piece), a grain, the bottom layer (the layer on the plate; the others' damping is for its mass too)."""
+    if m["form"] == "particles":
+        return float(m["mass"])
+    if m["form"] == "layers":
+        return float(m["layers"][0]["mass"]) * scale ** 3
+    return float(m["mass"]) * scale ** 3 / (2.0 if int(m.get("parts", 1)) == 2 else 1.0)
 
 
 def _half(shape, size) -> np.ndarray:
@@ -142,8 +160,10 @@ def _half(shape, size) -> np.ndarray:
 
 
 def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction_scale: float,
-               settled: np.ndarray | None = None, visual: bool = False) -> Food:
+               settled: np.ndarray | None = None, visual: bool = False, plate_stiffness: float = 10000.0) -> Food:
     """Build a food at pose (x, y, yaw) on the plate. Sizes scale by `scale` (density kept), friction by friction_scale.
+    Its contact pairs (contacts.pairs) are realised on its bodies; Food.contact holds what the utensil and the two
+    plates must carry (executor.build_scene applies them).
 
     Particle foods are placed at their settled cluster poses (`settled`, (n, 7) xyz + quaternion relative to the
     pile centre), turned and moved with the pile pose.
@@ -151,8 +171,9 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
     x0, y0, yaw = pose
     q_yaw = p.getQuaternionFromEuler([0, 0, yaw])
     R = np.array(p.getMatrixFromQuaternion(q_yaw)).reshape(3, 3)
-    mu = m["friction"] * friction_scale
-    roll = float(m.get("rolling_friction", 0.003))
+    pr = contacts.pairs(m, _reference_mass(m, scale), plate_stiffness, friction_scale)
+    dyn = contacts.body_values(pr)
+    fd = dyn["food"]
     color = COLORS[m["form"]]
     mat = lambda src: dict(pierce_force=src["pierce_force"], hold_per_cm=src["hold_per_cm"],  # noqa: E731
                            lateral_per_cm=src["lateral_per_cm"], slip_damping=float(src.get("slip_damping", 0.0)))
@@ -164,10 +185,11 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
         for k, row in enumerate(settled):
             pos = R @ row[:3] + [x0, y0, 0]
             orn = p.multiplyTransforms([0, 0, 0], q_yaw, [0, 0, 0], row[3:])[1]
-            bid = _make(cid, m["shape"], half, m["mass"], pos, orn, mu, m["stiffness"], visual, color, roll)
+            bid = _make(cid, m["shape"], half, m["mass"], pos, orn, fd, visual, color)
             bodies.append(Body(bid, k, m["shape"], half, m["mass"], **mat(m)))
-        cohesion, pairs = _bond_pile(cid, bodies, settled, half, m)
-        return Food(name, "particles", bodies, float(m["mass"]) * len(bodies), cohesion, bond_bodies=pairs)
+        cohesion, bonds = _bond_pile(cid, bodies, settled, half, m)
+        return Food(name, "particles", bodies, float(m["mass"]) * len(bodies), cohesion, bond_bodies=bonds,
+                    contact=dyn, pairs=pr)
     if m["form"] == "layers":
         z = world.PLATE_TOP
         total = 0.0
@@ -175,12 +197,12 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
             t = layer["thickness"] * scale
             half = np.array([m["size"][0] * scale / 2, m["size"][1] * scale / 2, t / 2])
             mass = layer["mass"] * scale ** 3
-            bid = _make(cid, "box", half, mass, [x0, y0, z + t / 2], q_yaw, mu, m["stiffness"], visual,
-                        [0.95, 0.85 - 0.15 * k, 0.6, 1], roll)
+            bid = _make(cid, "box", half, mass, [x0, y0, z + t / 2], q_yaw, fd, visual,
+                        [0.95, 0.85 - 0.15 * k, 0.6, 1])
             bodies.append(Body(bid, k, "box", half, mass, **mat(layer)))
             z += t
             total += mass
-        return Food(name, "layers", bodies, total)
+        return Food(name, "layers", bodies, total, contact=dyn, pairs=pr)
     half = _half(m["shape"], m["size"]) * scale
     mass = m["mass"] * scale ** 3
     sheet = dict(sheet=bool(m.get("sheet", False)), wedge_force=float(m.get("wedge_force", 0.0)),
@@ -192,7 +214,7 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
         ids = []
         for sgn in (-1, 1):
             pos = R @ [sgn * hh[0], 0, 0] + [x0, y0, zc]
-            bid = _make(cid, "box", hh, mass / 2, pos, q_yaw, mu, m["stiffness"], visual, color, roll)
+            bid = _make(cid, "box", hh, mass / 2, pos, q_yaw, fd, visual, color)
             bodies.append(Body(bid, 0, "box", hh, mass / 2, **mat(m), **sheet))
             ids.append(bid)
         c = p.createConstraint(ids[0], -1, ids[1], -1, p.JOINT_FIXED, [0, 0, 0], [hh[0], 0, 0], [-hh[0], 0, 0],
@@ -200,9 +222,9 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
         p.changeConstraint(c, maxForce=float(m["part_strength"]), physicsClientId=cid)
         cohesion.append((c, 0, float(m["part_strength"])))
     else:
-        bid = _make(cid, m["shape"], half, mass, [x0, y0, zc], q_yaw, mu, m["stiffness"], visual, color, roll)
+        bid = _make(cid, m["shape"], half, mass, [x0, y0, zc], q_yaw, fd, visual, color)
         bodies.append(Body(bid, 0, m["shape"], half, mass, **mat(m), **sheet))
-    return Food(name, "piece", bodies, mass, cohesion, parts)
+    return Food(name, "piece", bodies, mass, cohesion, parts, contact=dyn, pairs=pr)
 
 
 def _bond_pile(cid: int, bodies: list[Body], settled: np.ndarray, half: np.ndarray, m: dict) -> list:
@@ -257,7 +279,8 @@ def _dome(n: int, r: float, base: float, height: float) -> np.ndarray:
     return pts[order[:n]]
 
 
-def settle_particles(cid: int, m: dict, seed: int, time_step: float, settle_time: float = 0.6) -> np.ndarray:
+def settle_particles(cid: int, m: dict, seed: int, time_step: float, settle_time: float = 0.6,
+                     static: dict | None = None, plate_stiffness: float = 10000.0) -> np.ndarray:
     """Drop the clusters into a pile at the plate centre once; returns their rest poses (n, 7).
 
     With pile_height the clusters fill a heaped cap (pile_radius x pile_height) and are poured loose, without
@@ -276,7 +299,9 @@ def settle_particles(cid: int, m: dict, seed: int, time_step: float, settle_time
                                  world.PLATE_TOP + r + 2.2 * r * (np.arange(n) % 3) + 0.002])
     yaws = rng.uniform(-np.pi, np.pi, n)
     rows = np.column_stack([start, np.array([p.getQuaternionFromEuler([0, 0, a]) for a in yaws])])
-    food = build_food(cid, "pile", m, (0.0, 0.0, 0.0), 1.0, 1.0, settled=rows)
+    food = build_food(cid, "pile", m, (0.0, 0.0, 0.0), 1.0, 1.0, settled=rows, plate_stiffness=plate_stiffness)
+    if static:
+        world.apply_contacts(cid, static, food.contact)
     for _ in range(int(round(settle_time / time_step))):
         p.stepSimulation(physicsClientId=cid)
     out = []

@@ -4,9 +4,9 @@ paper_ids: an action whose clustering features (those the robot profile does not
 medoid file (kmedoids_centers_k_11.csv) gets that row's Cluster ID, the action number the paper's text uses ("action 9, the cutting motion").
 
 findings: the nine findings, each with the paper's value, the simulated value (Wilson 95% where it is a rate), the
-test applied and whether it holds. Where a finding rests on baseline outcomes, that part is what calibration fits
-(stages/calibrate.py, on the shipped baseline table), so it is marked "calibrated on"; everything about the
-human-informed actions is a prediction.
+test applied and whether it holds. By default no outcome enters the food models, so every finding is a prediction;
+with the optional outcome calibration (stages/calibrate.py, on the shipped baseline table) the baseline parts are
+marked "calibrated on".
 """
 from __future__ import annotations
 
@@ -108,6 +108,11 @@ class _Grid:
     ids: dict
     benchmark: float
     acceptable: float
+    calibrated: bool = False   # the food models carry the optional outcome calibration (stages/calibrate.py)
+
+    def on_baselines(self) -> str:
+        """The basis of a finding's baseline part: an input when the food models were fitted to those outcomes."""
+        return "baselines: calibrated on; library: prediction" if self.calibrated else "prediction"
 
     @property
     def lib(self) -> pd.DataFrame:
@@ -158,8 +163,8 @@ def _firm_pieces(g: _Grid) -> dict:
         lib_ok &= bool(np.isfinite(lb) and np.isfinite(b) and lb >= b)
     return _row(3, "Firm pieces: baselines >= 80%, library as good or slightly better",
                 "baselines >= 80%; library >= baseline", "baseline/library: " + "; ".join(parts),
-                "every firm food: best baseline >= 80% (calibrated on) and best library >= best baseline (predicted)",
-                base_ok and lib_ok, "baselines: calibrated on; library: prediction",
+                "every firm food: best baseline >= 80% and best library >= best baseline",
+                base_ok and lib_ok, g.on_baselines(),
                 "; ".join(x for x in (
                     "baseline below 80%" if not base_ok else "",
                     "library below baseline: " + "; ".join(
@@ -177,8 +182,8 @@ def _in_food_contact(g: _Grid) -> dict:
         lib_ok &= bool(np.isfinite(lb) and lb >= 0.9)
     return _row(4, "Sandwich, fries, noodles, rice: baselines 60-70%, library >= 90%",
                 "baselines 60-70%; library >= 90%", "baseline/library: " + "; ".join(parts),
-                "best baseline's Wilson interval meets 60-70% (calibrated on); best library >= 90% (predicted)",
-                base_ok and lib_ok, "baselines: calibrated on; library: prediction",
+                "best baseline's Wilson interval meets 60-70%; best library >= 90%",
+                base_ok and lib_ok, g.on_baselines(),
                 "; ".join(x for x in (
                     "baseline interval misses 60-70%: " + ", ".join(
                         f for f in CONTACT if f in g.foods.index
@@ -197,7 +202,7 @@ def _impossible_for_baselines(g: _Grid) -> dict:
         parts.append(f"{f} {_ci(b, blo, bhi)}")
         ok &= bool(np.isfinite(b) and b == 0)
     return _row(5, "Jello and spinach: baselines 0%", "0% (0/10 each)", "; ".join(parts), "best baseline 0 successes",
-                ok, "calibrated on", "a baseline acquires one of them")
+                ok, "calibrated on" if g.calibrated else "prediction", "a baseline acquires one of them")
 
 
 def _good_actions(g: _Grid) -> dict:
@@ -285,8 +290,11 @@ FINDINGS = [_coverage_13_of_14, _pooled_above_baselines, _firm_pieces, _in_food_
             _good_actions, _coverage_by_k, _scooped_mass, _optimal_actions]
 
 
-def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, benchmark=0.8, acceptable=0.7) -> pd.DataFrame:
-    """The nine findings of Sec. 5.2 against the simulated grid (cov: per action x food; cf: per food; bk: by k)."""
+def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, benchmark=0.8, acceptable=0.7,
+             calibrated: bool = False) -> pd.DataFrame:
+    """The nine findings of Sec. 5.2 against the simulated grid (cov: per action x food; cf: per food; bk: by k).
+    calibrated: the food models were fitted to the baselines' outcomes (then those parts are inputs, not
+    predictions)."""
     g = _Grid(cov, cf[cf["food"] != "(all)"].set_index("food"), cf[cf["food"] == "(all)"], bk, ids, benchmark,
-              acceptable)
+              acceptable, calibrated)
     return pd.DataFrame([r for r in (f(g) for f in FINDINGS) if r is not None])

@@ -23,19 +23,25 @@ def _doc(default, doc: str, choices=None):
 
 @dataclass(frozen=True)
 class SimParams:
-    time_step: float = _doc(1.0 / 240.0, "s per physics step")
+    # The control step (the drive's command, the F/T reading, every mechanism) and the physics steps within it: the
+    # contacts of light foods (a 40 mg rice cluster, a 0.6 g leaf) need a finer step than the controller
+    # (benchmarks/bench_convergence.py; README "Time step").
+    time_step: float = _doc(1.0 / 480.0, "s per control step (command, F/T reading, mechanisms)")
+    substeps: int = _doc(2, "physics steps per control step (the physics step is time_step / substeps; the drive's "
+                            "target moves a share each)")
     approach_speed: float = _doc(0.1, "m/s along the approach line (the schema has no approach speed)")
     start_distance: float = _doc(0.1, "m: a start given as a direction (norm > direction_above) starts this far away")
     direction_above: float = _doc(0.5, "m: an initial translation longer than this is a direction")
     ramp_time: float = _doc(0.1, "s of velocity ramp at the start and end of each phase (robot acceleration)")
     settle_time: float = _doc(0.1, "s the food rests before the utensil moves (and the F/T sensor is tared)")
     hold_time: float = _doc(3.0, "s held still before judging (paper: at least 3 s)")
-    # Bullet applies it at every contact point, and a fork pressing the plate touches it at 4-12 points: the fork
-    # meets 22-27 kN/m at 10000 (VS and TV pressing down at 2 cm/s, tests/test_sim_mechanisms.py). Lower settings do
-    # not soften it in proportion (20-26 kN/m at 3000, 11-13 kN/m at 1000: more points touch, and the damping). A
-    # compliance in series with every contact (the arm, handle and fork) is arm_stiffness.
+    # Bullet applies it at every contact point, and a fork pressing the plate touches it at several: with a rigid
+    # drive at 2 cm/s the fork meets 65-80 kN/m at 10000 (VS and TV, the same at the 1/960 s physics step and at half
+    # of it; the 1/240 s step of earlier versions, which did not resolve it, gave 23-25 kN/m;
+    # tests/test_sim_mechanisms.py). A compliance in series with every contact (the arm, handle and fork) is
+    # arm_stiffness.
     plate_stiffness: float = _doc(10000.0, "N/m per contact point of the plate on its mat (the fork, touching at "
-                                           "several points, meets about 2.5 x this)")
+                                           "several points, meets 6.5-8 x this)")
     solver_iterations: int = _doc(50, "constraint solver iterations per step (fewer: faster steps, less converged "
                                       "contacts, bonds and grips; outcomes change)")
     ft_filter: float = _doc(0.02, "s, time constant of the F/T low-pass (sensor driver); also the quasi-static force "
@@ -43,9 +49,12 @@ class SimParams:
     drive_force: float = _doc(300.0, "N the driving constraint may apply (the arm's strength)")
     # The arm as an admittance: the drive's target is the commanded tip position moved along the F/T reading's force
     # by force / arm_stiffness (the arm, its fingers on the printed handle and the handle yield like one spring in
-    # series with every contact). 0 = the rigid drive (the fork at the commanded pose whatever the force).
-    arm_stiffness: float = _doc(0.0, "N/m, translational stiffness of arm + gripper + handle at the fork tip "
-                                     "(admittance); 0 = rigid drive")
+    # series with every contact). 2000 N/m is fitted to the demonstrations' recorded forces, no outcome used
+    # (stages/common/sim/force_fit.py: replaying 27 demonstrations on their own foods, the simulated grasp peaks
+    # match the recorded ones best at 2000 on the fit half of the foods; README "Calibration on recorded forces").
+    # 0 = the rigid drive (the fork at the commanded pose whatever the force).
+    arm_stiffness: float = _doc(2000.0, "N/m, translational stiffness of arm + gripper + handle at the fork tip "
+                                        "(admittance), fitted to the demonstrations' recorded forces; 0 = rigid drive")
     arm_time: float = _doc(0.05, "s, time constant with which the arm's yield follows the force (its damping; keeps "
                                  "the admittance stable against contacts much stiffer than the arm)")
     collision_force: float = _doc(60.0, "N of utensil/plate contact counted as a collision (SCONE's CO)")
@@ -53,10 +62,15 @@ class SimParams:
     min_mass: float = _doc(0.0002, "kg, the paper's 200 mg for multi-piece and continuous foods")
     threshold_profile: str = _doc("robot", "robot: the authors' robot adjustments (the robot_* values); "
                                            "as_is: the action's own thresholds", ("robot", "as_is"))
-    # A demonstration's offset is a property of the food it was recorded on (its height), which is why clustering
-    # leaves it out; the paper's medoid file has none and its robot library one fixed offset.
-    target_offset: str = _doc("food_origin", "food_origin: aim every action at the plate floor under the piece's "
-                                             "centre; action: use the action's own offset", ("food_origin", "action"))
+    # Where the robot aims (perception.py): ada_feeding's food frame is the mask's bounding-box centre at the mask's
+    # mean depth, and the action's own pre_offset, as the library exported it, is relative to it (the library's
+    # robot profile gives the medoids the authors' (0, 0, -0.03); the baselines keep the robot file's). "plate" is
+    # the earlier aim: the plate floor under the annotated piece centre, every offset ignored.
+    aim: str = _doc("robot", "robot: the robot stack's food frame (top-down depth mask: bounding-box centre at its "
+                             "mean depth) plus the action's pre_offset; human: the demonstrations' frame (the "
+                             "footprint's centre on the plate, the paper's Sec. 3) plus the action's offset (a "
+                             "demonstration replayed); plate: the plate floor under the piece's centre, no offset",
+                    ("robot", "human", "plate"))
     pos_range: float = _doc(0.01, "m, piece position on the plate (uniform +-)")
     yaw_range: float = _doc(math.radians(10), "rad, piece yaw about the fiducial-aligned orientation (uniform +-)")
     size_range: float = _doc(0.05, "relative piece size (uniform +-), mass scales with volume")
@@ -67,6 +81,8 @@ class SimParams:
     release_margin: float = _doc(0.002, "m: a grip lets go when no tine point is within this of the piece")
     tip_zone: float = _doc(0.003, "m behind a tine's tip in which a contact can pierce")
     pierce_cone: float = _doc(math.radians(60), "rad, largest angle between contact normal and tine axis that pierces")
+    wedge_speed: float = _doc(0.005, "m/s: a tine slides across a leaf (and its friction can wedge it) when the "
+                                     "tangential speed at their contact is at least this")
     trace_time: float = _doc(0.3, "s of F/T reading kept after the fork's first contact with the food")
     # Early end of the hold: once the scene is at rest (every food body slower than rest_speed, no grip or bond near
     # its limit) at rest_checks checks rest_check s apart, after at least min_hold s, the outcome is decided.
@@ -96,18 +112,19 @@ class SimParams:
     skip_clearance: float = _doc(0.01, "m from food and plate below which the approach is simulated")
     skip_every: int = _doc(6, "steps between clearance checks while skipping")
     skip_still: float = _doc(1e-4, "m/s below which the food counts as still for skipping")
-    # A settled pile's grains keep turning slowly (rice ~0.002 rad/s, mashed potato ~0.007; the surface of a 4 mm grain
-    # then moves < 3e-5 m/s, below skip_still). 0.001 (10 x skip_still, the old bound) kept every particle food's
-    # whole approach simulated; 0.003 skipped rice's only; 0.01 skips the potato's too. On the full grid 0.01 against
-    # 0.003: 1 of 1960 outcomes changed (a potato rollout), 17% less worker CPU (benchmarks/bench_rollouts.py
-    # --before sim_skip_spin=0.003 --after sim_skip_spin=0.01). Before grips re-anchored after holding nothing,
-    # 0.01 cost the potato scoop-vs-TA test its margin; now scoop 1.08 g against 0.88 g, where it needs 0.12 g.
-    skip_spin: float = _doc(0.01, "rad/s below which a food body counts as still for skipping (0.001: the old bound)")
+    # A settled pile's grains keep turning slowly: with the pairs' critical damping (contacts.py) at the 1/960 s
+    # physics step, up to 0.017 rad/s (rice) and 0.014 (mashed potato) 0.1 s into a trial; the surface of a 4 mm grain
+    # then moves under 4e-5 m/s, below skip_still. 0.01 (the bound at 1/240 s) kept their whole approach simulated.
+    skip_spin: float = _doc(0.03, "rad/s below which a food body counts as still for skipping")
     # The authors' robot adjustments (threshold_profile "robot"); shared with the library's robot export.
     robot_min_rotation_deg: float = _doc(3.0, "in-food rotations |w_i| * grasp_duration <= this are zeroed")
     robot_grasp_torque: float = _doc(1.0, "grasp torque threshold of every medoid (N*m)")
     robot_torque: float = _doc(4.0, "approach and extraction torque thresholds of every medoid (N*m)")
     robot_ext_force: float = _doc(50.0, "extraction force threshold of every medoid (N)")
+
+    @property
+    def physics_step(self) -> float:
+        return self.time_step / max(1, int(self.substeps))
 
     def robot_profile(self) -> dict:
         """The schema thresholds the robot profile sets."""
