@@ -2,14 +2,18 @@
 graph in Graphviz dot.
 
 A parameter's description is the comment on its line of the STAGE dict (`"k": None,  # None = the elbow's k`), else
-the comment lines right above it; a parameter with neither is listed without one.
+the comment lines right above it; a parameter with neither is listed without one. Parameters spread into the dict
+from a module-level dict (`**vision.VISION_DEFAULTS`, or `**NAME` defined or imported in the module) take their
+descriptions from that dict's comments, by the same rule.
 """
 from __future__ import annotations
 
 import ast
+import importlib
 import io
 import sys
 import tokenize
+import types
 from pathlib import Path
 
 
@@ -35,16 +39,23 @@ def _params_node(tree: ast.Module) -> ast.Dict | None:
     return None
 
 
-def module_param_docs(source: str) -> dict[str, str]:
-    """{param: one-line description} from the comments of a stage module's STAGE["params"]."""
-    tree = ast.parse(source)
-    node = _params_node(tree)
-    if node is None:
-        return {}
+def module_param_docs(source: str, module=None) -> dict[str, str]:
+    """{param: one-line description} from the comments of a stage module's STAGE["params"]; with the module (its
+    object), also those of the dicts spread into it."""
+    node = _params_node(ast.parse(source))
+    return {} if node is None else _dict_docs(node, source, module, set())
+
+
+def _dict_docs(node: ast.Dict, source: str, module, seen: set) -> dict[str, str]:
+    """{key: description} of a dict display's string keys; a `**spread` contributes its own dict's descriptions
+    (a later key's description replaces a spread one, as its value does)."""
     comments = _comments(source)
     lines = source.splitlines()
     out = {}
-    for k in node.keys:
+    for k, v in zip(node.keys, node.values):
+        if k is None:   # **spread
+            out.update(_spread_docs(v, module, seen))
+            continue
         if not isinstance(k, ast.Constant) or not isinstance(k.value, str):
             continue
         text = comments.get(k.lineno)
@@ -59,6 +70,41 @@ def module_param_docs(source: str) -> dict[str, str]:
     return out
 
 
+def _spread_docs(expr: ast.expr, module, seen: set) -> dict[str, str]:
+    """The descriptions of a spread `**NAME` or `**MODULE.NAME` (a module-level dict display), else none."""
+    if module is None:
+        return {}
+    if isinstance(expr, ast.Attribute) and isinstance(expr.value, ast.Name):
+        owner = getattr(module, expr.value.id, None)
+        return _assigned_docs(owner, expr.attr, seen) if isinstance(owner, types.ModuleType) else {}
+    if isinstance(expr, ast.Name):
+        return _assigned_docs(module, expr.id, seen)
+    return {}
+
+
+def _assigned_docs(module, name: str, seen: set) -> dict[str, str]:
+    """The descriptions of the dict display assigned to `name` at the top of a module, or of the module it is
+    imported from (`from M import name`)."""
+    path = getattr(module, "__file__", None)
+    if not path or not str(path).endswith(".py") or (path, name) in seen:   # seen: the spreads being resolved
+        return {}
+    seen = seen | {(path, name)}
+    source = Path(path).read_text()
+    for node in ast.parse(source).body:
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Dict) \
+                and any(isinstance(t, ast.Name) and t.id == name for t in node.targets):
+            return _dict_docs(node.value, source, module, seen)
+        if isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            for alias in node.names:
+                if (alias.asname or alias.name) == name:
+                    try:
+                        origin = importlib.import_module(node.module)
+                    except ImportError:
+                        return {}
+                    return _assigned_docs(origin, alias.name, seen)
+    return {}
+
+
 def param_docs(stages) -> dict[tuple[str, str], str]:
     """{(stage, param): description} for every stage's parameters that have one."""
     out = {}
@@ -66,7 +112,7 @@ def param_docs(stages) -> dict[tuple[str, str], str]:
         mod = sys.modules.get(st.module)
         if mod is None or not getattr(mod, "__file__", None):
             continue
-        for name, text in module_param_docs(Path(mod.__file__).read_text()).items():
+        for name, text in module_param_docs(Path(mod.__file__).read_text(), mod).items():
             if name in st.params:
                 out[(st.name, name)] = text
     return out

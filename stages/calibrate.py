@@ -52,7 +52,11 @@ STAGE = {
     "outputs": ["calibration"],
     "partition_by": "food",
     "trials_from": "observed_outcomes",
-    "params": {"bound": 3.0, "grid": 5, "prior": 0.01},
+    "params": {
+        "bound": 3.0,    # the hold and pierce factors are searched within [1/bound, bound] of the hand-set values
+        "grid": 5,       # points of the brute-force grid over [1/bound, bound] (log-spaced), per factor
+        "prior": 0.01,   # loss = residual^2 + prior * (ln(hold)^2 + ln(pierce)^2): the pull to the hand-set values
+    },
     "shared": SIM_SHARED,   # the rollouts' simulator settings and seeds
     "on_demand": True,      # minutes of rollouts; an option, never part of the default run
 }

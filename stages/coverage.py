@@ -26,7 +26,12 @@ STAGE = {
     "name": "coverage",
     "inputs": ["rollouts", "actions", "food_models"],
     "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "validation_findings"],
-    "params": {"z": 1.959963984540054, "benchmark": 0.8, "acceptable": 0.7, "k_min": 4},
+    "params": {
+        "z": 1.959963984540054,   # normal quantile of the Wilson intervals (1.96: 95%)
+        "benchmark": 0.8,         # success rate at which a food counts as covered (the paper's 80% user benchmark)
+        "acceptable": 0.7,        # the lower bar of coverage_actions and the findings (the paper's "70% on some food")
+        "k_min": 4,               # coverage_by_k shrinks the library from all its medoids down to this many
+    },
 }
 FAILURES = paper.FAILURE_CLASSES
 

@@ -62,11 +62,13 @@ STAGE = {
         "depth": "plane",           # "plane" | "mean_valid"
         "depth_window": 5,          # px, half-size of the mean_valid window
         "masks": "none",            # "none" | "external"
-        "segmentation": "robust",   # "robust" (plate-circle segmentation, clutter dropped, touching pieces split)
-                                    # | "colour" (the released script's k-means colour pipeline)
+        # "robust" (plate-circle segmentation, clutter dropped, touching pieces split) | "colour" (the released
+        # script's k-means colour pipeline)
+        "segmentation": "robust",
         "plane": "ransac",          # "ransac" | "lsq" (the released script's open/close + 2-sigma least squares)
-        "image_path": "fast",       # "fast" | "reference": the released script's image steps as a slow, exact
-                                    # transcription (colour segmentation, lsq plane), for agreement and speed checks
+        # "fast" | "reference": the released script's image steps as a slow, exact transcription (colour
+        # segmentation, lsq plane), for agreement and speed checks
+        "image_path": "fast",
     },
     "per_trial": True,
     "trials_from": "images",

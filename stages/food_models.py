@@ -18,7 +18,14 @@ STAGE = {
     "name": "food_models",
     "inputs": [],
     "outputs": ["food_models"],
-    "params": {"foods": sim_foods.load_foods(), "outcome_calibration": False},
+    "params": {
+        # {food: model}: the simulator's food models as read from stages/common/sim/foods.toml (form "piece",
+        # "layers" or "particles", sizes in m, masses in kg, forces in N); editing that file changes this value
+        "foods": sim_foods.load_foods(),
+        # true: apply the hold and pierce factors of stages/common/sim/calibration.toml (written by `python3 -m
+        # stages.calibrate --write`; no file: no change); false: physics only, every finding stays a prediction
+        "outcome_calibration": False,
+    },
 }
 
 REQUIRED = {

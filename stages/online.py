@@ -73,20 +73,21 @@ STAGE = {
     "partition_by": "run",
     "trials_from": "online_runs",
     "params": {
-        "policies": POLICIES,
+        "policies": POLICIES,          # the policies every run plays, in order (each described in stages/online.py)
         "arms": "medoids",             # "medoids" (the paper) | "medoids+baselines"
         "max_rounds": 15,              # long enough for the paper's "near the optimum by round 13"
         "stop_success": 0.9,           # the paper's stop rule: a round above this
         "stop": False,                 # true: end the run at the stop rule; false: record it and go on
-        "benchmark": 0.8,
+        "benchmark": 0.8,              # online_stops' first_benchmark_round: first round with mean success >= this
         "lambda": 1000.0,              # ada_feeding: context L2 regularisation
         "lambda_posthoc": 1.0,         # ada_feeding: post hoc damping (0 or 1 there)
         "alpha": 0.01,                 # ada_feeding: LinUCB exploration
         "epsilon": 0.1,                # ada_feeding: epsilon-greedy
-        "feature_scale": 100.0,
+        "feature_scale": 100.0,        # x = this * [1, features], post hoc z = this * z-scores: |x|^2 near 1e4-1e5
         "context": "lab_texture_depth",  # the policies' visual context: contexts.CONTEXT_SETS ("basic": the 8 z-scores)
-        "pool": "bootstrap",           # "bootstrap": each run replays its own resample of every food's instances;
-                                       # "shared": every run replays the whole pool (runs are then not replicates)
+        # "bootstrap": each run replays its own resample of every food's instances; "shared": every run replays the
+        # whole pool (runs are then not replicates)
+        "pool": "bootstrap",
         "cv_folds": 5,                 # the food classifier's cross-validation
     },
 }

@@ -45,9 +45,10 @@ STAGE = {
     "params": {
         "image_size": 200,          # px, square
         "camera_height": 0.35,      # m above the table, looking straight down at the plate centre
-        "fov_deg": 40.0,
-        "posthoc_crop": "ada_feeding",  # "ada_feeding": HapticNet's crop (10% of the peak |fz|; a failed crop
-                                        # refuses the update, contexts.hapticnet_crop); "z_threshold": |fz| > z_threshold
+        "fov_deg": 40.0,            # deg, the camera's field of view (a square image: the same across and down)
+        # "ada_feeding": HapticNet's crop (10% of the peak |fz|; a failed crop refuses the update,
+        # contexts.hapticnet_crop); "z_threshold": |fz| > z_threshold
+        "posthoc_crop": "ada_feeding",
         "z_threshold": 0.5,         # N of |fz| that marks contact (posthoc_crop "z_threshold")
         "window": 0.2,              # s of trace after the cut
         "training_renders": 10,     # further seeded instances per food, rendered only: the food classifier's data

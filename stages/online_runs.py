@@ -14,7 +14,10 @@ STAGE = {
     "name": "online_runs",
     "inputs": [],
     "outputs": ["online_runs"],
-    "params": {"runs": 10, "seed": 0},
+    "params": {
+        "runs": 10,   # how many seeded runs (replicates) of the online experiment; at least 1
+        "seed": 0,    # base seed: run r's seed is drawn from stable_seed(seed, "online", r)
+    },
 }
 
 

@@ -42,10 +42,13 @@ STAGE = {
                "context_training"],
     "outputs": ["online_rounds", "online_policies", "online_foods", "library_comparison", "context_separability",
                 "classified_outcomes"],
-    "params": {"benchmark": 0.8, "z": 1.959963984540054,
-               "near_optimum": 0.9,   # near_optimum_round: first round reaching this fraction of the optimum
-               "interval": 0.95,      # across runs: the central share of the runs' values
-               "cv_folds": 5},
+    "params": {
+        "benchmark": 0.8,        # success rate of the benchmark rounds, online_foods' good arms, library_comparison
+        "z": 1.959963984540054,  # normal quantile of library_comparison's Wilson intervals (1.96: 95%)
+        "near_optimum": 0.9,     # near_optimum_round: first round reaching this fraction of the optimum
+        "interval": 0.95,        # across runs: the central share of the runs' values
+        "cv_folds": 5,           # folds of context_separability's stratified cross-validation (fewer for a rare food)
+    },
 }
 FAMILIES = {"baselines": ("baseline",), "medoids": ("medoid",), "templates": ("template",),
             "medoids+baselines": ("medoid", "baseline")}

@@ -25,11 +25,11 @@ STAGE = {
     "outputs": [],
     "files": ["reports/online.html"],
     "params": {
-        "benchmark": 0.8,
+        "benchmark": 0.8,           # success rate drawn and named as the benchmark (the rounds are online_summary's)
         # The paper's Experiment 2 (Sec. 6.2, LinUCB with visual + post hoc context on the robot, one run, n = 14)
         "paper": {"round1": 0.5, "benchmark_round": 8, "near_optimum_round": 13, "optimum": 0.946,
                   "food_convergence_rounds": 5, "slowest_foods": ["jello", "rice", "noodles", "mashed_potatoes"]},
-        "main_policy": "linucb_posthoc",
+        "main_policy": "linucb_posthoc",  # the policy set beside the paper's Experiment 2; its learned model is drawn
         "near_optimum": 0.9,        # as online_summary's
     },
 }

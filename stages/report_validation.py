@@ -25,7 +25,13 @@ STAGE = {
                "actions", "food_models"],
     "outputs": [],
     "files": ["reports/validation.html"],
-    "params": {"frames": True, "frame_width": 160, "frame_height": 120, "benchmark": 0.8, "acceptable": 0.7},
+    "params": {
+        "frames": True,        # true: render frames of one rollout per food (its best library action, re-simulated)
+        "frame_width": 160,    # px, width of each rendered frame
+        "frame_height": 120,   # px, height of each rendered frame
+        "benchmark": 0.8,      # success rate drawn and named in the report (its counts are coverage's: keep equal)
+        "acceptable": 0.7,     # heads the actions table's "foods >= X" column (its counts use coverage.acceptable)
+    },
     "shared": SIM_SHARED,   # the frames re-simulate a rollout with the rollouts' own settings
 }
 

@@ -29,7 +29,9 @@ STAGE = {
     # one (food, action) pair a task: a pair costs 0.1-8 s (mashed potatoes the most), and chunks of 6 pairs left a
     # 40 s potato chunk running alone at the end of the grid
     "keys_per_task": 1,
-    "params": {"trials": 3},
+    "params": {
+        "trials": 3,   # rollouts per (food, action) pair; trial k: one seeded food instance, the same for all actions
+    },
     "shared": SIM_SHARED,   # the simulator's settings and seed: --set shared.sim_NAME=V
 }
 

@@ -33,7 +33,7 @@ STAGE = {
     "files": [YAML_PATH, CSV_PATH],
     "params": {
         "profile": "robot",      # as the library stage: "robot" (the authors' adjustments, robot-ready) | "paper"
-        "utensil": "fork",
+        "utensil": "fork",       # "fork" | "spoon": every template's utensil column (the utensil the simulator builds)
         "min_points": 1,         # a food with fewer schema points gets no template (excluded with a reason)
     },
     "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},

@@ -301,6 +301,19 @@ def test_init_dag_and_messages_outside_a_workspace(tmp_path):
         assert out.returncode == 2 and "--data DIR" in out.stderr and "root=" not in out.stderr, out.stderr
 
 
+def test_every_parameter_and_shared_value_has_a_description_in_dag():
+    """What `acqlib dag` prints beside each value, found as it finds it: a stage parameter's comment in STAGE["params"]
+    (or in a dict spread into it), a shared value's "doc"."""
+    from pipeline import describe, graph
+    stages = graph.load_stages()
+    docs = describe.param_docs(stages)
+    missing = [f"{st.name}.{name}" for st in stages for name in st.params if not docs.get((st.name, name), "").strip()]
+    missing += [f"shared.{name}" for name, decl in graph.shared_declarations().items()
+                if not str(decl.get("doc", "")).strip()]
+    assert not missing, ("no description (a comment on the parameter's line in STAGE['params'] or right above it; "
+                         f"a shared value's 'doc'): {', '.join(missing)}")
+
+
 def test_reports_and_manifests_follow_the_data_root(tmp_path):
     ws = new_workspace(tmp_path / "ws", "[parameters.cluster_sweep]\nk_max = 8\n")
     for root in ("one", "two"):

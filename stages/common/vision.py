@@ -28,33 +28,71 @@ def single_threaded() -> None:
 
 # Documented defaults (RGB where colours); every stage exposes them as params.
 VISION_DEFAULTS = {
-    # plate circle
-    "hough_y_min": 60, "hough_dp": 1.5, "hough_min_dist": 100, "hough_param1": 100, "hough_param2": 70,
-    "hough_min_radius": 103, "hough_max_radius": 140,
+    # plate circle (cv2.HoughCircles, HOUGH_GRADIENT, on the grey first image)
+    "hough_y_min": 60,           # px: the plate is searched below this image row (the rows above are cut off)
+    "hough_dp": 1.5,             # HoughCircles dp: inverse ratio of the accumulator's resolution to the image's
+    "hough_min_dist": 100,       # px, smallest distance between two circle centres
+    "hough_param1": 100,         # HoughCircles param1: the upper threshold of its Canny edge detector
+    "hough_param2": 70,          # HoughCircles param2: accumulator threshold for a centre (smaller: more circles)
+    "hough_min_radius": 103,     # px, smallest plate radius (no circle in range: no_plate)
+    "hough_max_radius": 140,     # px, largest plate radius
     # table plane
-    "table_buffer": 50, "table_kernel": 6, "table_iterations": 3, "table_outlier_sigma": 2.0,
-    "surface_kernel": 2, "surface_iterations": 2,
-    # background removal
-    "crop_x_min": 160, "crop_y_min": 60,
-    "cable_lo": [0, 0, 0], "cable_hi": [100, 100, 100],
-    "glare_lo": [2, 110, 185], "glare_hi": [255, 255, 255],
-    "background_k": 3, "blue_ratio": 1.75, "min_blue": 85, "min_blue_proportion": 0.5,
-    "inpaint_radius": 3, "border_band": 20,
-    # food items
-    "food_k": 3, "food_k_hard": 4, "hard_foods": ["broc", "jello"],
-    "canny_low": 100, "canny_high": 300, "edge_dilate": 2,
-    "min_area": 500, "max_area": 50000,
+    "table_buffer": 50,          # px, width of the ring r..r+table_buffer around the plate that the plane is fit on
+    "table_kernel": 6,           # px, square kernel of the ring's open/close (plane "lsq")
+    "table_iterations": 3,       # iterations of the ring's open and of its close (plane "lsq")
+    "table_outlier_sigma": 2.0,  # ring depths more than this many std devs from the ring mean dropped (plane "lsq")
+    "surface_kernel": 2,         # px, square kernel of the open/close of the surface depth (clipped to the plane)
+    "surface_iterations": 2,     # iterations of the surface depth's open and of its close
+    # background removal (segmentation "colour")
+    "crop_x_min": 160,           # px: the colour pipeline crops the image to columns x >= this
+    "crop_y_min": 60,            # px: the colour pipeline crops the image to rows y >= this
+    "cable_lo": [0, 0, 0],       # RGB 0-255, lowest colour of a cable pixel (inpainted before clustering)
+    "cable_hi": [100, 100, 100],  # RGB 0-255, highest colour of a cable pixel
+    "glare_lo": [2, 110, 185],   # RGB 0-255, lowest colour of a glare pixel (inpainted; never food in "robust")
+    "glare_hi": [255, 255, 255],  # RGB 0-255, highest colour of a glare pixel
+    "background_k": 3,           # k-means colour clusters for removing the background
+    "blue_ratio": 1.75,          # plate blue: B > min_blue and B > blue_ratio * R and * G (colours 0-255)
+    "min_blue": 85,              # plate blue: the B (0-255) it must exceed
+    "min_blue_proportion": 0.5,  # share of a blue region's hull outline that must be blue for it to be the plate
+    "inpaint_radius": 3,         # px, Telea inpaint radius for cable and glare
+    "border_band": 20,           # px, thickness of the band along the painted plate border inpainted to smooth it
+    # food items (segmentation "colour"; the area range also "robust")
+    "food_k": 3,                 # k-means colour clusters for the food segmentation
+    "food_k_hard": 4,            # k-means colour clusters for the food segmentation of a hard_foods food
+    "hard_foods": ["broc", "jello"],  # a trial whose food name contains one of these uses food_k_hard
+    "canny_low": 100,            # Canny lower hysteresis threshold of the edges cut out of the food mask
+    "canny_high": 300,           # Canny upper hysteresis threshold
+    "edge_dilate": 2,            # px, square kernel the Canny edges are dilated by (0: not dilated)
+    "min_area": 500,             # px^2, smallest min-area-rectangle area of a food item
+    "max_area": 50000,           # px^2, largest min-area-rectangle area of a food item
     # cost controls (fast path)
-    "inpaint_scale": 4, "band_fine_scale": 3, "kmeans_stride": 6, "kmeans_attempts": 3, "kmeans_max_iter": 10,
-    "kmeans_eps": 1.0,
-    "seed": 0,
+    "inpaint_scale": 4,          # the fast inpaint runs on a copy downscaled by this factor
+    "band_fine_scale": 3,        # the border band near food or glare is re-inpainted on a copy downscaled by this
+    "kmeans_stride": 6,          # the fast k-means is fitted on every this-th pixel in both directions
+    "kmeans_attempts": 3,        # k-means attempts on the fast path (the reference's path: 10)
+    "kmeans_max_iter": 10,       # k-means stops after this many iterations (or at kmeans_eps)
+    "kmeans_eps": 1.0,           # k-means stops when its centres move less than this (colour levels)
+    "seed": 0,                   # seed of the k-means (OpenCV's RNG) and of the RANSAC table plane
     # robust table plane (RANSAC over the ring around the plate: hands, the fork, tape and holes are outliers)
-    "ransac_threshold": 3.0, "ransac_trials": 100, "ransac_points": 2000,
+    "ransac_threshold": 3.0,     # mm of depth residual within which a ring pixel is an inlier (plane "ransac")
+    "ransac_trials": 100,        # most RANSAC trials (fewer once the 0.99 stop probability is reached)
+    "ransac_points": 2000,       # RANSAC runs on every (n // this)-th of the n valid ring pixels: about this many
     # robust food segmentation (inside the plate circle: not plate blue, not glare; clutter reaching the rim dropped;
     # touching pieces split by a distance transform + watershed)
-    "plate_margin": 3, "plate_reach": 20, "item_blue_ratio": 1.4, "item_min_blue": 60, "item_open": 3, "rim_touch_px": 6,
-    "split_solidity": 0.93, "split_levels": [0.5, 0.6, 0.7], "split_min_marker": 12, "height_erode": 2,
-    "valley_kernel": 7, "valley_depth": 20.0, "core_dist": 3.0, "core_share": 0.08,
+    "plate_margin": 3,           # px the plate region (the convex hull of its blue) is eroded by
+    "plate_reach": 20,           # px beyond the Hough radius searched for the plate's blue region
+    "item_blue_ratio": 1.4,      # not food: B > item_min_blue and B > item_blue_ratio * R and * G (colours 0-255)
+    "item_min_blue": 60,         # not food: the B (0-255) it must exceed
+    "item_open": 3,              # px, square kernel of the open that removes speckle from the food mask (<= 1: none)
+    "rim_touch_px": 6,           # a region with this many px on the plate region's edge lies across the rim: dropped
+    "split_solidity": 0.93,      # a region less solid (area / hull area) is split at its distance-transform cores
+    "split_levels": [0.5, 0.6, 0.7],  # core thresholds tried in order, as fractions of the distance transform's max
+    "split_min_marker": 12,      # px, smallest core that counts as a separate piece
+    "height_erode": 2,           # px the item mask is eroded by before its median depth gives the item's height
+    "valley_kernel": 7,          # px, elliptical kernel of the black top-hat that finds valleys of max(R, G) - B
+    "valley_depth": 20.0,        # colour levels of that top-hat above which a pixel is in a valley (not a core)
+    "core_dist": 3.0,            # px: colour-core pixels lie at least this far from a valley or the food mask's edge
+    "core_share": 0.08,          # a colour core counts from max(split_min_marker, this * the region's area) px
 }
 
 
