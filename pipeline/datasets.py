@@ -106,11 +106,12 @@ class Table(Dataset):
     def exists(self) -> bool:
         return self.path.exists()
 
-    def load(self) -> pd.DataFrame:
+    def load(self, columns: list[str] | None = None) -> pd.DataFrame:
+        """The table, or only `columns` of it (read from the file alone: a count or a key column costs little)."""
         hit = self.written.get(self.path) if self.written is not None else None
         if hit is not None and hit[0] == store.stamp(self.path):
-            return hit[1].to_pandas()
-        return store.read_table(self.path)
+            return (hit[1].select(columns) if columns else hit[1]).to_pandas()
+        return store.read_table(self.path, columns)
 
     def save(self, df: pd.DataFrame) -> str:
         table = store.arrow_table(df)
@@ -137,9 +138,9 @@ class Exclusions(Dataset):
     def exists(self) -> bool:
         return any(t.exists() for t in self.parts)
 
-    def load(self) -> pd.DataFrame:
+    def load(self, columns: list[str] | None = None) -> pd.DataFrame:
         from pipeline.fanout import concat
-        return concat([t.load() for t in self.parts if t.exists()]).reindex(columns=EXCLUSION_COLUMNS)
+        return concat([t.load(columns) for t in self.parts if t.exists()]).reindex(columns=columns or EXCLUSION_COLUMNS)
 
     def hash(self, cache=None) -> str:
         return store.sha256("".join(t.hash(cache) or "missing" for t in self.parts).encode())

@@ -291,9 +291,9 @@ class Runner:
             except Exception:  # noqa: BLE001 - a stage package without the hook: the engine's part only
                 describe = None
 
-            def load(name):
+            def load(name, columns=None):
                 ds = self.catalog.dataset(name)
-                return ds.load() if ds.exists() else None
+                return ds.load(columns) if ds.exists() else None
 
             def param(stage, name):
                 return self.params(self.all_stages[stage]).get(name) if stage in self.all_stages else None
@@ -614,11 +614,12 @@ class Runner:
 
     def exclusion_summary(self) -> dict | None:
         """{"trials", "excluded", "by_rule"}: every trial found on disk is accepted or excluded (None before ingest)."""
-        parts = [t.load() for s in self.stages if (t := self.catalog.exclusions(s.name)).exists()]
         trials = self.catalog.dataset("trials")
         if not trials.exists():
             return None
-        accepted = set(trials.load()["trial_id"].astype(str))
+        parts = [t.load(["trial_id", "rule"]) for s in self.stages
+                 if (t := self.catalog.exclusions(s.name)).exists()]
+        accepted = set(trials.load(["trial_id"])["trial_id"].astype(str))
         exc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=EXCLUSION_COLUMNS)
         exc = exc.drop_duplicates("trial_id")  # a trial's first exclusion is its root cause
         by_rule = exc["rule"].value_counts()
@@ -646,6 +647,8 @@ class Runner:
     def _forget_tables(self, remaining: list[Stage]) -> None:
         """Drop the tables this run saved (kept to be loaded without a read-back, datasets.Table) that none of the
         remaining stages reads, so a run holds in memory only what it will still load."""
+        if not self.catalog.written:   # nothing saved yet (a no-op run saves nothing)
+            return
         wanted = {self.catalog.dataset(i).path for s in remaining for i in s.inputs
                   if i not in graph.DERIVED and i not in self.catalog.sources}
         for path in [p for p in self.catalog.written if p not in wanted]:

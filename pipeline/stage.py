@@ -33,11 +33,11 @@ per chunk, but `run` is still called once per trial.) A trial a per-trial stage 
 """
 from __future__ import annotations
 
-import ast
 import fnmatch
 import functools
 import hashlib
 import importlib
+import re
 import sys
 import types
 from dataclasses import dataclass, field
@@ -273,28 +273,30 @@ def _source(module: types.ModuleType) -> str:
     return Path(module.__file__).read_text()
 
 
-def _statements(body):
-    """Every statement in a block and in the blocks nested in it (an import is always a statement, so its
-    expressions need not be walked: ast.walk over a module visits about 15 times as many nodes)."""
-    for node in body:
-        yield node
-        for block in ("body", "orelse", "finalbody", "handlers"):
-            yield from _statements(getattr(node, block, None) or ())
-        for case in getattr(node, "cases", None) or ():   # match statements
-            yield from _statements(case.body)
+_FROM_IMPORT = re.compile(r"^[ \t]*from[ \t]+([A-Za-z_][\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)", re.M)
+_IMPORT = re.compile(r"^[ \t]*import[ \t]+([^\n]*)", re.M)
+
+
+def _names(text: str) -> list[str]:
+    """`a.b as c, d` or `(x,\n y as z,)` -> the imported names (comments and aliases dropped)."""
+    text = re.sub(r"#[^\n]*", "", text).strip().strip("()")
+    return [part.split()[0] for part in text.split(",") if part.split()]
 
 
 @functools.lru_cache(maxsize=None)
 def _import_names(source: str) -> frozenset[str]:
-    """Every module name an import statement in `source` names (parsed once per distinct source: the stages share
-    most of their modules)."""
+    """Every module name an import statement in `source` names, at any depth (in functions, blocks, match cases):
+    read from the import lines themselves, which costs a fraction of parsing the module (ast.parse of the ~40
+    modules the stages share was a fifth of a no-op run). Relative imports are not followed, as before. A line in a
+    docstring that reads like an import counts too: it can only add a module to a hash, never drop one."""
+    source = source.replace("\\\n", " ")   # backslash continuations
     names = set()
-    for node in _statements(ast.parse(source).body):
-        if isinstance(node, ast.Import):
-            names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-            names.update(f"{node.module}.{a.name}" for a in node.names)  # `from stages.common import schema`
+    for m in _FROM_IMPORT.finditer(source):
+        module = m.group(1)
+        names.add(module)
+        names.update(f"{module}.{n}" for n in _names(m.group(2)))   # `from stages.common import schema`
+    for m in _IMPORT.finditer(source):
+        names.update(_names(m.group(1).split(";")[0]))
     return frozenset(names)
 
 

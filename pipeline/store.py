@@ -100,8 +100,8 @@ def write_if_changed(path: Path, data: bytes) -> tuple[str, bool]:
     return digest, True
 
 
-def read_table(path: Path) -> pd.DataFrame:
-    return pq.read_table(path).to_pandas()
+def read_table(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
+    return pq.read_table(path, columns=columns).to_pandas()
 
 
 class Lock(dict):

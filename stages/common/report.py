@@ -41,10 +41,10 @@ def table_html(df, float_format="{:.3g}".format, index=False) -> str:
 def run_context(info: dict, load, param) -> dict:
     """The engine's "run_context" hook (stages/__init__.py ENGINE_HOOKS): what a run's report pages were made from,
     in this package's words. info: the engine's part (data root, recordings, imports, parameters that differ from
-    the defaults, commit); load(name): an artifact as it is now, or None; param(stage, name): a parameter's value
-    in this run."""
+    the defaults, commit); load(name, columns): an artifact (or those of its columns) as it is now, or None;
+    param(stage, name): a parameter's value in this run."""
     out = dict(info)
-    trials, points, exc = load("trials"), load("schema_points"), load("exclusions")
+    trials, points, exc = (load(name, ["trial_id"]) for name in ("trials", "schema_points", "exclusions"))
     if trials is not None:   # every trial found is in `trials` (ingest kept it) or in `exclusions`, or both
         found = set(trials["trial_id"].astype(str)) | set(exc["trial_id"].astype(str) if exc is not None else [])
         n_exc = int(exc["trial_id"].nunique()) if exc is not None else 0
