@@ -4,6 +4,7 @@ and at half of it, through the runner, compared per food.
     python benchmarks/bench_convergence.py                       # 1/240 s against 1/480 s, 3 trials a pair
     python benchmarks/bench_convergence.py --steps 240,480,960   # each step against the next, one table each
     python benchmarks/bench_convergence.py --trials 2 --foods spinach,rice --set sim_arm_stiffness=0
+    python benchmarks/bench_convergence.py --vary sim_solver_iterations=50,25   # another setting than the step
 
 Per food and pair of steps: the share of rollouts whose outcome (success) changes, and the median change of the forces
 that decide them, each against what it is compared with: the largest filtered axial force on one tine against the
@@ -83,25 +84,32 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--foods", default="", help="a subset of the foods (comma-separated)")
     ap.add_argument("--set", action="append", default=[], metavar="sim_NAME=V", help="another shared setting")
+    ap.add_argument("--vary", default="", metavar="sim_NAME=V1,V2,...",
+                    help="compare values of this setting instead of steps (each against the next)")
     ap.add_argument("--out", default="/tmp/acqlib-bench-convergence")
     a = ap.parse_args(argv)
-    rates = [int(x) for x in a.steps.split(",")]
     extra = _settings(a.set)
+    if a.vary:
+        name, values = a.vary.split("=", 1)
+        variants = [(f"{name}={v}", {name: json.loads(v)}) for v in values.split(",")]
+    else:
+        variants = [(f"1/{hz} s", {"sim_time_step": 1.0 / int(hz)}) for hz in a.steps.split(",")]
     foods = a.foods.split(",") if a.foods else None
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     grids = {}
-    for hz in rates:
-        df, wall, cpu = run_grid(a.trials, a.workers, {**extra, "sim_time_step": 1.0 / hz}, f"dt{hz}", foods)
-        df.drop(columns=["contact_trace"]).to_parquet(out / f"rollouts_{hz}.parquet")
-        grids[hz] = df
-        print(f"1/{hz} s: {len(df)} rollouts, wall {wall:.1f} s, worker CPU {cpu:.1f} s, success "
+    for k, (label, setting) in enumerate(variants):
+        df, wall, cpu = run_grid(a.trials, a.workers, {**extra, **setting}, f"v{k}", foods)
+        df.drop(columns=["contact_trace"]).to_parquet(out / f"rollouts_{k}.parquet")
+        grids[label] = df
+        print(f"{label}: {len(df)} rollouts, wall {wall:.1f} s, worker CPU {cpu:.1f} s, success "
               f"{df['success'].mean():.1%}", flush=True)
-    for lo, hi in zip(rates, rates[1:]):
+    labels = [label for label, _ in variants]
+    for k, (lo, hi) in enumerate(zip(labels, labels[1:])):
         t = compare(grids[lo], grids[hi])
-        t.to_csv(out / f"convergence_{lo}_{hi}.csv", index=False)
+        t.to_csv(out / f"convergence_{k}_{k + 1}.csv", index=False)
         ok = (t["changed"] <= 0.05) & (t[list(FORCES.values())].fillna(0) <= 0.10).all(axis=1)
-        print(f"\n1/{lo} s against 1/{hi} s ({a.trials} trials a pair): outcomes changed, median relative force "
+        print(f"\n{lo} against {hi} ({a.trials} trials a pair): outcomes changed, median relative force "
               f"change; ok = at most 5% and 10%")
         print(t.assign(ok=np.where(ok, "yes", "no")).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     return 0

@@ -101,11 +101,19 @@ def test_robot_profile_thresholds_and_small_rotations(paper_actions, vs):
         small = abs(row[col] * row["Grasp_Duration"]) <= np.radians(3)
         assert (a[col] == 0.0) == (small or row[col] == 0.0)
     assert all(a[c] == row[c] for c in schema.EXTRACTION_ANGULAR)
-    assert executor.effective_action(row, "as_is") == row
-    # a baseline start given as a direction (the robot file's pre_pos [0, 0, 1]) starts 0.1 m away
+    # the as_is profile keeps every threshold; with the human's aim the start is the recorded one too
+    assert executor.effective_action(row, "as_is", robot=executor.SimParams(aim="human")) == row
+    # a baseline start given as a direction (the robot file's pre_pos [0, 0, 1]) starts 5 cm above the food
     direction = vs | {c: v for c, v in zip(schema.INITIAL_TRANSLATION, [0.0, 0.0, 1.0])}
     start = [executor.effective_action(direction, "robot")[c] for c in schema.INITIAL_TRANSLATION]
-    assert np.allclose(start, [0.0, 0.0, 0.1])
+    assert np.allclose(start, [0.0, 0.0, 0.05])
+    # with the robot's aim a medoid starts 5 cm from the food frame's origin along its own direction (ada_feeding
+    # rescales every pre_transform); replaying a demonstration (aim human) keeps the recorded start
+    init = np.array([row[c] for c in schema.INITIAL_TRANSLATION])
+    robot = np.array([a[c] for c in schema.INITIAL_TRANSLATION])
+    assert np.linalg.norm(robot) == pytest.approx(0.05) and np.allclose(robot / 0.05, init / np.linalg.norm(init))
+    human = executor.effective_action(row, "robot", robot=executor.SimParams(aim="human"))
+    assert [human[c] for c in schema.INITIAL_TRANSLATION] == list(init)
 
 
 def test_spoon_runs_and_never_pierces(cid, vs):

@@ -48,16 +48,22 @@ def stable_seed(*parts) -> np.random.SeedSequence:
     return np.random.SeedSequence([zlib.crc32(str(x).encode()) for x in parts])
 
 
-def effective_action(action: dict, profile: str, start_distance: float = 0.1, direction_above: float = 0.5,
-                     robot: SimParams | None = None) -> dict:
+def effective_action(action: dict, profile: str, robot: SimParams | None = None) -> dict:
     """The action as executed: the threshold profile applied (the robot_* values of `robot`, default SimParams()),
-    and a start given as a direction (the baselines' pre_pos [0, 0, 1] of the robot file, norm > direction_above m)
-    scaled to start_distance from the target."""
+    and its start placed as the robot places it. With the robot's aim, every start is the action's initial
+    translation rescaled to start_distance from the food frame's origin, as ada_feeding does
+    (ada_feeding/ada_feeding/behaviors/acquisition/compute_action_constraints.py, ComputeActionConstraints.update:
+    "Re-scale pre-transform to move_above_dist_m", 0.05 m in the acquisition tree); the approach then runs from
+    there to the target offset. With the human's or the plate aim only a start given as a direction (the
+    baselines' pre_pos [0, 0, 1] of the robot file, norm > direction_above m) is rescaled, and a demonstration
+    starts where it was recorded."""
     robot = robot or SimParams()
     a = dict(action)
     init = np.array([float(a[c]) for c in schema.INITIAL_TRANSLATION])
-    if np.linalg.norm(init) > direction_above:
-        a.update(zip(schema.INITIAL_TRANSLATION, init / np.linalg.norm(init) * start_distance))
+    norm = float(np.linalg.norm(init))
+    if norm > 0 and (robot.aim == "robot" or norm > robot.direction_above) \
+            and not math.isclose(norm, robot.start_distance, rel_tol=1e-12):   # idempotent: once placed, kept
+        a.update(zip(schema.INITIAL_TRANSLATION, init / norm * robot.start_distance))
     if profile == "robot":
         a.update(robot.robot_profile())
         min_rotation = math.radians(robot.robot_min_rotation_deg)
@@ -565,7 +571,7 @@ class _Rollout:
         self.render, self.frame_size = render_frames, frame_size
         self.static, self.food, self.T_world_food, self.pert = build_scene(cid, food_name, model, seed, prm, settled,
                                                                            render_frames)
-        a = self.a = effective_action(action, prm.threshold_profile, prm.start_distance, prm.direction_above, prm)
+        a = self.a = effective_action(action, prm.threshold_profile, prm)
         init = self.vec(schema.INITIAL_TRANSLATION)
         self.T_start = self.T_world_food @ frames.make_transforms(
             init, frames.from_xyz_euler(self.vec(schema.INITIAL_ROTATION)))[0]

@@ -30,7 +30,9 @@ class SimParams:
     substeps: int = _doc(2, "physics steps per control step (the physics step is time_step / substeps; the drive's "
                             "target moves a share each)")
     approach_speed: float = _doc(0.1, "m/s along the approach line (the schema has no approach speed)")
-    start_distance: float = _doc(0.1, "m: a start given as a direction (norm > direction_above) starts this far away")
+    start_distance: float = _doc(0.05, "m from the food frame's origin where the approach starts: every start with "
+                                       "the robot's aim (ada_feeding's move_above_dist_m), a start given as a "
+                                       "direction (norm > direction_above) with the others")
     direction_above: float = _doc(0.5, "m: an initial translation longer than this is a direction")
     ramp_time: float = _doc(0.1, "s of velocity ramp at the start and end of each phase (robot acceleration)")
     settle_time: float = _doc(0.1, "s the food rests before the utensil moves (and the F/T sensor is tared)")
