@@ -33,8 +33,10 @@ def run(code: Path, raw: Path, out: Path, workers: int, targets: list[str], extr
 
 
 def hashes(out: Path) -> dict[str, str]:
+    # the artifacts: not the lock, not the run cache (its keys are hashes of the code, which differs by design)
     files = [p for d in ("data", "reports") for p in (out / d).rglob("*")
-             if p.is_file() and p.name != "acqlib.lock.json" and not p.name.startswith(".")]
+             if p.is_file() and p.name != "acqlib.lock.json" and not p.name.startswith(".")
+             and ".acqlib-cache" not in p.relative_to(out).parts]
     return {str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(files)}
 
 
@@ -44,13 +46,18 @@ def main() -> int:
     ap.add_argument("--raw", help="recordings to run on (default: the synthetic default dataset)")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
     ap.add_argument("--targets", nargs="*", default=[], help="targets (default: everything)")
-    ap.add_argument("--set", dest="extra", action="append", default=["rollouts.trials=1"],
-                    help="--set overrides for both sides (default rollouts.trials=1, to keep it short)")
+    ap.add_argument("--set", dest="extra", action="append", default=["shared.sim_trials=1"],
+                    help="--set overrides for both sides (default shared.sim_trials=1, to keep it short)")
+    ap.add_argument("--before-set", dest="before_extra", action="append", default=None,
+                    help="--set overrides for the before side instead (a parameter renamed since REF: "
+                         "--before-set rollouts.trials=1 for code before sim_trials was shared)")
     ap.add_argument("--schema-csv", help="both sides take schema points from this paper-format CSV")
     args = ap.parse_args()
     extra = [x for s in args.extra for x in ("--set", s)]
+    before_extra = list(extra) if args.before_extra is None else [x for s in args.before_extra for x in ("--set", s)]
     if args.schema_csv:
         extra += ["--schema-csv", str(Path(args.schema_csv).resolve())]
+        before_extra += ["--schema-csv", str(Path(args.schema_csv).resolve())]
     with tempfile.TemporaryDirectory(prefix="acqlib-identical-") as tmp:
         tmp = Path(tmp)
         before = tmp / "before-code"
@@ -66,14 +73,14 @@ def main() -> int:
                 sides = {}
                 for name, code in (("before", before), ("after", ROOT)):
                     out = tmp / f"{name}-{w}"
-                    wall = run(code, raw, out, w, args.targets, extra)
+                    wall = run(code, raw, out, w, args.targets, before_extra if name == "before" else extra)
                     sides[name] = (hashes(out), wall)
                 (hb, wb), (ha, wa) = sides["before"], sides["after"]
                 differ = sorted(k for k in hb.keys() | ha.keys() if hb.get(k) != ha.get(k))
                 all_same &= not differ
                 print(f"{w} worker(s): {len(ha)} files; {'identical' if not differ else f'{len(differ)} differ'} "
                       f"(run {wb:.1f} s before, {wa:.1f} s after)")
-                for k in differ[:20]:
+                for k in differ[:60]:
                     print(f"    differs: {k}")
             out = tmp / f"after-{args.workers.split(',')[-1]}"
             noop = min(run(ROOT, raw, out, 1, args.targets, extra) for _ in range(3))

@@ -91,7 +91,7 @@ def main(argv=None):
     ap.add_argument("--schema-csv", default="")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--trials", type=int, default=0,
-                    help="rollouts.trials of the pool (0: the default); give the one the pool was built with")
+                    help="shared.sim_trials of the pool (0: the default); give the one the pool was built with")
     ap.add_argument("--contexts-only", action="store_true", help="only part 3 (needs a built pool)")
     a = ap.parse_args(argv)
     if a.contexts_only:
@@ -102,7 +102,7 @@ def main(argv=None):
           "manifests": data / "manifests", "workers": a.workers}
     if a.schema_csv:
         kw["schema_csv"] = Path(a.schema_csv)
-    base = {"rollouts": {"trials": a.trials}} if a.trials else {}
+    base = {"shared": {"sim_trials": a.trials}} if a.trials else {}
     wall, st = _run(kw, ["report_online"], overrides=json.loads(json.dumps(base)))
     print(f"build (whatever was stale): {wall:.1f} s")
     for s in NEW:

@@ -63,7 +63,7 @@ def run_grid(trials: int, workers: int, extra: dict, tag: str, foods: list[str] 
         every = sim_foods.load_foods()
         pre = {"food_models": {"foods": {f: every[f] for f in foods}}}
     Runner(RunConfig(**cfg, workers=1, overrides=pre), log=lambda *a: None).run(["rollout_plan"])  # inputs, not timed
-    over = {**pre, "rollouts": {"trials": trials}, "shared": extra}
+    over = {**pre, "shared": {**extra, "sim_trials": trials}}
     t, cpu = time.perf_counter(), _cpu()
     Runner(RunConfig(**cfg, workers=workers, overrides=over), log=lambda *a: None).run(["rollouts"])
     wall, cpu = time.perf_counter() - t, _cpu() - cpu

@@ -5,6 +5,7 @@ Results come back in input order whatever the scheduler, so artifacts do not dep
 from __future__ import annotations
 
 import sys
+import threading
 import time
 
 
@@ -17,7 +18,7 @@ def _duration(seconds: float) -> str:
 class Progress:
     """Progress of a fan-out: on a terminal one status line, done/total, rate and ETA, redrawn as units finish; in a
     log or a notebook (not a terminal) a line whenever another 10% is done or 30 s have passed since the last line, once
-the work has taken QUIET_SECONDS.
+the work has taken QUIET_SECONDS, and (heartbeat) a line every 30 s while a long task runs and nothing finishes.
     done_before: units already done (taken from the run cache) when it starts; they count as done, not in the rate."""
 
     EVERY_FRACTION = 0.1
@@ -32,6 +33,9 @@ the work has taken QUIET_SECONDS.
         self.t0 = self._last_time = clock()
         self._last_done = done_before
         self.lines = 0
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._beats: threading.Thread | None = None
 
     def text(self) -> str:
         elapsed = max(self.clock() - self.t0, 1e-9)
@@ -43,6 +47,10 @@ the work has taken QUIET_SECONDS.
                 f"{_duration(elapsed)} elapsed{eta}")
 
     def step(self, n: int = 1) -> None:
+        with self._lock:
+            self._step(n)
+
+    def _step(self, n: int) -> None:
         self.done += n
         if self.live:
             self.stream.write(f"\r  {self.text()}   ")
@@ -59,7 +67,30 @@ the work has taken QUIET_SECONDS.
             self._last_time, self._last_done = now, self.done
             self.lines += 1
 
+    def beat(self) -> None:
+        """In a log: a line when none came for EVERY_SECONDS (the last tasks of a stage can run for minutes)."""
+        with self._lock:
+            now = self.clock()
+            if (not self.live and now - self.t0 >= self.QUIET_SECONDS and now - self._last_time >= self.EVERY_SECONDS
+                    and self.done < self.total):
+                self.stream.write(f"  {self.text()}\n")
+                self.stream.flush()
+                self._last_time = now
+                self.lines += 1
+
+    def start_heartbeat(self, every: float = 5.0) -> None:
+        """beat() from a daemon thread every `every` seconds until close() (a log only: a terminal's line stays)."""
+        if not self.live and self._beats is None:
+            def loop():
+                while not self._stop.wait(every):
+                    self.beat()
+            self._beats = threading.Thread(target=loop, name="acqlib-progress", daemon=True)
+            self._beats.start()
+
     def close(self) -> None:
+        self._stop.set()
+        if self._beats is not None:
+            self._beats.join()
         if self.live:
             self.stream.write("\n")
             self.stream.flush()
@@ -121,6 +152,7 @@ class Executor:
         sizes = sizes or [1] * len(items)
         progress = Progress(label, total if total is not None else sum(sizes), done_before=done_before)
         keep = on_result or (lambda i, r: None)
+        progress.start_heartbeat()
         try:
             desc = self.description
             if not items:

@@ -23,7 +23,7 @@ import pandas as pd
 from pipeline import cache as run_cache, datasets, fanout, graph, params as param_check, provenance, store, workspace
 from pipeline.catalog import Catalog
 from pipeline.execute import Executor
-from pipeline.stage import EXCLUSION_COLUMNS, Stage, StageError
+from pipeline.stage import EXCLUSION_COLUMNS, TRIAL_KEY, Stage, StageError
 
 
 @dataclass
@@ -221,6 +221,25 @@ def check_values(values: dict, stages: dict, shared_decl: dict, origin=lambda st
 
 
 # ---------------------------------------------------------------- the runner
+
+
+def keyed_exclusions(exc: pd.DataFrame, stage: Stage) -> pd.DataFrame:
+    """A stage's exclusion rows as saved: the key (a row's "key", else its "trial_id"), its kind (a row's own, else
+    the stage's: Stage.excludes), trial_id on trial rows only, the stage's name; every column as text, a missing
+    value as ""."""
+    exc = exc.copy()
+    key = exc["key"] if "key" in exc else pd.Series(None, index=exc.index, dtype=object)
+    if TRIAL_KEY in exc:
+        key = key.where(key.notna() & (key.astype(str) != ""), exc[TRIAL_KEY])
+    exc["key"] = key
+    kind = exc["key_kind"] if "key_kind" in exc else pd.Series(None, index=exc.index, dtype=object)
+    exc["key_kind"] = kind.where(kind.notna() & (kind.astype(str) != ""), stage.excludes)
+    exc[TRIAL_KEY] = exc["key"].where(exc["key_kind"] == TRIAL_KEY, "")
+    exc = exc.reindex(columns=EXCLUSION_COLUMNS)
+    exc["stage"] = stage.name
+    # cast first: pandas refuses "" as a float column's fill
+    return exc.astype(object).where(exc.notna(), "").astype(str)
+
 
 class Runner:
     def __init__(self, cfg: RunConfig, log=print, verbose: bool = False):
@@ -505,12 +524,11 @@ class Runner:
             if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
                 df = pd.DataFrame(columns=stage.columns.get(name, []))
             frames[name] = df
-        exc = fanout.concat([r.get("exclusions") for r in results])
-        exc = exc.reindex(columns=EXCLUSION_COLUMNS)
-        exc["stage"] = stage.name
-        # every column as text, a missing value as "" (cast first: pandas refuses "" as a float column's fill)
-        exc = exc.astype(object).where(exc.notna(), "").astype(str)
-        record["excluded"] = {"trials": int(exc["trial_id"].nunique()),
+        exc = keyed_exclusions(fanout.concat([r.get("exclusions") for r in results]), stage)
+        trial_rows = exc["key_kind"] == TRIAL_KEY
+        record["excluded"] = {"trials": int(exc.loc[trial_rows, "key"].nunique()),
+                              "other_keys": {k: int(v) for k, v in exc.loc[~trial_rows, "key_kind"].value_counts()
+                                             .sort_index().items()},
                               "by_rule": {k: int(v) for k, v in exc["rule"].value_counts().sort_index().items()}}
         for name, df in frames.items():
             table = self.catalog.dataset(name)
@@ -617,13 +635,16 @@ class Runner:
         trials = self.catalog.dataset("trials")
         if not trials.exists():
             return None
-        parts = [t.load(["trial_id", "rule"]) for s in self.stages
+        parts = [t.load([TRIAL_KEY, "key_kind", "rule"]) for s in self.stages
                  if (t := self.catalog.exclusions(s.name)).exists()]
-        accepted = set(trials.load(["trial_id"])["trial_id"].astype(str))
+        accepted = set(trials.load([TRIAL_KEY])[TRIAL_KEY].astype(str))
         exc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=EXCLUSION_COLUMNS)
-        exc = exc.drop_duplicates("trial_id")  # a trial's first exclusion is its root cause
+        # only trial rows are excluded trials (a food or a plan key is not); tables written before key_kind existed
+        # have none, and count as trial rows
+        exc = exc[exc["key_kind"].fillna(TRIAL_KEY).isin([TRIAL_KEY, ""]) & (exc[TRIAL_KEY].astype(str) != "")]
+        exc = exc.drop_duplicates(TRIAL_KEY)  # a trial's first exclusion is its root cause
         by_rule = exc["rule"].value_counts()
-        return {"trials": len(accepted | set(exc["trial_id"].astype(str))), "excluded": int(len(exc)),
+        return {"trials": len(accepted | set(exc[TRIAL_KEY].astype(str))), "excluded": int(len(exc)),
                 "by_rule": {str(k): int(v) for k, v in by_rule.items()}}
 
     def run(self, targets: list[str] | None = None) -> dict:

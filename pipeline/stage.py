@@ -21,7 +21,9 @@ Each module under stages/ that is a pipeline step defines, at module level:
 `run` is a pure function: it never opens a path. It gets its parameters complete (defaults, shared values, overrides:
 call it through Stage.call / call_each, as the runner does). It returns one DataFrame per declared output, and may also
 return
-- "exclusions": rows with columns EXCLUSION_COLUMNS (the runner fills "stage"), one per trial it dropped;
+- "exclusions": rows with columns EXCLUSION_COLUMNS, one per key it dropped: "key" (or "trial_id") names it, and
+  the runner fills "key_kind" (the stage's fan-out column, or its "exclusion_key", else trial_id), "trial_id" (the
+  key, on trial rows only: only they count as excluded trials) and "stage";
 - "files": {relative path: bytes} for the declared non-table files (the catalog puts "reports/..." paths in the
   reports directory, every other path under the artifact root).
 
@@ -44,7 +46,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-EXCLUSION_COLUMNS = ["trial_id", "stage", "rule", "file", "value", "threshold", "reason"]
+EXCLUSION_COLUMNS = ["trial_id", "key", "key_kind", "stage", "rule", "file", "value", "threshold", "reason"]
+TRIAL_KEY = "trial_id"   # the key column of trials: exclusion rows of that kind are the excluded trials
 ALWAYS_VERSIONED = ("numpy", "pandas", "pyarrow")
 
 
@@ -86,6 +89,8 @@ DECLARATION_KEYS = {
     "nonempty": "{output: what it means when the output has no row} (e.g. no trial accepted): an output left empty "
                 "fails the stage before anything of it is saved but its exclusion rows, so nothing downstream is "
                 "built from no data",
+    "exclusion_key": "the key column its exclusion rows name, for a stage that does not fan out (default trial_id; "
+                     "a row may name its own key_kind)",
     "on_demand": "true: left out of a run without targets (minutes of work few runs need); `acqlib run NAME` runs it",
 }
 RESULT_KEYS = ("exclusions", "files")
@@ -116,6 +121,13 @@ class Stage:
     on_demand: bool = False                        # only run when asked for by name (or by what it makes)
     keys_per_task: int | None = None               # most keys per worker task (None: the runner's chunk_size)
     nonempty: dict = field(default_factory=dict)   # {output: message}: the stage fails when that output has no row
+    exclusion_key: str | None = None               # what a whole-table stage's exclusion rows name (default trial_id)
+
+    @property
+    def excludes(self) -> str:
+        """The key kind of this stage's exclusion rows unless a row says its own: the fan-out column, else the
+        declared exclusion_key, else trial_id."""
+        return self.fan_out_by or self.exclusion_key or TRIAL_KEY
 
     @property
     def per_trial(self) -> bool:  # "fans out by some key"
@@ -193,6 +205,7 @@ class Stage:
                    choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
                    kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())),
                    on_demand=bool(spec.get("on_demand", False)), keys_per_task=per_task,
+                   exclusion_key=spec.get("exclusion_key"),
                    nonempty=nonempty)
 
     # --- calling a stage on tables (the runner, tests and benchmarks all go through these)

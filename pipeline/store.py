@@ -101,7 +101,11 @@ def write_if_changed(path: Path, data: bytes) -> tuple[str, bool]:
 
 
 def read_table(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
-    return pq.read_table(path, columns=columns).to_pandas()
+    """The table, or those of `columns` it has (a column an older version did not write comes back empty)."""
+    if not columns:
+        return pq.read_table(path).to_pandas()
+    have = set(pq.read_schema(path).names)
+    return pq.read_table(path, columns=[c for c in columns if c in have]).to_pandas().reindex(columns=columns)
 
 
 class Lock(dict):

@@ -164,7 +164,7 @@ def run(tables, params):
         if obs["food"] not in models or missing or not names:
             why = f"no food model {obs['food']!r}" if obs["food"] not in models else \
                 f"unknown action(s) {', '.join(missing) or '(none)'}"
-            excl.append({"trial_id": str(obs["food"]), "rule": "observed_outcome", "file": "", "value": np.nan,
+            excl.append({"key": str(obs["food"]), "rule": "observed_outcome", "file": "", "value": np.nan,
                          "threshold": np.nan, "reason": why})
             continue
         model = models[obs["food"]]

@@ -19,13 +19,12 @@ STAGE = {
     "inputs": ["schema_points"],
     "outputs": ["elbow"],
     "params": {
-        "k_min": 4,             # smallest k swept (also the k used when no elbow is found)
         "k_max": 60,            # largest k swept (at most the number of schema points - 1)
         "compare_pam": False,   # also sweep with method "pam", for comparison (the k is still the main method's)
         "knee_S": 1.0,          # kneedle's sensitivity S (larger: a more pronounced knee is needed)
     },
     "per_trial": False,
-    "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state"],
+    "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state", "k_min"],
     "versions": ["scipy", "scikit-learn", "scikit-learn-extra", "kneed"],
 }
 

@@ -20,33 +20,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from stages.common import criteria
 from stages.common.sim import paper
 
 STAGE = {
     "name": "coverage",
     "inputs": ["rollouts", "actions", "food_models"],
     "outputs": ["coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "validation_findings"],
-    "params": {
-        "z": 1.959963984540054,   # normal quantile of the Wilson intervals (1.96: 95%)
-        "benchmark": 0.8,         # success rate at which a food counts as covered (the paper's 80% user benchmark)
-        "acceptable": 0.7,        # the lower bar of coverage_actions and the findings (the paper's "70% on some food")
-        "k_min": 4,               # coverage_by_k shrinks the library from all its medoids down to this many
-    },
+    "shared": ["wilson_z", "benchmark", "acceptable", "k_min"],
+    "params": {},
 }
 FAILURES = paper.FAILURE_CLASSES
-
-
-def wilson(successes, n, z: float = 1.959963984540054):
-    """Wilson score interval (low, high) for successes out of n (arrays, scipy's); NaN where n = 0."""
-    from scipy.stats import binomtest, norm  # imported here: every acqlib command imports every stage
-    level = 2 * norm.cdf(z) - 1
-    k = np.atleast_1d(np.asarray(successes, dtype=int))
-    n = np.atleast_1d(np.asarray(n, dtype=int))
-    lo, hi = np.full(k.shape, np.nan), np.full(k.shape, np.nan)
-    for i in np.flatnonzero(n > 0):
-        ci = binomtest(int(k[i]), int(n[i])).proportion_ci(confidence_level=level, method="wilson")
-        lo[i], hi[i] = ci.low, ci.high
-    return (lo, hi) if np.ndim(successes) or np.ndim(n) else (lo[0], hi[0])
 
 
 def _best(group: pd.DataFrame) -> pd.Series:
@@ -55,7 +39,7 @@ def _best(group: pd.DataFrame) -> pd.Series:
 
 
 def run(tables, params):
-    z = float(params["z"])
+    z = float(params["wilson_z"])
     r, acts = tables["rollouts"], tables["actions"]
     ids = paper.paper_ids(acts)
     cov = _cells(r, acts, ids, z)
@@ -91,7 +75,7 @@ def _cells(r: pd.DataFrame, acts: pd.DataFrame, ids: dict, z: float) -> pd.DataF
     cov["grasp_done_median"] = [float(done.get((a, fd), np.nan)) for a, fd in zip(cov["action"], cov["food"])]
     cov["successes"] = cov["successes"].astype(int)
     cov["rate"] = cov["successes"] / cov["n"]
-    cov["wilson_low"], cov["wilson_high"] = wilson(cov["successes"], cov["n"], z)
+    cov["wilson_low"], cov["wilson_high"] = criteria.wilson(cov["successes"], cov["n"], z)
     cov.insert(1, "kind", cov["action"].map(kind))
     cov.insert(2, "paper_action", cov["action"].map(ids).astype("Int64"))
     cov["_order"] = cov["action"].map(order)
@@ -132,7 +116,7 @@ def _pooled_row(cf: pd.DataFrame, z: float) -> dict:
     total = {"food": "(all)", "best_action": "", "best_kind": ""}
     for tag in ("library", "baseline"):
         k, n = cf[f"{tag}_successes"].sum(), cf[f"{tag}_n"].sum()
-        lo, hi = wilson([k], [n], z)
+        lo, hi = criteria.wilson([k], [n], z)
         total.update({f"{tag}_action": "", f"{tag}_rate": k / n if n else np.nan, f"{tag}_low": lo[0],
                       f"{tag}_high": hi[0], f"{tag}_n": int(n), f"{tag}_successes": int(k)})
     total["reaches_benchmark"] = bool(cf["reaches_benchmark"].all())
@@ -179,7 +163,7 @@ def _by_k(cov: pd.DataFrame, acts: pd.DataFrame, k_min: int, benchmark: float, z
             continue
         best = sub.groupby("food", sort=True).apply(_best, include_groups=False)
         kk, nn = best["successes"].sum(), best["n"].sum()
-        lo, hi = wilson([kk], [nn], z)
+        lo, hi = criteria.wilson([kk], [nn], z)
         low_foods = best.index[best["rate"] < benchmark].tolist()
         by_k.append({"k": k, "k_rule": rule, "actions": ",".join(keep), "foods": int(len(best)),
                      "foods_covered": int((best["rate"] >= benchmark).sum()),

@@ -16,6 +16,7 @@ from stages.common.sim import foods as sim_foods
 
 STAGE = {
     "name": "food_models",
+    "exclusion_key": "food",   # its exclusion rows name foods
     "inputs": [],
     "outputs": ["food_models"],
     "params": {
@@ -67,7 +68,7 @@ def run(tables, params):
         except (TypeError, ValueError, KeyError, IndexError) as exc:  # a value of the wrong kind in the data file
             why = f"{type(exc).__name__}: {exc}"
         if isinstance(why, str):
-            excl.append({"trial_id": name, "rule": "food_model", "file": "foods.toml", "value": np.nan,
+            excl.append({"key": name, "rule": "food_model", "file": "foods.toml", "value": np.nan,
                          "threshold": np.nan, "reason": why})
             continue
         rows.append(why)

@@ -17,7 +17,7 @@ Rules, in order (the first that fires is the trial's one exclusion row):
                         param repeated_samples = "exclude" makes them an exclusion (rule repeated_samples), "keep"
                         keeps every sample as recorded (as the paper's script read them), with the note.
   non_monotonic_time    time going backwards
-  too_short             fewer than min_pose_samples fork-tip poses (the smoothing window) / no wrench
+  too_short             fewer fork-tip poses than the smoothing window / no wrench
   time_out_of_range     poses and wrenches spanning more than max_trial_duration_s
   force_out_of_range, torque_out_of_range   |F| or |tau| of a wrench sample beyond the F/T sensor's range
   outside_capture_volume  a fork-tip pose or a static transform outside the motion-capture volume
@@ -44,7 +44,7 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-from stages.common import frames
+from stages.common import frames, signal
 from stages.common.exclusions import exclusion
 from stages.common.schema import normalise_food
 
@@ -60,7 +60,6 @@ STAGE = {
         "capture_volume_m": [[-5.0, 5.0], [-5.0, 5.0], [-5.0, 5.0]],   # [min, max] of world x, y, z
         "max_fork_speed_m_s": 10.0,       # between consecutive fork-tip poses
         "max_trial_duration_s": 3600.0,   # span of the pose and wrench times
-        "min_pose_samples": 16,           # fewer poses than the smoothing window cannot be segmented
         # consecutive samples repeated exactly: "drop" (with a note in trials.warnings), "exclude" the trial
         # (rule repeated_samples), or "keep" them as recorded (what the paper's script did; noted too)
         "repeated_samples": "drop",
@@ -69,7 +68,8 @@ STAGE = {
     "nonempty": {"trials": "no trial was accepted by ingest"},
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
     # a trial needs world -> camera and world -> mouth (the stationary objects' poses)
-    "shared": ["world_frame", "camera_frame", "mouth_frame"],
+    # expected_hz, window_hz: a trial with fewer poses than the smoothing window (signal.window_samples) is excluded
+    "shared": ["world_frame", "camera_frame", "mouth_frame", "expected_hz", "window_hz"],
     # image header checks, raw MCAP images' PNG, MCAP decoding
     "versions": ["pillow", "opencv-python-headless", "mcap", "mcap-ros2-support"],
 }
@@ -235,10 +235,10 @@ def _check_span(series: dict, files: dict, p: dict) -> None:
     """Enough fork-tip poses for the smoothing window, and a recording no longer than max_trial_duration_s."""
     poses, wrenches = series["poses"], series["wrenches"]
     n = len(poses["t"])
-    if n < p["min_pose_samples"]:
+    need = signal.window_samples(p)
+    if n < need:
         raise _Excluded(files["series"], "too_short", f"{n} poses",
-                        f"{n} fork-tip poses, fewer than the {p['min_pose_samples']} the smoothing window needs",
-                        str(p["min_pose_samples"]))
+                        f"{n} fork-tip poses, fewer than the {need} the smoothing window needs", str(need))
     lo = min(poses["t"].min(), wrenches["t"].min())
     hi = max(poses["t"].max(), wrenches["t"].max())
     if hi - lo > p["max_trial_duration_s"]:

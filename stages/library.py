@@ -40,8 +40,6 @@ STAGE = {
     "outputs": ["actions"],
     "files": [CSV_PATH, YAML_PATH],
     "params": {
-        "profile": "robot",                    # "robot" | "paper"
-        "utensil": "fork",                     # "fork" | "spoon": the utensil the robot file names
         # The robot file's baseline approach force for VS and TV; the paper's text says 15 N.
         "baseline_vertical_pre_force": 20.0,
         "baseline_tilted_pre_force": 15.0,     # TA, the same in the robot file and the paper
@@ -50,8 +48,7 @@ STAGE = {
         "robot_pre_offset": [0.0, 0.0, -0.03],
     },
     "per_trial": False,
-    "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
-    "shared": ROBOT_SHARED,
+    "shared": ROBOT_SHARED + ["export_profile", "utensil"],
     "versions": ["scipy", "pyyaml"],
 }
 
@@ -90,7 +87,7 @@ def yaml_text(actions: pd.DataFrame, medoids: pd.DataFrame, p) -> str:
     names = {b["action"]: b["name"] for b in BASELINES}
     header = [
         "# acqlib action library for ada_feeding (AcquisitionSchema fields)",
-        f"# profile: {p['profile']}",
+        f"# profile: {p['export_profile']}",
         f"# source: {k} k-medoids medoids (method {method}, k={k}) of the schema points, after 3 baseline skewers",
         f"# medoid trials: {', '.join(str(s) for s in medoids.get('source_trial_id', [])) or '-'}",
         "# units: pre_pos m (utensil start in the food frame), pre_quat unit quaternion W, X, Y, Z (scalar first, "
@@ -102,7 +99,7 @@ def yaml_text(actions: pd.DataFrame, medoids: pd.DataFrame, p) -> str:
         f"# VS/TV pre_force: {float(p['baseline_vertical_pre_force']):g} N (ada_feeding robot file: 20 N; "
         f"paper text: 15 N); TA pre_force: {float(p['baseline_tilted_pre_force']):g} N",
     ]
-    if p["profile"] == "paper":
+    if p["export_profile"] == "paper":
         header.append("# Medoids unchanged; .nan = threshold the schema does not define (pre_torque, ext_force, "
                       "ext_torque): no threshold")
     else:
@@ -133,8 +130,8 @@ def csv_text(actions: pd.DataFrame) -> str:
 
 def run(tables, params):
     p = params
-    if p["profile"] not in ("paper", "robot"):
-        raise ValueError(f"unknown library profile {p['profile']!r} (use 'paper' or 'robot')")
+    if p["export_profile"] not in ("paper", "robot"):
+        raise ValueError(f"unknown library profile {p['export_profile']!r} (use 'paper' or 'robot')")
     medoids = tables["medoids"]
     if medoids.empty:   # a baselines-only "robot-ready" file must never be written (over a good one or at all)
         raise ValueError("no medoids to build the library from (0 clusters); the library needs at least one")

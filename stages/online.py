@@ -60,7 +60,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from stages.common import contexts
+from stages.common import contexts, criteria
 from stages.common.schema import normalise_food
 from stages.common.sim.executor import stable_seed
 
@@ -72,13 +72,13 @@ STAGE = {
     "outputs": ["online_trials", "online_stops", "online_weights", "online_template_map", "online_classifier"],
     "partition_by": "run",
     "trials_from": "online_runs",
+    "shared": ["benchmark", "cv_folds"],   # online_stops' first_benchmark_round: the first round with mean success >= it
     "params": {
         "policies": POLICIES,          # the policies every run plays, in order (each described in stages/online.py)
         "arms": "medoids",             # "medoids" (the paper) | "medoids+baselines"
         "max_rounds": 15,              # long enough for the paper's "near the optimum by round 13"
         "stop_success": 0.9,           # the paper's stop rule: a round above this
         "stop": False,                 # true: end the run at the stop rule; false: record it and go on
-        "benchmark": 0.8,              # online_stops' first_benchmark_round: first round with mean success >= this
         "lambda": 1000.0,              # ada_feeding: context L2 regularisation
         "lambda_posthoc": 1.0,         # ada_feeding: post hoc damping (0 or 1 there)
         "alpha": 0.01,                 # ada_feeding: LinUCB exploration
@@ -88,7 +88,6 @@ STAGE = {
         # "bootstrap": each run replays its own resample of every food's instances; "shared": every run replays the
         # whole pool (runs are then not replicates)
         "pool": "bootstrap",
-        "cv_folds": 5,                 # the food classifier's cross-validation
     },
 }
 # Simulated test foods whose training-set folder has another name (stages.common.schema.normalise_food does the rest).
@@ -197,7 +196,7 @@ def _prepare(tables, p):
         idx = {(a, int(t)): i for i, (a, t) in enumerate(zip(pf["action"], pf["trial"]))}
         missing = [(a, t) for a in everything for t in inst if (a, t) not in idx]
         if any(a in arms for a, _ in missing) or not inst:
-            excl.append({"trial_id": f, "rule": "pool_incomplete", "file": "", "value": float(len(missing)),
+            excl.append({"key": f, "key_kind": "food", "rule": "pool_incomplete", "file": "", "value": float(len(missing)),
                          "threshold": 0.0, "reason": f"{f}: no rollout for " + ", ".join(f"{a}#{t}" for a, t in
                                                                                          missing[:6])})
             continue
@@ -301,7 +300,7 @@ def play(policy: str, sched, data, p, seed: int):
 
 
 def run(tables, params):
-    p = {**STAGE["params"], **(params or {})}
+    p = dict(params)   # complete: defaults and shared values (Stage.call, the runner)
     data, excl = _prepare(tables, p)
     rounds = int(p["max_rounds"])
     trials, stops, weights = [], [], []
@@ -377,7 +376,7 @@ def synthetic_curves(m: np.ndarray, raw_context, encoding: str, params: dict | N
     """(runs x rounds) success of a policy through schedule and play on Bernoulli outcomes of the success matrix m
     (foods x arms), each run with its own pool of n instances per food. raw_context(rng, n) -> (foods * n, d) raw
     features, food-major; they are encoded as the stage encodes the visual context."""
-    p = {**STAGE["params"], **(params or {})}
+    p = {**criteria.DEFAULTS, **STAGE["params"], **(params or {})}
     K = m.shape[1]
     arms = [f"A{i}" for i in range(K)]
     foods = [f"f{i:02d}" for i in range(m.shape[0])]

@@ -150,7 +150,7 @@ def run(tables, params):
             train += [{**{k: v for k, v in r.items() if k not in ("trial", "view_png")}, "render": r["trial"]}
                       for r in visual_rows(food, json.loads(fm["params_json"]), extra, prm)]
         except Exception as e:  # a food that cannot be rendered has no context: it leaves the online experiment
-            excl.append({"trial_id": food, "rule": "render", "file": "", "value": np.nan, "threshold": np.nan,
+            excl.append({"key": food, "rule": "render", "file": "", "value": np.nan, "threshold": np.nan,
                          "reason": f"{type(e).__name__}: {e}"})
             continue
         pools.append(pool_rows(mine, prm))

@@ -16,7 +16,7 @@ STAGE = {
     "outputs": ["online_runs"],
     "params": {
         "runs": 10,   # how many seeded runs (replicates) of the online experiment; at least 1
-        "seed": 0,    # base seed: run r's seed is drawn from stable_seed(seed, "online", r)
+        "base_seed": 0,   # run r's seed is drawn from stable_seed(base_seed, "online", r)
     },
 }
 
@@ -25,5 +25,5 @@ def run(tables, params):
     n = int(params["runs"])
     if n < 1:
         raise ValueError(f"online_runs.runs must be at least 1 (got {n})")
-    seeds = [int(stable_seed(int(params["seed"]), "online", r).generate_state(1)[0]) for r in range(n)]
+    seeds = [int(stable_seed(int(params["base_seed"]), "online", r).generate_state(1)[0]) for r in range(n)]
     return {"online_runs": pd.DataFrame({"run": range(n), "seed": seeds})}

@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from stages.common import contexts
+from stages.common import contexts, criteria
 
 STAGE = {
     "name": "online_summary",
@@ -42,12 +42,11 @@ STAGE = {
                "context_training"],
     "outputs": ["online_rounds", "online_policies", "online_foods", "library_comparison", "context_separability",
                 "classified_outcomes"],
+    # benchmark: the benchmark rounds, online_foods' good arms, library_comparison; wilson_z: library_comparison's
+    # intervals; near_optimum: near_optimum_round, the first round reaching this fraction of the optimum
+    "shared": ["benchmark", "wilson_z", "near_optimum", "cv_folds"],
     "params": {
-        "benchmark": 0.8,        # success rate of the benchmark rounds, online_foods' good arms, library_comparison
-        "z": 1.959963984540054,  # normal quantile of library_comparison's Wilson intervals (1.96: 95%)
-        "near_optimum": 0.9,     # near_optimum_round: first round reaching this fraction of the optimum
         "interval": 0.95,        # across runs: the central share of the runs' values
-        "cv_folds": 5,           # folds of context_separability's stratified cross-validation (fewer for a rare food)
     },
 }
 FAMILIES = {"baselines": ("baseline",), "medoids": ("medoid",), "templates": ("template",),
@@ -194,7 +193,7 @@ def _comparison(pool: pd.DataFrame, acts: pd.DataFrame, bench: float, z: float) 
                      "foods_covered": int((best["rate"] >= bench).sum()), "foods": int(len(best))})
     df = pd.DataFrame(rows)
     if len(df):
-        df["wilson_low"], df["wilson_high"] = contexts.wilson(df["successes"], df["n"], z)
+        df["wilson_low"], df["wilson_high"] = criteria.wilson(df["successes"], df["n"], z)
     return df
 
 
@@ -245,8 +244,8 @@ def _classified(tr: pd.DataFrame, tm: pd.DataFrame, pool: pd.DataFrame) -> pd.Da
 
 
 def run(tables, params):
-    prm = {**STAGE["params"], **(params or {})}
-    bench, z = float(prm["benchmark"]), float(prm["z"])
+    prm = dict(params)   # complete: defaults and shared values (Stage.call, the runner)
+    bench, z = float(prm["benchmark"]), float(prm["wilson_z"])
     tr, stops, pool, acts = tables["online_trials"], tables["online_stops"], tables["online_pool"], tables["actions"]
     tm, vis = tables["online_template_map"], tables["visual_contexts"]
     training = tables["context_training"]

@@ -28,11 +28,9 @@ STAGE = {
     "files": [INDEX, "reports/extraction/*.png"],  # the page and one figure per sampled trial
     "params": {
         "sample": 6,                   # how many accepted trials to draw (or a list of trial ids)
-        "seed": 0,                     # seed of the sample
-        "path_steps": 20,              # samples per phase of the predicted fork path
-        "continuity_threshold": 0.75,  # roll/yaw made continuous across jumps above this share of 2 pi (the reference's)
     },
     "kinds": {"sample": ["int", "list"]},  # how many trials, or which
+    "shared": ["sample_seed", "path_steps", "continuity_threshold"],
     "per_trial": False,
 }
 
@@ -127,6 +125,9 @@ def summary(tables: dict) -> tuple[pd.DataFrame, pd.DataFrame | None]:
     exc = tables.get("exclusions")
     if exc is None or exc.empty:
         return steps, None
+    exc = exc[exc["trial_id"].astype(str) != ""]   # trial rows only (a food or a plan key is not a trial)
+    if exc.empty:
+        return steps, None
     keys = [k for k in ("stage", "rule") if k in exc.columns]
     by_rule = exc.groupby(keys, sort=False)["trial_id"].nunique().rename("trials").reset_index()
     return steps, by_rule
@@ -141,7 +142,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
         sections.append(("Exclusions by rule (trials)", table_html(by_rule)))
     seg = tables["segments"].set_index("trial_id", drop=False)
     files = {}
-    chosen = pick(points.index.tolist(), params["sample"], params["seed"])
+    chosen = pick(points.index.tolist(), params["sample"], params["sample_seed"])
     poses = tables["smoothed_poses"]
     figs = []
     names = file_names(chosen)

@@ -28,10 +28,9 @@ STAGE = {
     "files": [REPORT_PATH, "reports/extraction/food_frames/*.png"],  # the page and each drawn first image
     "params": {
         "n_sample": 12,   # how many trials' first images to draw
-        "seed": 0,        # seed of the sample
     },
     "per_trial": False,
-    "shared": ["camera_frame", "world_frame"],
+    "shared": ["camera_frame", "world_frame", "sample_seed"],
 }
 
 
@@ -79,7 +78,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict:
     images, surfaces, ff = tables["images"], tables["surfaces"], tables["food_frames"]
     camera, static, trials = tables["camera"], tables["static_transforms"], tables["trials"]
     ids = sorted(images["trial_id"].unique()) if len(images) else []
-    rng = np.random.default_rng(int(p["seed"]))
+    rng = np.random.default_rng(int(p["sample_seed"]))
     sample = sorted(rng.choice(ids, size=min(int(p["n_sample"]), len(ids)), replace=False)) if ids else []
     figures, files = [], {}
     for tid in sample:

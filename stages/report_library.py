@@ -17,9 +17,9 @@ STAGE = {
     "outputs": [],
     "files": [REPORT_PATH],
     "params": {
-        "path_steps": 20,           # samples per phase of each medoid's drawn fork path
         "fork_axis_length": 0.02,   # m, length of the drawn handle direction
     },
+    "shared": ["path_steps"],
     "per_trial": False,
     "versions": ["matplotlib"],
 }

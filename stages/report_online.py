@@ -25,13 +25,12 @@ STAGE = {
     "outputs": [],
     "files": ["reports/online.html"],
     "params": {
-        "benchmark": 0.8,           # success rate drawn and named as the benchmark (the rounds are online_summary's)
         # The paper's Experiment 2 (Sec. 6.2, LinUCB with visual + post hoc context on the robot, one run, n = 14)
         "paper": {"round1": 0.5, "benchmark_round": 8, "near_optimum_round": 13, "optimum": 0.946,
                   "food_convergence_rounds": 5, "slowest_foods": ["jello", "rice", "noodles", "mashed_potatoes"]},
         "main_policy": "linucb_posthoc",  # the policy set beside the paper's Experiment 2; its learned model is drawn
-        "near_optimum": 0.9,        # as online_summary's
     },
+    "shared": ["benchmark", "near_optimum"],   # drawn and named as online_summary counted them
 }
 COLOURS = {"linucb": "tab:blue", "linucb_posthoc": "tab:purple", "epsilon_greedy": "tab:green", "random": "tab:gray",
            "oracle": "black", "random_template": "tab:orange", "classified_template": "tab:brown"}
@@ -160,7 +159,7 @@ def _paper_table(pol: pd.DataFrame, foods: pd.DataFrame, prm: dict, main: str) -
         main = m.index[0]
     r = m.loc[main]
     rows = [{"claim": "success in round 1", "paper": f"about {paper['round1']:.0%}", "here": _iv(r, "first_round")},
-            {"claim": "round the 80% benchmark is reached", "paper": f"by round {paper['benchmark_round']}",
+            {"claim": f"round the {float(prm['benchmark']):.0%} benchmark is reached", "paper": f"by round {paper['benchmark_round']}",
              "here": f"median run {_iv(r, 'benchmark_round', False)} ({_pct(r['runs_reaching_benchmark'])} of runs); "
                      f"mean curve: {_fmt_round(r['mean_curve_benchmark_round'])}"},
             {"claim": "the optimum (best medoid per food)", "paper": f"{paper['optimum']:.1%} (Experiment 1)",

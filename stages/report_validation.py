@@ -29,10 +29,10 @@ STAGE = {
         "frames": True,        # true: render frames of one rollout per food (its best library action, re-simulated)
         "frame_width": 160,    # px, width of each rendered frame
         "frame_height": 120,   # px, height of each rendered frame
-        "benchmark": 0.8,      # success rate drawn and named in the report (its counts are coverage's: keep equal)
-        "acceptable": 0.7,     # heads the actions table's "foods >= X" column (its counts use coverage.acceptable)
     },
-    "shared": SIM_SHARED,   # the frames re-simulate a rollout with the rollouts' own settings
+    # the frames re-simulate a rollout with the rollouts' own settings; the criteria are drawn and named as coverage
+    # counted them
+    "shared": SIM_SHARED + ["benchmark", "acceptable"],
 }
 
 
@@ -244,14 +244,14 @@ def _calibration(fm: pd.DataFrame) -> str:
             + _scroll(report.table_html(pd.DataFrame(rows))))
 
 
-def _foods_table(cf: pd.DataFrame, ids: dict) -> str:
+def _foods_table(cf: pd.DataFrame, ids: dict, bench: float) -> str:
     t = pd.DataFrame({
         "food": cf["food"],
         "best library action": [_label(a, ids) if a else "" for a in cf["library_action"]],
         "library success": [_ci(*v) for v in zip(cf["library_rate"], cf["library_low"], cf["library_high"])],
         "best baseline": cf["baseline_action"],
         "baseline success": [_ci(*v) for v in zip(cf["baseline_rate"], cf["baseline_low"], cf["baseline_high"])],
-        "library >= 80%": cf["library_reaches_benchmark"],
+        f"library >= {bench:.0%}": cf["library_reaches_benchmark"],
         "library >= baseline": cf["library_at_least_baseline"]})
     return _scroll(report.table_html(t))
 
@@ -295,8 +295,8 @@ def run(tables, params):
         ("Success per action x food", "<p>Columns: action (the paper's action number for its medoids).</p>"
          + report.img_tag(_heatmap(cov, actions, ids), "heat map")),
         ("Best action per food: library vs baselines", report.img_tag(_bars(cf, bench), "best bars")
-         + _foods_table(cf, ids)),
-        ("Actions", _actions_table(ca, ids, bench, float(params.get("acceptable", 0.7)))),
+         + _foods_table(cf, ids, bench)),
+        ("Actions", _actions_table(ca, ids, bench, float(params["acceptable"]))),
         ("Coverage as the library shrinks", (report.img_tag(_by_k(bk, bench), "by k") if len(bk) else "")
          + _scroll(report.table_html(bk.drop(columns=["actions"], errors="ignore")))),
         ("Failures (SCONE classes)", _scroll(report.table_html(fail))),

@@ -29,10 +29,8 @@ STAGE = {
     # one (food, action) pair a task: a pair costs 0.1-8 s (mashed potatoes the most), and chunks of 6 pairs left a
     # 40 s potato chunk running alone at the end of the grid
     "keys_per_task": 1,
-    "params": {
-        "trials": 3,   # rollouts per (food, action) pair; trial k: one seeded food instance, the same for all actions
-    },
-    "shared": SIM_SHARED,   # the simulator's settings and seed: --set shared.sim_NAME=V
+    # the simulator's settings, its seed and the trials per pair (sim_trials): --set shared.sim_NAME=V
+    "shared": SIM_SHARED,
 }
 
 PERTURBATION_COLUMNS = ["piece_dx", "piece_dy", "piece_yaw", "size_scale", "friction_scale", "frame_dx", "frame_dy",
@@ -45,32 +43,22 @@ COLUMNS = (["action", "kind", "food", "trial", "seed", "success", "failure", "ma
            + ["contact_trace"])
 
 
-def _plan(tables, acts):
-    if "rollout_plan" in tables:
-        return tables["rollout_plan"].sort_values("plan_key")
-    # called directly (tests, benchmarks): every valid action on every food
-    return pd.DataFrame([{"plan_key": f"{f}/{i:03d}", "food": f, "action": a["action"], "action_order": i}
-                         for f in sorted(tables["food_models"]["food"]) for i, a in enumerate(acts)])
-
-
 def run(tables, params):
     prm = executor.params_from(params)
-    acts, excl = executor.valid_actions(tables["actions"])
+    acts, _ = executor.valid_actions(tables["actions"])   # rollout_plan excluded the others, once
     by_name = {a["action"]: a for a in acts}
     kinds = {a["action"]: a.get("kind", "") for a in acts}
     models = {fm["food"]: json.loads(fm["params_json"]) for fm in tables["food_models"].to_dict("records")}
-    plan = _plan(tables, acts)
-    if "rollout_plan" in tables:
-        excl = []   # the plan stage reported the bad actions once
-    rows = []
+    plan = tables["rollout_plan"].sort_values("plan_key")
+    rows, excl = [], []
     for key, food, action in plan[["plan_key", "food", "action"]].itertuples(index=False):
         if food not in models or action not in by_name:
             continue
         try:
-            rows += executor.run_food(food, models[food], [by_name[action]], int(params["trials"]),
+            rows += executor.run_food(food, models[food], [by_name[action]], int(params["sim_trials"]),
                                       int(params["sim_seed"]), prm)
         except Exception as e:  # a broken food model must not stop the grid
-            excl.append({"trial_id": key, "rule": "simulation", "file": "", "value": np.nan,
+            excl.append({"key": key, "rule": "simulation", "file": "", "value": np.nan,
                          "threshold": np.nan, "reason": f"{food}, {action}: {type(e).__name__}: {e}"})
     df = pd.DataFrame(rows)
     if len(df):

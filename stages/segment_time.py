@@ -60,7 +60,6 @@ STAGE = {
     "inputs": ["smoothed_poses", "surfaces", "camera", "static_transforms", "trials"],
     "outputs": ["segments"],
     "params": {
-        "window_hz": 3.0,                    # distance filter: int(50 / 3) = 16 samples, like the poses
         "stationary_duration": 0.5,          # s, a start window must be longer than this
         "min_window_samples": 2,             # ... and span more than this many samples (j - i > 2)
         "height_threshold": 0.05,            # m above the lowest point, for start windows
@@ -73,7 +72,8 @@ STAGE = {
     },
     "per_trial": True,
     "trials_from": "trials",
-    "shared": ["expected_hz", "world_frame", "camera_frame", "mouth_frame"],
+    "shared": ["expected_hz", "window_hz", "world_frame", "camera_frame", "mouth_frame"],   # the distance filter's
+    # window is the poses' smoothing window (signal.window_samples)
     "versions": ["scipy", "opencv-python-headless"],
 }
 
@@ -214,7 +214,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
         return {**_empty(), "exclusions": trial_exclusion(trial, "no_surface", "unreadable surface_png", "",
                                                   "surface depth image missing or unreadable")}
     cam = tables["camera"].iloc[0]
-    window = int(params["expected_hz"] / params["window_hz"])
+    window = signal.window_samples(params)
 
     order = sort_order(sp["i"].to_numpy())  # sample order, nearly always already so
     t_abs = sp["t"].to_numpy(dtype=float)[order]

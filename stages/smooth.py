@@ -28,21 +28,15 @@ STAGE = {
     "inputs": ["poses", "trials"],
     "outputs": ["smoothed_poses"],
     "params": {
-        "window_hz": 3.0,             # window = int(expected_hz / window_hz) samples = 0.33 s
-        "continuity_threshold": 0.75,  # a step > 0.75 * 2 pi between samples is a wrap
     },
     "per_trial": True,
     "trials_from": "trials",
-    "shared": ["expected_hz"],     # nominal motion-capture rate; window = int(expected_hz / window_hz)
+    "shared": ["expected_hz", "window_hz", "continuity_threshold"],   # window = int(expected_hz / window_hz)
     "versions": ["scipy"],
 }
 
 COLUMNS = ["trial_id", "i", "t", "x", "y", "z", "rx", "ry", "rz", "qx", "qy", "qz", "qw",
            "raw_x", "raw_y", "raw_z", "raw_rx", "raw_ry", "raw_rz"]
-
-
-def window_samples(params: dict) -> int:
-    return int(params["expected_hz"] / params["window_hz"])
 
 
 def smooth_pose_arrays(xyz: np.ndarray, euler: np.ndarray, window: int, threshold: float) -> tuple:
@@ -82,7 +76,7 @@ def run(tables: dict[str, pd.DataFrame], params: dict) -> dict[str, pd.DataFrame
     order = sort_order(t)  # time order (stable), nearly always already so
     t = t[order]
     xyz, euler = matrix(poses, ["x", "y", "z"], order=order), matrix(poses, ["rx", "ry", "rz"], order=order)
-    sx, se = smooth_pose_arrays(xyz, euler, window_samples(params), params["continuity_threshold"])
+    sx, se = smooth_pose_arrays(xyz, euler, signal.window_samples(params), params["continuity_threshold"])
     q = frames.from_xyz_euler(se).as_quat()
     out = pd.DataFrame({  # in COLUMNS order
         "trial_id": trial_id, "i": np.arange(len(t)), "t": t,

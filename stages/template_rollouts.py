@@ -1,10 +1,9 @@
 """Stage template_rollouts: SCONE's template actions on the 14 test foods in PyBullet (Experiment 1 for templates).
 
 Same simulator, same food instances as `rollouts`: trial k of a food is seeded by (seed, food, k) in the simulator's
-run_food, so a template meets exactly the pieces the medoids and baselines met. The number of trials per food is
-taken from `rollouts` (so `--set rollouts.trials=10` carries over); the seed and the simulator's settings are the
-shared values rollouts reads (sim_*), and the per-trial seeds are checked against rollouts' all the same.
-One task per food (partition_by "food"), like rollouts.
+run_food, and the trial count, the seed and the simulator's settings are the shared values rollouts reads (sim_*,
+sim_trials, sim_seed), so a template meets exactly the pieces the medoids and baselines met. One task per food
+(partition_by "food").
 """
 from __future__ import annotations
 
@@ -18,11 +17,10 @@ from stages.common.sim.settings import SIM_SHARED
 
 STAGE = {
     "name": "template_rollouts",
-    "inputs": ["template_actions", "food_models", "rollouts"],
+    "inputs": ["template_actions", "food_models"],
     "outputs": ["template_rollouts"],
     "partition_by": "food",
     "trials_from": "food_models",
-    "params": {"trials": 3},   # used only for a food rollouts does not have
     "shared": SIM_SHARED,
 }
 
@@ -30,24 +28,16 @@ STAGE = {
 def run(tables, params):
     prm = executor.params_from(params)
     acts = tables["template_actions"].to_dict("records")
-    r = tables["rollouts"]
     rows, excl = [], []
     for fm in tables["food_models"].sort_values("food").to_dict("records"):
         food = fm["food"]
-        mine = r[r["food"] == food] if "food" in r else r.iloc[:0]
-        trials = int(mine["trial"].nunique()) if len(mine) else int(params["trials"])
         try:
-            out = executor.run_food(food, json.loads(fm["params_json"]), acts, trials, int(params["sim_seed"]), prm)
+            out = executor.run_food(food, json.loads(fm["params_json"]), acts, int(params["sim_trials"]),
+                                    int(params["sim_seed"]), prm)
         except Exception as e:  # a broken food model must not stop the grid
-            excl.append({"trial_id": food, "rule": "simulation", "file": "", "value": np.nan, "threshold": np.nan,
+            excl.append({"key": food, "rule": "simulation", "file": "", "value": np.nan, "threshold": np.nan,
                          "reason": f"{type(e).__name__}: {e}"})
             continue
-        if len(mine):
-            want = dict(zip(mine["trial"].astype(int), mine["seed"].astype("int64")))
-            bad = sorted({int(o["trial"]) for o in out if want.get(int(o["trial"]), o["seed"]) != o["seed"]})
-            if bad:
-                raise ValueError(f"template_rollouts: food {food} trials {bad} got other seeds than rollouts "
-                                 "(was rollouts made with other sim_* settings?)")
         rows += out
     df = pd.DataFrame(rows)
     cols = [c for c in df.columns if c != "frames"]

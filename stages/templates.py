@@ -28,16 +28,14 @@ CSV_PATH = "library/template_library.csv"
 
 STAGE = {
     "name": "templates",
+    "exclusion_key": "food",   # its exclusion rows name foods
     "inputs": ["schema_points"],
     "outputs": ["template_actions"],
     "files": [YAML_PATH, CSV_PATH],
     "params": {
-        "profile": "robot",      # as the library stage: "robot" (the authors' adjustments, robot-ready) | "paper"
-        "utensil": "fork",       # "fork" | "spoon": every template's utensil column (the utensil the simulator builds)
         "min_points": 1,         # a food with fewer schema points gets no template (excluded with a reason)
     },
-    "choices": {"profile": ["robot", "paper"], "utensil": ["fork", "spoon"]},
-    "shared": ROBOT_SHARED,
+    "shared": ROBOT_SHARED + ["export_profile", "utensil"],   # exported as the library's actions are
 }
 ROTATIONS = (INITIAL_ROTATION, APPROACH_ROTATION)
 
@@ -59,7 +57,7 @@ def run(tables, params):
     for food, g in sp.groupby("Food", sort=True):
         good = g[np.isfinite(g[SCHEMA_COLUMNS].astype(float)).all(axis=1)]
         if len(good) < int(p["min_points"]):
-            excl.append({"trial_id": str(food), "rule": "template_points", "file": "", "value": float(len(good)),
+            excl.append({"key": str(food), "rule": "template_points", "file": "", "value": float(len(good)),
                          "threshold": float(p["min_points"]),
                          "reason": f"{food}: {len(good)} finite schema points, fewer than min_points"})
             continue
@@ -79,7 +77,7 @@ def run(tables, params):
 
 def yaml_text(acts: pd.DataFrame, p) -> str:
     lines = ["# acqlib template library for ada_feeding (AcquisitionSchema fields): SCONE's per-food templates",
-             f"# profile: {p['profile']}; one action per training food, the mean of its schema points "
+             f"# profile: {p['export_profile']}; one action per training food, the mean of its schema points "
              "(orientations by scipy Rotation.mean)",
              "# Quats: W, X, Y, Z (scalar first, matching Eigen)", "actions:"]
     for _, r in acts.iterrows():

@@ -99,7 +99,8 @@ def test_calibrate_is_an_on_demand_stage_of_the_runner(tmp_path):
     cal = catalog.load("calibration", cfg["data"])
     assert cal["food"].tolist() == ["kiwi"] and cal["residual_fitted"].iloc[0] == 0.0
     ex = catalog.load("exclusions", cfg["data"])
-    assert "mystery" in set(ex.loc[ex["stage"] == "calibrate", "trial_id"])
+    mine = ex[ex["stage"] == "calibrate"]
+    assert "mystery" in set(mine["key"]) and set(mine["key_kind"]) == {"food"}   # a food, not a trial
     bad = tmp_path / "bad.csv"
     bad.write_text("food,actions\nkiwi,VS\n")
     with pytest.raises(Exception, match="lacks column"):

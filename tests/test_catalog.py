@@ -221,3 +221,16 @@ def test_csv_import_converts_the_papers_csv_and_is_never_written(tmp_path):
         imp.save(df)
     with pytest.raises(datasets.DatasetError, match="not found"):
         datasets.CsvImport(tmp_path / "none.csv", hook="schema_csv").check()
+
+
+def test_reading_some_columns_tolerates_a_table_written_without_them(tmp_path):
+    """The exclusion summary reads key_kind, which exclusion tables of earlier versions lack: those come back empty
+    (and count as trial rows), the run's summary is not lost."""
+    import pandas as pd
+
+    from pipeline import store
+    path = tmp_path / "old.parquet"
+    pd.DataFrame({"trial_id": ["s1_kiwi/1"], "rule": ["too_short"]}).to_parquet(path)
+    out = store.read_table(path, ["trial_id", "key_kind", "rule"])
+    assert list(out.columns) == ["trial_id", "key_kind", "rule"] and out["key_kind"].isna().all()
+    assert out["trial_id"].tolist() == ["s1_kiwi/1"]

@@ -58,12 +58,14 @@ def test_empty_raw_directory_is_refused_before_anything_is_written(built, tmp_pa
 
 def test_bad_set_value_names_the_parameter_and_the_type(built):
     before = state(built)
-    out = acqlib("run", "--set", "smooth.window_hz=abc", cwd=built)
+    out = acqlib("run", "--set", "shared.window_hz=abc", cwd=built)
     assert out.returncode == 2
     line = one_line(out.stderr)
-    assert "smooth.window_hz" in line and "expected a number" in line
-    for bad, words in [("smooth.window_hz=-1", ">= 0"), ("library.profile=robt", "one of"),
-                       ("smooth.windo=3", "did you mean window_hz"), ("nosuch.x=1", "unknown stage")]:
+    assert "window_hz" in line and "expected a number" in line
+    for bad, words in [("shared.window_hz=-1", "[0.01, inf]"), ("shared.export_profile=robt", "one of"),
+                       ("shared.window=3", "did you mean window_hz"), ("cluster.kk=3", "did you mean k"),
+                       ("nosuch.x=1", "unknown stage"),
+                       ("smooth.window_hz=4", "is a shared value")]:
         out = acqlib("run", "--set", bad, cwd=built)
         assert out.returncode == 2 and words in one_line(out.stderr), (bad, out.stderr)
     assert state(built) == before

@@ -382,15 +382,15 @@ def test_report_draws_sampled_trials_and_counts(tmp_path):
     bad = run_chain(make_trial(seed=3, dropout=(3.0, 0.8), trial=9))
     cat = {k: pd.concat([o[k] for o in outs + [bad]], ignore_index=True)
            for k in ("trials", "smoothed_poses", "segments", "accepted", "schema_points", "exclusions")}
-    params = {**params_of(report_extraction), "sample": 1}
-    r = report_extraction.run(cat, params)
+    params = {"sample": 1}
+    r = run_stage(report_extraction, cat, params)
     pngs = [k for k in r["files"] if k.endswith(".png")]
     assert len(pngs) == 1 and r["files"][pngs[0]][:8] == b"\x89PNG\r\n\x1a\n"
     index = r["files"][report_extraction.INDEX].decode()
     assert "tracking_gap" in index and index.count("<img") == 1
     # an explicit list of trials picks exactly those; the predicted path starts at the start time
     ids = cat["schema_points"]["trial_id"].tolist()
-    r2 = report_extraction.run(cat, {**params, "sample": ids})
+    r2 = run_stage(report_extraction, cat, {**params, "sample": ids})
     assert sorted(k for k in r2["files"] if k.endswith(".png")) == sorted(
         f"reports/extraction/{i.replace('/', '_')}.png" for i in ids)
     pred = report_extraction.predicted_path(cat["schema_points"].iloc[0], 20, 0.75)

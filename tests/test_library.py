@@ -43,12 +43,12 @@ def medoids():
 
 @pytest.fixture(scope="module")
 def paper(medoids):
-    return run_stage(library, {"medoids": medoids}, {"profile": "paper"})
+    return run_stage(library, {"medoids": medoids}, {"export_profile": "paper"})
 
 
 @pytest.fixture(scope="module")
 def robot(medoids):
-    return run_stage(library, {"medoids": medoids}, {"profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
+    return run_stage(library, {"medoids": medoids}, {"export_profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
 
 
 def load_yaml(out):
@@ -169,7 +169,7 @@ def test_robot_profile_adjusts_medoids_only(paper, robot, medoids):
     acts = load_yaml(robot)
     assert all(a["grasp_torque"] == 1.0 and a["ext_force"] == 50.0 and a["pre_torque"] == 4.0 for a in acts[3:])
     # Without a fixed offset the medoids keep their own target offsets.
-    kept = run_stage(library, {"medoids": medoids}, {"profile": "robot", "robot_pre_offset": None})["actions"]
+    kept = run_stage(library, {"medoids": medoids}, {"export_profile": "robot", "robot_pre_offset": None})["actions"]
     np.testing.assert_array_equal(kept.iloc[3:][TARGET_OFFSET].to_numpy(float), medoids[TARGET_OFFSET].to_numpy(float))
 
 
@@ -187,7 +187,7 @@ def test_csv_matches_paper_format(paper):
 
 
 def test_deterministic_files(medoids, paper):
-    again = run_stage(library, {"medoids": medoids.copy()}, {"profile": "paper"})
+    again = run_stage(library, {"medoids": medoids.copy()}, {"export_profile": "paper"})
     assert again["files"] == paper["files"]
     pd.testing.assert_frame_equal(again["actions"], paper["actions"])
 

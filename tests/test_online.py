@@ -8,8 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
-from scipy.stats import binomtest
 
+from conftest import run_stage
+from pipeline.stage import Stage
 from stages.common import contexts
 
 
@@ -82,15 +83,6 @@ def test_argmin_random_breaks_ties_at_random():
 
 
 # ---------------------------------------------------------------- features and intervals
-
-def test_wilson_matches_scipy():
-    k, n = np.array([0, 3, 7, 14, 5]), np.array([14, 14, 14, 14, 0])
-    lo, hi = contexts.wilson(k, n)
-    for i in range(4):
-        ci = binomtest(int(k[i]), int(n[i])).proportion_ci(method="wilson")
-        assert abs(lo[i] - ci.low) < 1e-9 and abs(hi[i] - ci.high) < 1e-9
-    assert np.isnan(lo[4]) and np.isnan(hi[4])
-
 
 def test_haptic_features_cut_at_the_z_threshold():
     t = np.arange(0, 0.5, 0.005)
@@ -199,7 +191,7 @@ def test_summary_intervals_are_across_runs():
                           "stop_round": [0] * 6, "first_benchmark_round": [1, 2, 0, 1, 1, 1],
                           "round_success": [[0.8, 0.9], [0.5, 0.8], [0.5, 0.6], [0.9, 0.9], [0.8, 0.8], [1.0, 1.0]]})
     per = online_summary._per_run(stops)
-    pol = online_summary._policies(per, stops, {**online_summary.STAGE["params"], "interval": 0.95},
+    pol = online_summary._policies(per, stops, Stage.from_module("stages.online_summary").full_params({"interval": 0.95}),
                                    ["linucb", "oracle"], 0.95).set_index("policy")
     r = pol.loc["linucb"]
     assert r["runs"] == 3 and r["first_round_rate"] == pytest.approx(0.6)
@@ -305,7 +297,7 @@ def _toy_tables(n_inst=3):
 
 def test_online_stage_on_a_known_pool():
     from stages import online
-    out = online.run(_toy_tables(), {"max_rounds": 12})
+    out = run_stage(online, _toy_tables(), {"max_rounds": 12})
     tr = out["online_trials"]
     assert len(tr) == 2 * 7 * 12 * 3
     per = tr.groupby("policy")["success"].mean()
@@ -331,11 +323,11 @@ def test_online_stage_on_a_known_pool():
     assert set(w["policy"]) == {"linucb", "linucb_posthoc", "epsilon_greedy", "random"}
     assert len(w) == 2 * 4 * 3 * (1 + len(contexts.CONTEXT_SETS["lab_texture_depth"][0]))
     # deterministic, and each run does not depend on which other runs share its task
-    again = online.run(_toy_tables(), {"max_rounds": 12})
+    again = run_stage(online, _toy_tables(), {"max_rounds": 12})
     pd.testing.assert_frame_equal(out["online_trials"], again["online_trials"])
     t1 = _toy_tables()
     t1["online_runs"] = t1["online_runs"].iloc[1:]
-    only1 = online.run(t1, {"max_rounds": 12})["online_trials"]
+    only1 = run_stage(online, t1, {"max_rounds": 12})["online_trials"]
     pd.testing.assert_frame_equal(only1.reset_index(drop=True),
                                   tr[tr["run"] == 1].reset_index(drop=True))
 
@@ -345,10 +337,11 @@ def test_online_stage_excludes_a_food_with_an_incomplete_pool():
     t = _toy_tables()
     pool = t["online_pool"]
     t["online_pool"] = pool[~((pool["food"] == "c_food") & (pool["action"] == "A1") & (pool["trial"] == 2))]
-    out = online.run(t, {"max_rounds": 2})
+    out = run_stage(online, t, {"max_rounds": 2})
     assert set(out["online_trials"]["food"]) == {"a_food", "b_food"}
     ex = out["exclusions"]
-    assert ex["trial_id"].tolist() == ["c_food"] and ex["rule"].iloc[0] == "pool_incomplete"
+    assert ex["key"].tolist() == ["c_food"] and ex["key_kind"].iloc[0] == "food"
+    assert ex["rule"].iloc[0] == "pool_incomplete" and "trial_id" not in ex   # a food, not a trial
 
 
 # ---------------------------------------------------------------- through the runner
@@ -361,7 +354,7 @@ def test_small_online_run_through_the_runner(tmp_path):
     from stages import food_models, reference
     foods = food_models.STAGE["params"]["foods"]
     ov = {"food_models": {"foods": {f: foods[f] for f in ("broccoli", "jello")}},
-          "rollouts": {"trials": 1}, "shared": {"sim_hold_time": 0.5},
+          "shared": {"sim_hold_time": 0.5, "sim_trials": 1},
           "templates": {"min_points": 34},   # broccoli (35 points) and riceandbeans (34) only: a small grid
           "online_pool": {"training_renders": 3},
           "online_runs": {"runs": 3}, "online": {"max_rounds": 4}}

@@ -56,15 +56,19 @@ def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_p
     runner = make(tmp_path, raw4)
     runner.run([TARGET])
     before = tree_state(tmp_path / "data")
-    changed = make(tmp_path, raw4, overrides={"smooth": {"window_hz": 4.0}})
+    # the smoothing window: smooth, segment_time (its distance filter) and ingest (its shortest trial) read it
+    changed = make(tmp_path, raw4, overrides={"shared": {"window_hz": 4.0}})
     reasons = dict(changed.status([TARGET]))
-    assert reasons["ingest"] == [] and any("params changed: window_hz" in r for r in reasons["smooth"])
+    assert any("params changed: window_hz" in r for r in reasons["smooth"])
+    assert any("params changed: window_hz" in r for r in reasons["ingest"])
     manifest = changed.run([TARGET])
-    assert set(manifest["executed"]) <= descendants(runner, "smooth") and "smooth" in manifest["executed"]
-    assert "segment_time" in manifest["executed"]  # a real descendant reran too
+    readers = {"ingest", "smooth", "segment_time"}
+    allowed = readers.union(*(descendants(runner, r) for r in readers))
+    assert set(manifest["executed"]) <= allowed and {"smooth", "segment_time"} <= set(manifest["executed"])
+    assert "first_frame" not in manifest["executed"]   # ingest wrote the same bytes: its other readers stay
     after = tree_state(tmp_path / "data")
     for name in ("trials.parquet", "poses.parquet", "wrenches.parquet"):
-        assert after[name] == before[name]  # ingest's artifacts untouched
+        assert after[name] == before[name]  # ingest's artifacts untouched (every trial is longer than the window)
     assert after["smoothed_poses.parquet"][1] != before["smoothed_poses.parquet"][1]
 
 
@@ -215,3 +219,22 @@ def test_files_a_stage_no_longer_writes_are_removed(raw4, tmp_path):
     assert 0 < len(after) < len(before)
     index = (tmp_path / "reports" / "extraction" / "index.html").read_text()
     assert all(p.name in index for p in after)
+
+
+def test_exclusion_rows_carry_their_key_and_kind_and_only_trials_count_as_excluded_trials():
+    """A stage that fans out by food (or a plan key) names foods, not trials: the runner fills key and key_kind from
+    the row or the stage's fan-out, and trial_id on trial rows only."""
+    import pandas as pd
+
+    from pipeline.runner import keyed_exclusions
+    from pipeline.stage import EXCLUSION_COLUMNS, Stage
+    by_plan, by_trial, whole = (Stage.from_module(f"stages.{m}") for m in ("rollouts", "exclude", "food_models"))
+    rows = keyed_exclusions(pd.DataFrame([{"key": "rice|A0", "rule": "simulation", "value": float("nan")}]), by_plan)
+    assert list(rows.columns) == EXCLUSION_COLUMNS
+    assert rows.iloc[0][["trial_id", "key", "key_kind", "stage", "value"]].tolist() == [
+        "", "rice|A0", "plan_key", "rollouts", ""]
+    rows = keyed_exclusions(pd.DataFrame([{"trial_id": "s1_rice/1", "rule": "x", "value": 1.5}]), by_trial)
+    assert rows.iloc[0][["trial_id", "key", "key_kind"]].tolist() == ["s1_rice/1", "s1_rice/1", "trial_id"]
+    rows = keyed_exclusions(pd.DataFrame([{"key": "kiwi", "rule": "food_model"},
+                                          {"key": "A3", "key_kind": "action", "rule": "action_columns"}]), whole)
+    assert rows["key_kind"].tolist() == ["food", "action"] and rows["trial_id"].tolist() == ["", ""]

@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from stages import coverage, food_models, report_validation, rollouts
+from stages.common import criteria
 from stages.common.sim import executor
 
 
@@ -17,13 +18,21 @@ def _params(module, **kw) -> dict:
     return Stage.from_module(module.__name__).full_params(kw)
 
 
+def _rollouts(actions, fm, params, plan=None) -> dict:
+    """The rollouts stage as the runner feeds it: its plan from the rollout_plan stage (every action on every food)."""
+    from stages import rollout_plan
+    if plan is None:
+        plan = rollout_plan.run({"actions": actions, "food_models": fm}, {})["rollout_plan"]
+    return rollouts.run({"rollout_plan": plan, "actions": actions, "food_models": fm}, params)
+
+
 @pytest.fixture(scope="module")
 def acts(paper_actions):
     return paper_actions
 
 
 def test_wilson_against_known_values():
-    lo, hi = coverage.wilson([8, 0, 10], [10, 10, 10])
+    lo, hi = criteria.wilson([8, 0, 10], [10, 10, 10])
     # 8/10: the standard Wilson 95% score interval is [0.4902, 0.9433]
     assert lo[0] == pytest.approx(0.4902, abs=1e-4) and hi[0] == pytest.approx(0.9433, abs=1e-4)
     assert lo[1] == 0.0 and hi[1] == pytest.approx(0.2775, abs=1e-4)
@@ -58,10 +67,10 @@ def test_coverage_tables(acts):
     rates = {("VS", "jello"): 0.0, ("A8", "jello"): 0.9, ("A0", "jello"): 0.5,
              ("VS", "carrot"): 0.8, ("A8", "carrot"): 0.7, ("A0", "carrot"): 1.0}
     sub = acts[acts["action"].isin(["VS", "A0", "A8"])].reset_index(drop=True)
-    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, coverage.STAGE["params"])
+    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
     cov = out["coverage"].set_index(["action", "food"])
     assert cov.loc[("A8", "jello"), "successes"] == 9
-    assert cov.loc[("A8", "jello"), "wilson_low"] == pytest.approx(coverage.wilson([9], [10])[0][0])
+    assert cov.loc[("A8", "jello"), "wilson_low"] == pytest.approx(criteria.wilson([9], [10])[0][0])
     # how the rollouts went, for the findings' "why not"
     assert cov.loc[("A8", "jello"), "n_pierced"] == 9 and cov.loc[("A8", "jello"), "n_cut_grasp"] == 10
     assert cov.loc[("VS", "jello"), "n_cut_grasp"] == 0 and np.isnan(cov.loc[("VS", "jello"), "grasp_done_median"])
@@ -76,7 +85,7 @@ def test_coverage_tables(acts):
     # A0's cluster (45 points) is larger than A8's (27): keeping one medoid keeps A0 and loses jello
     bk = out["coverage_by_k"]
     assert bk["k_rule"].iloc[0] == "largest clusters kept"
-    params = {**coverage.STAGE["params"], "k_min": 1}
+    params = _params(coverage, k_min=1)
     bk = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, params)["coverage_by_k"].set_index("k")
     assert bk.loc[2, "coverage"] and not bk.loc[1, "coverage"] and bk.loc[1, "foods_below_benchmark"] == "jello"
 
@@ -88,7 +97,7 @@ def test_a_finding_not_reproduced_says_how_the_rollouts_went(acts):
     by its action number (A0 is the paper's action 2)."""
     sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
     out = coverage.run({"rollouts": _fake_rollouts({("VS", "grape"): 1.0, ("A0", "grape"): 0.6}), "actions": sub},
-                       coverage.STAGE["params"])
+                       _params(coverage))
     why = out["validation_findings"].set_index("finding").loc[1, "why_not"]
     assert why == ("foods below 90%: grape (action 2 60%: 4 failed attempt; pierced 6/10; approach ended on its threshold "
                    "10/10; grasp cut short 10/10 (a median 20% of its motion ran))")
@@ -100,24 +109,24 @@ def test_food_models_table_and_bad_entry():
     bad = {"foods": {**params["foods"], "mystery": {"form": "piece", "shape": "box"}}}
     out = food_models.run({}, bad)
     assert "mystery" not in set(out["food_models"]["food"])
-    assert out["exclusions"]["trial_id"].tolist() == ["mystery"]
+    assert out["exclusions"]["key"].tolist() == ["mystery"]
 
 
 def test_small_grid_end_to_end(acts):
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"].isin(["carrot", "banana"])].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS", "A1"])].reset_index(drop=True)
-    params = _params(rollouts, trials=2, sim_hold_time=1.0)
-    ro = rollouts.run({"actions": sub, "food_models": fm}, params)["rollouts"]
+    params = _params(rollouts, sim_trials=2, sim_hold_time=1.0)
+    ro = _rollouts(sub, fm, params)["rollouts"]
     assert len(ro) == 2 * 2 * 2 and list(ro.columns) == rollouts.COLUMNS
     assert set(ro.loc[~ro["success"], "failure"]) <= set(coverage.FAILURES)
     assert (ro.loc[ro["success"], "failure"] == "").all()
     # one task per food gives the same rows as one task for both (worker-count independence)
-    per_food = pd.concat([rollouts.run({"actions": sub, "food_models": fm.iloc[[i]]}, params)["rollouts"]
+    per_food = pd.concat([_rollouts(sub, fm.iloc[[i]], params)["rollouts"]
                           for i in range(len(fm))], ignore_index=True)
     pd.testing.assert_frame_equal(per_food.sort_values(["food", "action", "trial"]).reset_index(drop=True),
                                   ro.sort_values(["food", "action", "trial"]).reset_index(drop=True))
-    cov = coverage.run({"rollouts": ro, "actions": sub}, coverage.STAGE["params"])
+    cov = coverage.run({"rollouts": ro, "actions": sub}, _params(coverage))
     assert cov["coverage"]["n"].eq(2).all()
     rep = report_validation.run({**cov, "rollouts": ro, "actions": sub, "food_models": fm},
                                 _params(report_validation, sim_hold_time=1.0))
@@ -137,10 +146,12 @@ def test_bad_action_row_is_excluded(acts):
     bad = sub.copy()
     bad["action"] = "BAD"
     bad["Grasp_Duration"] = np.nan
-    out = rollouts.run({"actions": pd.concat([sub, bad]), "food_models": fm},
-                       _params(rollouts, trials=1, sim_hold_time=0.5))
-    assert set(out["rollouts"]["action"]) == {"TA"}
-    assert out["exclusions"]["trial_id"].tolist() == ["BAD"]
+    from stages import rollout_plan
+    both = pd.concat([sub, bad])
+    plan = rollout_plan.run({"actions": both, "food_models": fm}, {})
+    out = _rollouts(both, fm, _params(rollouts, sim_trials=1, sim_hold_time=0.5), plan["rollout_plan"])
+    assert set(out["rollouts"]["action"]) == {"TA"} and "exclusions" not in out   # the plan excluded it, once
+    assert plan["exclusions"]["key"].tolist() == ["BAD"] and plan["exclusions"]["key_kind"].tolist() == ["action"]
 
 
 def test_a_food_value_of_the_wrong_kind_is_an_exclusion():
@@ -148,7 +159,7 @@ def test_a_food_value_of_the_wrong_kind_is_an_exclusion():
     params["foods"] = {**params["foods"], "kiwi": {**params["foods"]["kiwi"], "parts": "two"}}
     out = food_models.run({}, params)
     assert "kiwi" not in set(out["food_models"]["food"]) and len(out["food_models"]) == len(params["foods"]) - 1
-    assert list(out["exclusions"]["trial_id"]) == ["kiwi"] and "ValueError" in out["exclusions"]["reason"].iloc[0]
+    assert list(out["exclusions"]["key"]) == ["kiwi"] and "ValueError" in out["exclusions"]["reason"].iloc[0]
 
 
 def test_paper_cluster_ids_for_the_papers_medoids(acts):
@@ -163,7 +174,7 @@ def test_best_foods_lists_every_food_at_the_best_rate_and_findings_have_nine_row
     rates = {("A0", "banana"): 1.0, ("A0", "carrot"): 1.0, ("A0", "jello"): 0.2, ("VS", "banana"): 0.9,
              ("VS", "carrot"): 0.8, ("VS", "jello"): 0.0}
     sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
-    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, coverage.STAGE["params"])
+    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
     ca = out["coverage_actions"].set_index("action")
     assert ca.loc["A0", "best_foods"] == "banana,carrot" and ca.loc["A0", "paper_action"] == 2
     assert ca.loc["A0", "n_foods_benchmark"] == 2 and ca.loc["VS", "n_foods_acceptable"] == 2
@@ -178,7 +189,7 @@ def test_contact_trace_layout(acts):
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"] == "kiwi"].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS"])].reset_index(drop=True)
-    ro = rollouts.run({"actions": sub, "food_models": fm}, _params(rollouts, trials=1))["rollouts"]
+    ro = _rollouts(sub, fm, _params(rollouts, sim_trials=1))["rollouts"]
     tr = np.asarray(ro["contact_trace"].iloc[0], dtype=float)
     assert tr.size and tr.size % len(rollouts.TRACE_FIELDS) == 0
     tr = tr.reshape(-1, len(rollouts.TRACE_FIELDS))
@@ -195,10 +206,9 @@ def test_speed_work_leaves_outcomes_alone(acts):
     fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"].isin(["banana", "kiwi", "jello"])].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS", "TA", "A6"])].reset_index(drop=True)
-    base = _params(rollouts, trials=2)
-    fast = rollouts.run({"actions": sub, "food_models": fm}, base)["rollouts"]
-    full = rollouts.run({"actions": sub, "food_models": fm}, {**base, "sim_rest_stop": False,
-                                                              "sim_approach_skip": False})["rollouts"]
+    base = _params(rollouts, sim_trials=2)
+    fast = _rollouts(sub, fm, base)["rollouts"]
+    full = _rollouts(sub, fm, {**base, "sim_rest_stop": False, "sim_approach_skip": False})["rollouts"]
     assert fast["success"].tolist() == full["success"].tolist()
     assert fast["failure"].tolist() == full["failure"].tolist()
     assert np.allclose(fast["mass_acquired_g"], full["mass_acquired_g"], atol=1e-6)
@@ -212,10 +222,10 @@ def test_rollouts_split_by_plan_key_equal_one_call(acts):
     sub = acts[acts["action"].isin(["TV", "A3"])].reset_index(drop=True)
     plan = rollout_plan.run({"actions": sub, "food_models": fm}, {})["rollout_plan"]
     assert plan["plan_key"].tolist() == ["banana/000", "banana/001", "kiwi/000", "kiwi/001"]
-    params = _params(rollouts, trials=1, sim_hold_time=1.0)
-    whole = rollouts.run({"actions": sub, "food_models": fm}, params)["rollouts"]
-    parts = pd.concat([rollouts.run({"rollout_plan": plan.iloc[[i]], "actions": sub, "food_models": fm},
-                                    params)["rollouts"] for i in range(len(plan))], ignore_index=True)
+    params = _params(rollouts, sim_trials=1, sim_hold_time=1.0)
+    whole = _rollouts(sub, fm, params)["rollouts"]
+    parts = pd.concat([_rollouts(sub, fm, params, plan.iloc[[i]])["rollouts"] for i in range(len(plan))],
+                      ignore_index=True)
     pd.testing.assert_frame_equal(whole, parts)
 
 

@@ -27,8 +27,8 @@ SMALL = """
 k_max = 8
 [parameters.cluster]
 k = 1
-[parameters.rollouts]
-trials = 1
+[parameters.shared]
+sim_trials = 1
 """
 
 
@@ -69,10 +69,10 @@ def test_a_parameter_in_the_workspace_file_changes_the_output_and_is_recorded_wi
     rec = {s["stage"]: s for s in manifest["stages"]}["cluster"]
     assert rec["params"]["k"] == 5 and rec["param_sources"] == {"k": f"{ws / 'acqlib.toml'} line {line}"}
     assert manifest["parameters"]["values"]["cluster"] == {"k": 5}
-    shown = acqlib("params", "--set", "library.profile=paper", cwd=ws)
+    shown = acqlib("params", "--set", "shared.export_profile=paper", cwd=ws)
     assert shown.returncode == 0, shown.stderr
     assert f"cluster.k = 5  ({ws / 'acqlib.toml'} line {line})" in shown.stdout
-    assert "library.profile = 'paper'  (--set)" in shown.stdout and "cluster_sweep.k_min = 4  (default)" in shown.stdout
+    assert "shared.export_profile = 'paper'  (--set)" in shown.stdout and "shared.k_min = 4  (default)" in shown.stdout
     # --set wins over the file for one run
     over = acqlib("run", "library", "--schema-csv", SCHEMA_CSV, "--workers", "1", "--set", "cluster.k=3", cwd=ws)
     assert over.returncode == 0, over.stderr
@@ -215,7 +215,7 @@ def test_too_few_schema_points_is_an_error_naming_the_count_and_keeps_the_librar
     shutil.copytree(built, ws)
     lib = ws / "data" / "library" / "acquisition_library.yaml"
     before = lib.read_bytes()
-    out = acqlib("run", "library", "--workers", "1", "--set", "cluster_sweep.k_min=40", cwd=ws)
+    out = acqlib("run", "library", "--workers", "1", "--set", "shared.k_min=40", cwd=ws)
     assert out.returncode == 1
     [line] = errors(out.stderr)
     assert re.search(r"stage cluster_sweep failed: .*needs at least 41 clusterable schema points; there are \d+", line)
@@ -278,8 +278,8 @@ def test_no_op_run_dry_run_status_and_verbose(built):
 
 def test_dag_and_status_check_set_like_run_and_workers_zero_is_refused(built):
     for cmd in (["run"], ["status"], ["dag"], ["params"]):
-        out = acqlib(*cmd, "--set", "smooth.window_hz=abc", cwd=built)
-        assert out.returncode == 2 and "--set smooth.window_hz: expected a number" in out.stderr, (cmd, out.stderr)
+        out = acqlib(*cmd, "--set", "shared.window_hz=abc", cwd=built)
+        assert out.returncode == 2 and "--set shared.window_hz: expected a number" in out.stderr, (cmd, out.stderr)
     out = acqlib("run", "--workers", "0", cwd=built)
     assert out.returncode == 2 and "expected at least 1 worker process" in out.stderr
 
@@ -312,6 +312,26 @@ def test_every_parameter_and_shared_value_has_a_description_in_dag():
                 if not str(decl.get("doc", "")).strip()]
     assert not missing, ("no description (a comment on the parameter's line in STAGE['params'] or right above it; "
                          f"a shared value's 'doc'): {', '.join(missing)}")
+
+
+def test_no_value_is_declared_twice():
+    """A value several stages use is one shared value (stages/__init__.py SHARED), never the same parameter name with
+    the same default in two stages' STAGE["params"] (which one --set would then change without the other), nor a stage
+    parameter that shadows a shared value."""
+    import json
+
+    from pipeline import graph
+    stages = graph.load_stages()
+    shared = graph.shared_declarations()
+    seen: dict[tuple, list] = {}
+    for st in stages:
+        for name, value in st.params.items():
+            if name in st.shared:
+                continue
+            seen.setdefault((name, json.dumps(value, sort_keys=True, default=str)), []).append(st.name)
+    twice = [f"{name} = {value} in {', '.join(names)}" for (name, value), names in sorted(seen.items()) if len(names) > 1]
+    shadow = [f"{st.name}.{name}" for st in stages for name in st.params if name in shared and name not in st.shared]
+    assert not twice and not shadow, f"declared twice: {twice}; stage parameters named as shared values: {shadow}"
 
 
 def test_reports_and_manifests_follow_the_data_root(tmp_path):
@@ -351,3 +371,15 @@ def test_progress_in_a_log_prints_a_line_every_tenth_or_30_seconds():
         now[0] += 31.0
         bar.step()
     assert len(out.getvalue().splitlines()) == 3   # a line every 30 s although far less than 10% is done
+    # a task that runs for minutes with nothing finishing: the heartbeat still writes a line every 30 s
+    out, now[0] = io.StringIO(), 0.0
+    bar = Progress("long", 14, stream=out, clock=lambda: now[0])
+    bar.step(12)   # quiet: within the first 3 s
+    for t in (20.0, 31.0, 45.0, 62.0):
+        now[0] = t
+        bar.beat()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and all("12/14" in ln for ln in lines), lines   # at 31 s and 62 s
+    bar.start_heartbeat(every=0.01)   # the thread stops with close()
+    bar.close()
+    assert not bar._beats.is_alive()

@@ -61,7 +61,7 @@ def euler_from_wxyz(q_wxyz) -> np.ndarray:
 
 def apply_profile(actions: pd.DataFrame, p) -> pd.DataFrame:
     a = actions.copy()
-    if p["profile"] == "paper":
+    if p["export_profile"] == "paper":
         for c in EXTRA_THRESHOLDS:
             a[c] = np.nan
         return a

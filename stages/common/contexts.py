@@ -318,19 +318,3 @@ def argmin_random(values: np.ndarray, rng: np.random.Generator, tol: float = 1e-
     v = np.asarray(values, dtype=float)
     best = np.flatnonzero(v <= v.min() + tol)
     return int(best[0] if len(best) == 1 else rng.choice(best))
-
-
-# ---------------------------------------------------------------- intervals
-
-def wilson(successes, n, z: float = 1.959963984540054):
-    """Wilson score interval (low, high), vectorised; NaN where n = 0 (the same numbers as scipy's binomtest)."""
-    k = np.asarray(successes, dtype=float)
-    n = np.asarray(n, dtype=float)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p = k / n
-        denom = 1 + z * z / n
-        centre = (p + z * z / (2 * n)) / denom
-        half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    lo, hi = np.where(n > 0, centre - half, np.nan), np.where(n > 0, centre + half, np.nan)
-    # rounded so that 0 and 1 print as such (the closed form leaves 1e-17 where k = 0)
-    return np.clip(np.round(lo, 12), 0.0, 1.0), np.clip(np.round(hi, 12), 0.0, 1.0)

@@ -46,8 +46,9 @@ def run_context(info: dict, load, param) -> dict:
     out = dict(info)
     trials, points, exc = (load(name, ["trial_id"]) for name in ("trials", "schema_points", "exclusions"))
     if trials is not None:   # every trial found is in `trials` (ingest kept it) or in `exclusions`, or both
-        found = set(trials["trial_id"].astype(str)) | set(exc["trial_id"].astype(str) if exc is not None else [])
-        n_exc = int(exc["trial_id"].nunique()) if exc is not None else 0
+        found = set(trials["trial_id"].astype(str)) | (set(exc["trial_id"].astype(str)) - {""} if exc is not None
+                                                          else set())
+        n_exc = int(exc["trial_id"].replace("", None).nunique()) if exc is not None else 0
         out["trials"], out["accepted"] = len(found), len(found) - n_exc
     else:
         out["trials"] = out["accepted"] = None
@@ -56,7 +57,7 @@ def run_context(info: dict, load, param) -> dict:
     # acqlib synth writes its ground truth beside the recordings
     out["recordings"] = ("imported schema points" if info.get("imports") else
                          "synthetic (acqlib synth)" if (raw / "ground_truth" / "trials.csv").is_file() else "recorded")
-    out["rollouts_per_pair"] = param("rollouts", "trials")
+    out["rollouts_per_pair"] = param("rollouts", "sim_trials")
     return out
 
 

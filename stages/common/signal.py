@@ -5,6 +5,12 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 
+def window_samples(params: dict) -> int:
+    """The pose smoothing window in samples, from the shared expected_hz and window_hz: int(50 / 3) = 16. Counted in
+    samples, not seconds, as the released script does; every stage that needs the window takes it from here."""
+    return int(params["expected_hz"] / params["window_hz"])
+
+
 def median(a: np.ndarray, window: int) -> np.ndarray:
     """scipy.ndimage.median_filter along the first axis only (size (window, 1, ...), mode "reflect").
 

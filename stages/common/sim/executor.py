@@ -812,7 +812,7 @@ def valid_actions(actions) -> tuple[list[dict], list[dict]]:
     for rec in actions.to_dict("records"):
         bad = [c for c in NEEDED if c not in rec or not np.isfinite(pd.to_numeric(rec[c], errors="coerce"))]
         if bad:
-            excl.append({"trial_id": str(rec.get("action", "")), "rule": "action_columns", "file": "",
+            excl.append({"key": str(rec.get("action", "")), "key_kind": "action", "rule": "action_columns", "file": "",
                          "value": np.nan, "threshold": np.nan, "reason": "missing or non-finite: " + ", ".join(bad)})
         else:
             good.append(rec)

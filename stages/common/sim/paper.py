@@ -163,10 +163,10 @@ def _firm_pieces(g: _Grid) -> dict:
         lib_ok &= bool(np.isfinite(lb) and np.isfinite(b) and lb >= b)
     return _row(3, "Firm pieces: baselines >= 80%, library as good or slightly better",
                 "baselines >= 80%; library >= baseline", "baseline/library: " + "; ".join(parts),
-                "every firm food: best baseline >= 80% and best library >= best baseline",
+                f"every firm food: best baseline >= {g.benchmark:.0%} and best library >= best baseline",
                 base_ok and lib_ok, g.on_baselines(),
                 "; ".join(x for x in (
-                    "baseline below 80%" if not base_ok else "",
+                    f"baseline below {g.benchmark:.0%}" if not base_ok else "",
                     "library below baseline: " + "; ".join(
                         _food_how(g, f) for f in FIRM
                         if f in g.foods.index and not g.rate(f, "library")[0] >= g.rate(f, "baseline")[0])
@@ -238,7 +238,7 @@ def _coverage_by_k(g: _Grid) -> dict | None:
     ok = held and bool(jello_below) and max(jello_below) == 7
     return _row(7, "Coverage holds for k >= 8, lost below when jello's only action goes",
                 "holds k >= 8; lost at k = 7 (jello)",
-                f"k = {kmax}: {len(full)} foods >= 80%; lost at k >= 8: "
+                f"k = {kmax}: {len(full)} foods >= {g.benchmark:.0%}; lost at k >= 8: "
                 + (", ".join(f"k={k}: {','.join(sorted(full & lost[k]))}" for k in kept if full & lost[k]) or "none")
                 + "; jello lost at k = " + (", ".join(map(str, sorted(jello_below))) or "never"),
                 "foods covered at full k stay covered for k >= 8; jello lost from k = 7 (" + str(b["k_rule"].iloc[0])
@@ -290,7 +290,7 @@ FINDINGS = [_coverage_13_of_14, _pooled_above_baselines, _firm_pieces, _in_food_
             _good_actions, _coverage_by_k, _scooped_mass, _optimal_actions]
 
 
-def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, benchmark=0.8, acceptable=0.7,
+def findings(cov: pd.DataFrame, cf: pd.DataFrame, bk: pd.DataFrame, ids: dict, benchmark: float, acceptable: float,
              calibrated: bool = False) -> pd.DataFrame:
     """The nine findings of Sec. 5.2 against the simulated grid (cov: per action x food; cf: per food; bk: by k).
     calibrated: the food models were fitted to the baselines' outcomes (then those parts are inputs, not

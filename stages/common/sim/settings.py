@@ -139,7 +139,7 @@ def shared_name(f: str) -> str:
 
 
 # The simulator's shared values, as a stage lists them in STAGE["shared"].
-SIM_SHARED = [shared_name(f.name) for f in fields(SimParams)] + [PREFIX + "seed"]
+SIM_SHARED = [shared_name(f.name) for f in fields(SimParams)] + [PREFIX + "seed", PREFIX + "trials"]
 
 
 def shared_declarations() -> dict:
@@ -150,6 +150,9 @@ def shared_declarations() -> dict:
         out[shared_name(f.name)] = {"default": f.default, **f.metadata}
     out[PREFIX + "seed"] = {"default": 0, "doc": "seed of the food instances: trial k of a food is seeded by "
                                                  "(seed, food, k), the same for every action"}
+    out[PREFIX + "trials"] = {"default": 3, "ranges": [1, None],
+                              "doc": "simulated trials per (food, action): trial k is one seeded food instance, the "
+                                     "same for every action, template and the online pool (the paper: 10)"}
     return out
 
 
