@@ -34,7 +34,7 @@ def time_ingest(raw: Path, base: Path, workers: int) -> tuple[float, int]:
     manifest = Runner(cfg, log=lambda *a: None).run(["ingest"])
     wall = time.perf_counter() - t0
     rec = next(s for s in manifest["stages"] if s["stage"] == "ingest")
-    return wall, rec["outputs"]["trials"]["rows"] + rec["excluded"]["trials"]
+    return wall, rec["outputs"]["trials"]["rows"] + rec["excluded"]["keys"].get("trial_id", 0)
 
 
 def main() -> None:

@@ -200,7 +200,7 @@ def acqlib_per_trial(raw: Path, data: Path, sets: list[str]) -> pd.DataFrame:
                     continue
                 idx, df = groups[n], tables[n]
                 part[n] = df if idx is None else (df.iloc[idx[tid]].reset_index(drop=True) if tid in idx else df.iloc[0:0])
-            if tid not in set(part.get(st.trials_from, pd.DataFrame({"trial_id": []}))["trial_id"]):
+            if tid not in set(part.get(st.fan_out_from, pd.DataFrame({"trial_id": []}))["trial_id"]):
                 continue  # the runner would not schedule this trial for this stage
             w0, c0 = time.perf_counter(), time.process_time()
             st.func(part, runner.params(st))

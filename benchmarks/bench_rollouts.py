@@ -58,10 +58,8 @@ def run_grid(trials: int, workers: int, extra: dict, tag: str, foods: list[str] 
     cfg = dict(data=root / "data", raw=root / "raw", reports=root / "reports", manifests=root / "man",
                schema_csv=SCHEMA)
     pre = {}
-    if foods:   # a subset of the food models (their params are the food table)
-        from stages.common.sim import foods as sim_foods
-        every = sim_foods.load_foods()
-        pre = {"food_models": {"foods": {f: every[f] for f in foods}}}
+    if foods:   # a subset of the food models
+        pre = {"food_models": {"only_foods": list(foods)}}
     Runner(RunConfig(**cfg, workers=1, overrides=pre), log=lambda *a: None).run(["rollout_plan"])  # inputs, not timed
     over = {**pre, "shared": {**extra, "sim_trials": trials}}
     t, cpu = time.perf_counter(), _cpu()

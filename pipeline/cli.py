@@ -1,6 +1,6 @@
 """acqlib: human food-acquisition demonstrations -> a validated robot action library (make-style pipeline).
 
-Commands: init | run | status | params | dag | list | show | gc | synth. Run inside a workspace (a directory with acqlib.toml, found upward
+Commands: init | run | status | params | dag | list | show | gc, and those the stage package adds. Run inside a workspace (a directory with acqlib.toml, found upward
 from the current directory, like git); `acqlib init DIR` makes one.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from pipeline import graph, workspace
+from pipeline import graph, sources, workspace
 from pipeline.catalog import CatalogError
 from pipeline.datasets import DatasetError
 from pipeline.runner import RunConfig, Runner, UsageError, parse_override
@@ -35,7 +35,6 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="the workspace to use (default: the nearest directory with acqlib.toml, upward from here)")
     p.add_argument("--data", metavar="DIR", default=os.environ.get("ACQLIB_DATA"),
                    help="artifact root (default: $ACQLIB_DATA, else <workspace>/data)")
-    p.add_argument("--raw", metavar="DIR", help="raw recordings directory (default: <data>/raw)")
     p.add_argument("--reports", metavar="DIR",
                    help="where HTML reports go (default: <workspace>/reports; with --data DIR, DIR/reports)")
     p.add_argument("--manifests", metavar="DIR",
@@ -45,14 +44,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="override a stage parameter for this run, over the workspace file's [parameters] (value "
                         "read as JSON when it parses, else a string; checked against the parameter's type and range "
                         "before anything runs)")
-    p.add_argument("--schema-csv", metavar="FILE",
-                   help="take schema points from a CSV in the paper's format instead of extracting them")
-    p.add_argument("--masks", metavar="DIR",
-                   help="external instance masks: subject{N}_{food}/{trial}.png label images")
-    p.add_argument("--manual-exclusions", metavar="FILE",
-                   help="CSV of manual exclusions (default: <workspace>/manifests/manual_exclusions.csv)")
-    p.add_argument("--observed", metavar="FILE",
-                   help="observed robot outcomes for the on-demand calibrate stage (default: the paper's baselines)")
+    sources.add_flags(p)   # one option per input the stage package declares (its SOURCES)
 
 
 def _overrides(args) -> dict:
@@ -76,33 +68,20 @@ def _workers(text: str) -> int:
 
 def _config(args) -> RunConfig:
     overrides = _overrides(args)
-    return RunConfig(data=_path(args.data), raw=_path(args.raw), reports=_path(args.reports),
+    return RunConfig(data=_path(args.data), reports=_path(args.reports),
                      manifests=_path(args.manifests), workspace=_path(args.workspace),
                      scheduler=getattr(args, "scheduler", None), workers=getattr(args, "workers", None),
                      overrides=overrides, force=set(getattr(args, "force", []) or []),
-                     schema_csv=_path(args.schema_csv), masks=_path(args.masks),
-                     manual_exclusions=_path(args.manual_exclusions), observed_outcomes=_path(args.observed),
-                     use_cache=getattr(args, "use_cache", True))
+                     use_cache=getattr(args, "use_cache", True), **sources.given(args))
 
 
-def _ensure_raw(cfg: RunConfig, explicit_raw: bool) -> None:
-    """The embedded default: with no recordings in the default raw directory, synthesise the default dataset."""
-    if cfg.schema_csv or explicit_raw:
-        return
-    if cfg.raw.is_dir() and any(cfg.raw.iterdir()):
-        return
-    synthesize = graph.hook("synthesize")
-    print(f"{cfg.raw} is empty: synthesising the default dataset there (acqlib synth {cfg.raw})")
-    summary = synthesize(cfg.raw, progress=_synth_progress())
-    print(f"  wrote {summary.get('trials', '?')} trials")
-
-
-def _exclusions_line(summary: dict | None) -> str | None:
-    if not summary:
-        return None
-    top = ", ".join(f"{rule} {n}" for rule, n in list(summary["by_rule"].items())[:3])
-    return (f"{summary['excluded']} of {summary['trials']} trials excluded{f' ({top})' if top else ''}; "
-            f"`acqlib show exclusions` for the rows")
+def _fill_empty_sources(runner: Runner, args) -> None:
+    """The embedded default: a source the plan reads, left at its default location and empty, is filled by its
+    declared "when_empty" (the synthetic default dataset)."""
+    read = {i for s in runner.plan(args.targets) for i in s.inputs}
+    for name in sorted(read & set(runner.catalog.sources)):
+        if name not in runner.cfg.given and runner.cfg.sources.get(name) is not None:
+            sources.fill_empty(name, Path(runner.cfg.sources[name]), progress=_progress)
 
 
 def cmd_run(args) -> int:
@@ -113,7 +92,7 @@ def cmd_run(args) -> int:
     runner.plan(args.targets)
     if args.dry_run:
         return _dry_run(runner, args.targets)
-    _ensure_raw(cfg, explicit_raw=bool(args.raw))
+    _fill_empty_sources(runner, args)
     manifest = runner.run(args.targets)
     ran, restored = manifest["executed"], manifest.get("restored", [])
     stages_ran = [s for s in ran if s in runner.by_name]   # (an import such as --schema-csv is read every run)
@@ -121,7 +100,7 @@ def cmd_run(args) -> int:
         print(f"nothing to do: all {manifest['planned']} stage(s) up to date (-v lists them); "
               f"manifest {manifest['path']}")
         return 0
-    line = _exclusions_line(manifest.get("exclusion_summary"))
+    line = (manifest.get("exclusion_summary") or {}).get("line")
     if line:
         print(line)
     print(f"{len(ran)} stage(s) executed{': ' + ', '.join(ran) if ran else ''}"
@@ -162,8 +141,10 @@ def cmd_init(args) -> int:
     created = workspace.init(root)
     if existing and existing != root.resolve():
         print(f"note: {root} is inside the workspace {existing}; commands run below {root} now use {root}")
-    print(f"{root} is an acqlib workspace ({len(created)} path(s) created); put recordings in {root / 'data' / 'raw'} "
-          f"(or leave it empty for the synthetic default) and run `acqlib run` there")
+    inputs = [str(p) for p in created if p.is_dir() and p.is_relative_to(root / "data") and p != root / "data"]
+    print(f"{root} is an acqlib workspace ({len(created)} path(s) created)"
+          f"{'; put your inputs in ' + ', '.join(inputs) + ' (or leave it empty for the default)' if inputs else ''}"
+          f"; run `acqlib run` there")
     return 0
 
 
@@ -217,7 +198,7 @@ def cmd_dag(args) -> int:
         values = {st.name: runner.params(st) for st in stages}
     else:
         stages = graph.load_stages()
-        from pipeline.runner import check_values
+        from pipeline.values import check_values
         check_values(overrides, {st.name: st for st in stages}, graph.shared_declarations())
         values = {st.name: {**st.full_params(), **{s: overrides.get("shared", {})[s] for s in st.shared
                                                      if s in overrides.get("shared", {})},
@@ -227,7 +208,7 @@ def cmd_dag(args) -> int:
         return 0
     docs = describe.param_docs(stages)
     for st in stages:
-        kind = f"per {st.fan_out_by}" if st.per_trial else "whole tables"
+        kind = f"per {st.fan_out_by}" if st.fans_out else "whole tables"
         print(f"{st.name}  [{kind}{'; on demand: acqlib run ' + st.name if st.on_demand else ''}]")
         print(f"    in:  {', '.join(st.inputs) or '-'}")
         print(f"    out: {', '.join(st.outputs) or '-'}{' + files' if st.files else ''}")
@@ -279,7 +260,7 @@ def cmd_show(args) -> int:
             raise UsageError(f"--where expects COLUMN=VALUE, got {cond!r}")
         col, value = cond.split("=", 1)
         if col not in df.columns:
-            from pipeline.runner import _suggest
+            from pipeline.values import suggest as _suggest
             raise UsageError(f"--where: {args.name} has no column {col!r}{_suggest(col, map(str, df.columns))}")
         df = df[df[col].astype(str) == value]
     shown = df.head(args.head) if args.head else df
@@ -307,26 +288,10 @@ def cmd_gc(args) -> int:
     return 0
 
 
-def _synth_progress():
-    """A progress callback for synthesize(): one terminal line, like the stages' fan-out."""
+def _progress(label: str, total: int):
+    """A progress line (done/total, rate, ETA) for the stage package's own commands and fillers."""
     from pipeline.execute import Progress
-    state = {}
-
-    def step(done: int, total: int, trial_id: str) -> None:
-        if "bar" not in state:
-            state["bar"] = Progress("synth", total)
-        state["bar"].step()
-        if done == total:
-            state["bar"].close()
-    return step
-
-
-def cmd_synth(args) -> int:
-    synthesize = graph.hook("synthesize")
-    summary = synthesize(Path(args.dir), size=args.size, seed=args.seed, fmt=args.format, scene=args.scene,
-                         progress=_synth_progress())
-    print(f"wrote {summary.get('trials', '?')} synthetic trials to {args.dir} ({args.format})")
-    return 0
+    return Progress(label, total)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -373,8 +338,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show the parameters as this override would set them (checked as `acqlib run` checks it)")
     p.add_argument("--workspace", metavar="DIR", help="the workspace whose [parameters] to show")
     p.add_argument("--dot", action="store_true", help="write the graph in Graphviz dot (acqlib dag --dot | dot -Tsvg)")
-    p.set_defaults(func=cmd_dag, data=None, raw=None, reports=None, manifests=None, schema_csv=None, masks=None,
-                   manual_exclusions=None, observed=None)
+    p.set_defaults(func=cmd_dag, data=None, reports=None, manifests=None, **dict.fromkeys(sources.declarations()))
     p = sub.add_parser("list", parents=[debug], help="name the artifacts that exist")
     p.add_argument("--workspace", metavar="DIR", help="the workspace (default: found upward from here)")
     p.add_argument("--data", metavar="DIR", default=os.environ.get("ACQLIB_DATA"),
@@ -398,18 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", metavar="DIR", default=os.environ.get("ACQLIB_DATA"),
                    help="artifact root (default: $ACQLIB_DATA, else <workspace>/data)")
     p.set_defaults(func=cmd_gc)
-    p = sub.add_parser("synth", parents=[debug], help="write a synthetic dataset in the published layout (or as MCAP)")
-    p.add_argument("dir", metavar="DIR", help="where to write the recordings (created if missing)")
-    p.add_argument("--size", choices=["default", "small", "paper"], default="default",
-                   help="default: 60 trials (6 participants x 5 foods x 2); small: its first 30 (3 participants); "
-                        "paper: 524 trials like the study")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
-    p.add_argument("--format", choices=["csv", "mcap"], default="csv",
-                   help="csv: the published CSV/PNG/JPG layout; mcap: one ROS 2 MCAP file per trial")
-    p.add_argument("--scene", choices=["realistic", "clean"], default="realistic",
-                   help="realistic (default): first frames with depth holes, a hand, the marker fork, tape, a mat, "
-                        "touching pieces, poses at ~110 Hz; clean: the plain plate scene at ~50 Hz")
-    p.set_defaults(func=cmd_synth)
+    for name, decl in graph.declared("COMMANDS", {}).items():   # the stage package's own commands
+        p = sub.add_parser(name, parents=[debug], help=decl.get("help"))
+        for flags, kwargs in decl.get("arguments", []):
+            p.add_argument(*flags, **kwargs)
+        p.set_defaults(func=lambda args, ref=decl["run"]: graph.resolve(ref)(args, progress=_progress))
     return parser
 
 

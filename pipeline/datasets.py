@@ -7,11 +7,12 @@ The catalog (pipeline/catalog.py) maps every name to one of these, and the runne
     Files        files by relative path, each under the root of its prefix (a stage's declared files: "reports/..."
                  under the reports root, everything else under the artifact root)
     FileTable    a folder of files read as one table, a row per file (the optional instance masks)
-    RawSource    the recordings directory, read through the stage package's "raw" hook; a stage that fans out over it
-                 gets one recording per key, read on the worker that runs it
-    CsvTable     a CSV of strings with required columns (the manual exclusion list)
-    CsvImport    a CSV in an outside format, converted by a hook, standing in for a table a stage would make
-                 (`--schema-csv`: the paper's schema points instead of the extraction stages')
+    DirectorySource  a folder read through a reader module; a stage that fans out over it gets one discovered
+                 item per key, read on the worker that runs it
+    CsvTable     a CSV of strings with required columns
+    CsvImport    a CSV in an outside format, converted by a function of the stage package; as an import it stands
+                 in for a table a stage would make
+(The stage package's SOURCES table says which of its inputs is which kind: pipeline/sources.py.)
 
 `hash(cache)` takes the run's store.HashCache (content hashes remembered by stat and kept in the lock file); without
 one a file is hashed from its bytes. `save` writes atomically and only when the bytes changed (store.write_if_changed),
@@ -26,7 +27,6 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline import store
-from pipeline.stage import EXCLUSION_COLUMNS
 
 
 class DatasetError(Exception):
@@ -140,7 +140,9 @@ class Exclusions(Dataset):
 
     def load(self, columns: list[str] | None = None) -> pd.DataFrame:
         from pipeline.fanout import concat
-        return concat([t.load(columns) for t in self.parts if t.exists()]).reindex(columns=columns or EXCLUSION_COLUMNS)
+        parts = [t.load(columns) for t in self.parts if t.exists()]
+        # every part has the same columns (runner.keyed_exclusions), so none need declaring here
+        return concat(parts).reindex(columns=columns or (list(parts[0].columns) if parts else []))
 
     def hash(self, cache=None) -> str:
         return store.sha256("".join(t.hash(cache) or "missing" for t in self.parts).encode())
@@ -214,34 +216,37 @@ class FileTable(Dataset):
         return self._digest
 
 
-class RawSource(Dataset):
-    """Recordings on disk, read through the stage package's `hook` (stages/__init__.py ENGINE_HOOKS): a module with
-    discover(dir) -> the recordings found (one fan-out key each; fanout.run_sources reads them on the workers),
-    input_files(dir) -> every file discovery and the readers look at (the hash covers exactly these), and
-    has_recordings(dir) (a listing, no file opened)."""
+class DirectorySource(Dataset):
+    """A folder of inputs read through a reader module (a source of kind "directory", pipeline/sources.py): the
+    module has discover(dir) -> the items found (one fan-out key each; fanout.run_sources reads them on the
+    workers), read(item, params) -> an item's tables, input_files(dir) -> every file discovery and read look at (the
+    hash covers exactly these), any_found(dir) (a listing, no file opened), and optionally explain(dir) -> what was
+    found instead and why it does not fit, dataset_problems(dir) -> problems of the whole folder, WHAT (what its
+    items are called) and EXPECTED (what the folder should hold)."""
 
-    def __init__(self, root: Path, hook: str = "raw"):
-        self.root, self.hook = Path(root), hook
+    def __init__(self, root: Path, reader: str, name: str = "input"):
+        self.root, self.reader_name, self.name = Path(root), reader, name
         self._digest = None
 
     def __repr__(self) -> str:
-        return f"recordings {self.root}"
+        return f"{getattr(self.reader(), 'WHAT', self.name)} {self.root}"
 
     def reader(self):
         from pipeline import graph
-        return graph.hook(self.hook)
+        return graph.resolve(self.reader_name)
 
     def _require_dir(self) -> None:
         if not self.root.is_dir():
-            raise DatasetError(f"raw directory {self.root} does not exist")
+            raise DatasetError(f"{self.name} directory {self.root} does not exist")
 
     def check(self) -> None:
         self._require_dir()
         reader = self.reader()
-        if not reader.has_recordings(self.root):
+        if not reader.any_found(self.root):
             found = reader.explain(self.root) if hasattr(reader, "explain") else []
-            raise DatasetError(f"no recordings found under {self.root} (expected subject{{N}}_{{food}}/ folders of "
-                               f"the published layout, or *.mcap recordings); nothing was changed"
+            expected = getattr(reader, "EXPECTED", "")
+            raise DatasetError(f"no {getattr(reader, 'WHAT', 'inputs')} found under {self.root}"
+                               f"{f' (expected {expected})' if expected else ''}; nothing was changed"
                                f"{'. Found:' if found else ' (the folder is empty)'}", found)
 
     def warnings(self) -> list[str]:
@@ -250,7 +255,7 @@ class RawSource(Dataset):
             else []
 
     def load(self) -> list:
-        """The recordings found, in discovery order (what a stage reading them fans out over)."""
+        """The items found, in discovery order (what a stage reading them fans out over)."""
         self._require_dir()
         return self.reader().discover(self.root)
 
@@ -262,12 +267,12 @@ class RawSource(Dataset):
         return self._digest
 
     def code_modules(self) -> list[str]:
-        """The reader package and every module in it: a change to a reader reruns the stages reading recordings."""
+        """The reader package and every module in it: a change to a reader reruns the stages reading the folder."""
         import importlib
         import pkgutil
         pkg = self.reader()
         names = [pkg.__name__]
-        for info in pkgutil.iter_modules(pkg.__path__, f"{pkg.__name__}."):
+        for info in pkgutil.iter_modules(getattr(pkg, "__path__", []), f"{pkg.__name__}."):
             importlib.import_module(info.name)
             names.append(info.name)
         return names
@@ -306,14 +311,14 @@ class CsvTable(Dataset):
 
 
 class CsvImport(Dataset):
-    """A CSV in an outside format, turned into a table by `hook` (a name in the stage package's ENGINE_HOOKS) from
+    """A CSV in an outside format, turned into a table by `convert` ("module:function" of the stage package) from
     pandas.read_csv's frame (`comment`: the character that starts a comment line, if the format has them). As an
     import it stands in for a table a stage would otherwise make (the runner saves what load() returns as that table
     before any stage runs, and leaves out the stages that make it); as a source it is an input no stage makes (the
     observed robot outcomes). `name` labels it in messages and the manifest."""
 
-    def __init__(self, path: Path, hook: str, name: str | None = None, comment: str | None = None):
-        self.path, self.hook, self.name, self.comment = Path(path), hook, name or hook, comment
+    def __init__(self, path: Path, convert: str, name: str | None = None, comment: str | None = None):
+        self.path, self.convert, self.name, self.comment = Path(path), convert, name or convert, comment
         self._table = None   # read once per run: check() before anything runs, load() when it is used
 
     def __repr__(self) -> str:
@@ -328,8 +333,8 @@ class CsvImport(Dataset):
                 raise DatasetError(f"{self.name}: {self.path} not found")
             from pipeline import graph
             try:
-                self._table = graph.hook(self.hook)(pd.read_csv(self.path, comment=self.comment))
-            except (ValueError, KeyError, TypeError) as exc:   # the hook's check of the format
+                self._table = graph.resolve(self.convert)(pd.read_csv(self.path, comment=self.comment))
+            except (ValueError, KeyError, TypeError) as exc:   # the conversion's check of the format
                 raise DatasetError(f"{self.name} {self.path}: {exc}") from None
         return self._table.copy()
 

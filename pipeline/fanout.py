@@ -153,11 +153,12 @@ def run_chunk(item):
 
 
 def run_sources(item):
-    """One ingest task: read each raw source (a trial on disk) and run the stage on its raw tables."""
+    """One task of a stage fanning out over a folder (datasets.DirectorySource): read each item it discovered with
+    the folder's reader module and run the stage on the item's tables."""
     from pipeline import graph
-    raw = graph.hook("raw")
-    module, name, sources, params = item
+    module, name, reader, found, params = item
+    read = graph.resolve(reader).read
     run = importlib.import_module(module).run
     with one_thread(), fewer_collections():  # as in run_chunk
-        return merge([call(name, source["path"], lambda s=source: run(raw.read(s, params), params))
-                      for source in sources])
+        return merge([call(name, source["path"], lambda s=source: run(read(s, params), params))
+                      for source in found])

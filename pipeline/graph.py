@@ -9,11 +9,8 @@ import heapq
 import importlib
 import pkgutil
 
-from pipeline.stage import Stage, StageDeclarationError
+from pipeline.stage import STAGE_PACKAGE, Stage, StageDeclarationError
 
-STAGE_PACKAGE = "stages"
-# Inputs no stage produces: datasets the run supplies (see runner.run_catalog).
-SOURCES = {"raw", "manual_exclusions", "instance_masks", "observed_outcomes"}
 # "exclusions" as an input means the exclusion rows of every stage upstream of the reader.
 DERIVED = {"exclusions"}
 
@@ -40,7 +37,7 @@ def order(stages: list[Stage]) -> list[Stage]:
     needs = {}
     for st in stages:
         for inp in st.inputs:
-            if inp not in producer and inp not in SOURCES | DERIVED:
+            if inp not in producer and inp not in source_names() | DERIVED:
                 raise StageDeclarationError(f"stage {st.name} reads {inp!r}, which no stage produces")
         needs[st.name] = {producer[i] for i in st.inputs if i in producer}
     users = {name: [s for s, n in needs.items() if name in n] for name in by_name}
@@ -65,24 +62,35 @@ def load_stages(package: str = STAGE_PACKAGE) -> list[Stage]:
     return order([Stage.from_module(m) for m in stage_modules(package)])
 
 
+def declared(name: str, default=None, package: str = STAGE_PACKAGE):
+    """A declaration of the stage package (SHARED, SOURCES, EXCLUSION_KEY, LIBRARIES, COMMANDS, ENGINE_HOOKS)."""
+    return getattr(importlib.import_module(package), name, default)
+
+
 def shared_declarations(package: str = STAGE_PACKAGE) -> dict:
     """{name: {"default", "doc", ...}}: the values several stages share, declared once by the stage package."""
-    return dict(getattr(importlib.import_module(package), "SHARED", {}))
+    return dict(declared("SHARED", {}, package))
 
 
-def hook(name: str, package: str = STAGE_PACKAGE):
-    """The domain object the stage package names for `name` in its ENGINE_HOOKS ("module" or "module:attribute")."""
-    hooks = getattr(importlib.import_module(package), "ENGINE_HOOKS", {})
-    if name not in hooks:
-        raise StageDeclarationError(f"the stage package {package!r} declares no {name!r} in ENGINE_HOOKS")
-    module, _, attr = hooks[name].partition(":")
+def source_names(package: str = STAGE_PACKAGE) -> set[str]:
+    """The inputs no stage produces, as the stage package's SOURCES declares them (pipeline/sources.py); an import
+    (a source that "stands_for" a stage output) is not an input by its own name."""
+    return {n for n, d in declared("SOURCES", {}, package).items() if "stands_for" not in d}
+
+
+def resolve(ref: str):
+    """"module" or "module:attribute" -> the object (a declaration's reference to domain code)."""
+    module, _, attr = ref.partition(":")
     mod = importlib.import_module(module)
     return getattr(mod, attr) if attr else mod
 
 
-def hook_module(name: str, package: str = STAGE_PACKAGE) -> str:
-    hooks = getattr(importlib.import_module(package), "ENGINE_HOOKS", {})
-    return hooks.get(name, "").partition(":")[0]
+def hook(name: str, package: str = STAGE_PACKAGE):
+    """The domain object the stage package names for `name` in its ENGINE_HOOKS ("module" or "module:attribute")."""
+    hooks = declared("ENGINE_HOOKS", {}, package)
+    if name not in hooks:
+        raise StageDeclarationError(f"the stage package {package!r} declares no {name!r} in ENGINE_HOOKS")
+    return resolve(hooks[name])
 
 
 def producers(stages: list[Stage]) -> dict[str, Stage]:

@@ -12,9 +12,6 @@ from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
-# The libraries whose versions decide the numbers in the artifacts.
-LIBRARIES = ("numpy", "scipy", "pandas", "pyarrow", "opencv-python-headless", "pillow", "scikit-learn",
-             "scikit-learn-extra", "kneed", "pybullet", "dask", "distributed", "mcap", "mcap-ros2-support")
 
 
 @lru_cache(maxsize=None)   # read once per process: every stage's code hash asks for the same few
@@ -50,5 +47,11 @@ def environment() -> dict:
         "implementation": platform.python_implementation(),
         "platform": platform.platform(),
         "machine": platform.machine(),
-        "libraries": {name: dist_version(name) for name in LIBRARIES},
+        # the libraries whose versions decide the numbers, as the stage package declares them
+        "libraries": {name: dist_version(name) for name in _declared_libraries()},
     }
+
+
+def _declared_libraries() -> tuple[str, ...]:
+    from pipeline import graph
+    return tuple(graph.declared("LIBRARIES", ()))

@@ -1,7 +1,7 @@
 """The make-style runner: decides which stages are stale (content hashes, like DVC's lock file), runs them, writes
 artifacts atomically, and records every run in a manifest.
 
-Every name a stage reads or writes is a dataset of the run's catalog (run_catalog below; the kinds are in
+Every name a stage reads or writes is a dataset of the run's catalog (config.run_catalog; the kinds are in
 pipeline/datasets.py): the runner loads, saves and hashes through it and knows no recordings, CSV imports or report
 folders itself.
 
@@ -14,228 +14,38 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from pathlib import Path
 
 import pandas as pd
 
-from pipeline import cache as run_cache, datasets, fanout, graph, params as param_check, provenance, store, workspace
-from pipeline.catalog import Catalog
+from pipeline import cache as run_cache, datasets, fanout, graph, provenance, store
+from pipeline.config import RunConfig, run_catalog, run_info, writes_pages
 from pipeline.execute import Executor
-from pipeline.stage import EXCLUSION_COLUMNS, TRIAL_KEY, Stage, StageError
+from pipeline.planning import Plan
+from pipeline.stage import Stage, StageError, exclusion_columns, exclusion_key
+from pipeline.values import CONTEXT, SHARED, UsageError, canonical, check_values, parse_override, suggest
 
-
-@dataclass
-class RunConfig:
-    """Where a run reads and writes. A path left None comes from the workspace (pipeline/workspace.py): given, else
-    found upward from the current directory; with none, only fully explicit paths work."""
-    data: Path | None = None                # default: <workspace>/data
-    raw: Path | None = None                 # default: <data>/raw
-    reports: Path | None = None             # default: <workspace>/reports; with another data root, <data>/reports
-    manifests: Path | None = None           # default: <workspace>/manifests/runs; with another data root,
-                                            # <data>/manifests/runs (two data roots never share pages or manifests)
-    scheduler: str | None = None            # a dask.distributed address, or None for local processes
-    workers: int | None = None
-    overrides: dict = field(default_factory=dict)   # {stage: {param: value}}
-    force: set = field(default_factory=set)
-    schema_csv: Path | None = None          # regression entry point: schema_points from a paper-format CSV
-    manual_exclusions: Path | None = None   # default: <workspace>/manifests/manual_exclusions.csv, else the paper's
-    workspace: Path | None = None
-    masks: Path | None = None               # optional externally produced instance masks (label PNGs)
-    observed_outcomes: Path | None = None   # robot outcomes the on-demand calibrate stage fits (default: the paper's)
-    settings: workspace.Settings | None = None   # the workspace file's parameters and cache limit (default: read it)
-    use_cache: bool = True                  # restore stage outputs (and finished tasks) from the run cache
-    # Fan-out granularity: keys (trials) per task, at most chunk_size, but few enough per task that there are at
-    # least min_tasks tasks (a stage with few heavy keys, e.g. rollouts' foods, still spreads over the workers).
-    # It depends only on the keys, never on the workers, so task boundaries are the same on every scheduler.
-    chunk_size: int = 16
-    min_tasks: int = 32
-
-    def __post_init__(self):
-        if self.data is not None and self.workspace is None:
-            self.workspace = workspace.find()
-        ws_data = Path(self.workspace).resolve() / "data" if self.workspace is not None else None
-        # In a workspace, another data root keeps its own reports and manifests (outside one, every path is explicit)
-        if self.data is not None and ws_data is not None and Path(self.data).resolve() != ws_data:
-            self.reports = self.reports or Path(self.data) / "reports"
-            self.manifests = self.manifests or Path(self.data) / "manifests" / "runs"
-        if None in (self.data, self.reports, self.manifests):
-            root = workspace.require(self.workspace, "acqlib") if self.workspace is None else Path(self.workspace)
-            if not (root / workspace.MARKER).is_file():
-                raise workspace.WorkspaceError(f"{root} is not an acqlib workspace (no {workspace.MARKER}); "
-                                               f"make it one with `acqlib init {root}`")
-            self.workspace = root
-            self.data = self.data or root / "data"
-            self.reports = self.reports or root / "reports"
-            self.manifests = self.manifests or root / "manifests" / "runs"
-        elif self.workspace is None:
-            self.workspace = workspace.find()
-        if self.manual_exclusions is None:
-            if self.workspace is not None:
-                self.manual_exclusions = Path(self.workspace) / "manifests" / "manual_exclusions.csv"
-            else:  # fully explicit paths outside a workspace: the list shipped with the paper's data
-                self.manual_exclusions = graph.hook("manual_exclusions")()
-        self.data = Path(self.data)
-        self.raw = Path(self.raw) if self.raw else self.data / "raw"
-        self.reports, self.manifests = Path(self.reports), Path(self.manifests)
-        self.manual_exclusions = Path(self.manual_exclusions)
-        if self.settings is None:
-            self.settings = workspace.settings(self.workspace)
-
-    def where(self) -> dict:
-        """The artifact root and the recordings, as a manifest records them."""
-        return {"data": str(self.data.resolve()), "raw": str(self.raw.resolve())}
-
-
-SHARED = "shared"  # `--set shared.NAME=VALUE` sets a shared value for every stage that reads it
-CONTEXT = "run_context"   # the parameter that tells a report stage what its pages were made from
-
-
-class UsageError(Exception):
-    """A mistake in how the runner was called (unknown stage, parameter or target)."""
-
-
-def parse_override(text: str) -> tuple[str, str, object]:
-    """'stage.param=value' -> (stage, param, value); value as JSON when it parses, else the string."""
-    if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise UsageError(f"--set expects stage.param=value, got {text!r}")
-    key, raw = text.split("=", 1)
-    stage, param = key.split(".", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    return stage, param, value
-
-
-def _suggest(name: str, valid) -> str:
-    """ "; did you mean X?" for a near miss, else the list of valid names."""
-    import difflib
-    valid = sorted(dict.fromkeys(valid))
-    close = difflib.get_close_matches(name, valid, n=3, cutoff=0.6)
-    if close:
-        return f"; did you mean {' or '.join(close)}?"
-    return f" (valid: {', '.join(valid) or 'none'})"
-
-
-def _canonical(obj) -> str:
-    return json.dumps(obj, sort_keys=True, default=str)
-
-
-# ---------------------------------------------------------------- the run's catalog
-
-MANUAL_COLUMNS = ["participant", "food", "trial", "reason"]
-
-
-def run_catalog(cfg: RunConfig) -> Catalog:
-    """Every dataset a run reads or writes: stage outputs and declared files under cfg.data ("reports/..." files under
-    cfg.reports), the inputs no stage produces (graph.SOURCES), and `--schema-csv` as an import of schema_points."""
-    sources = {
-        "raw": datasets.RawSource(cfg.raw, hook="raw"),
-        "manual_exclusions": datasets.CsvTable(
-            cfg.manual_exclusions, MANUAL_COLUMNS, what="manual exclusion list",
-            missing="restore it (`acqlib init DIR` writes the paper's) or pass --manual-exclusions FILE"),
-        # label images subject{N}_{food}/{trial}.png, keyed by trial_id
-        "instance_masks": datasets.FileTable(cfg.masks, "*.png", key="trial_id", column="png"),
-    }
-    observed = cfg.observed_outcomes or graph.hook("observed_outcomes_file")()
-    sources["observed_outcomes"] = datasets.CsvImport(observed, hook="observed_outcomes", name="observed outcomes",
-                                                      comment="#")
-    imports = {"schema_points": datasets.CsvImport(cfg.schema_csv, hook="schema_csv")} if cfg.schema_csv else {}
-    return Catalog(cfg.data, cfg.reports, sources=sources, imports=imports)
-
-
-def writes_pages(stage: Stage) -> bool:
-    """Whether a stage writes report pages (declared files under the reports root)."""
-    return any(f.startswith("reports/") for f in stage.files)
-
-
-def run_info(cfg: RunConfig, catalog: Catalog, changed: dict) -> dict:
-    """The engine's part of a run's context (what its pages were made from): the data root, the recordings, the
-    imports, the parameters that differ from the defaults, the commit."""
-    git = provenance.git_state()
-    return {"data": str(cfg.data.resolve()), "raw": str(cfg.raw.resolve()),
-            "imports": {n: str(getattr(d, "path", "")) for n, d in catalog.imports.items()},
-            "changed": dict(sorted(changed.items())),
-            "commit": (git or {}).get("commit"), "dirty": (git or {}).get("dirty")}
-
-
-def _sources_read(stages: list[Stage], producer: dict[str, Stage]) -> set[str]:
-    """The inputs no stage produces (graph.SOURCES) that these stages read, directly or through their upstream."""
-    found, seen, todo = set(), set(), list(stages)
-    while todo:
-        st = todo.pop()
-        if st.name in seen:
-            continue
-        seen.add(st.name)
-        found |= set(st.inputs) & graph.SOURCES
-        todo.extend(producer[i] for i in st.inputs if i in producer)
-    return found
-
-
-def check_values(values: dict, stages: dict, shared_decl: dict, origin=lambda st, p: None, file: bool = False) -> None:
-    """Refuse a parameter value (from --set, or the workspace file) that names no stage or parameter, or has the
-    wrong type or range. stages: {name: Stage}; shared_decl: the shared values' declarations; origin(stage,
-    param) says where it was set (None: --set)."""
-    def where(stage, name):
-        o = origin(stage, name)
-        return f"{o}.{stage}.{name}" if o else f"--set {stage}.{name}"
-
-    def how(stage, name, value):   # how to write the value where it was set
-        return (f"[parameters.{stage}] {name} = {json.dumps(value)}" if file
-                else f"--set {stage}.{name}={json.dumps(value)}")
-
-    for name, value in values.get(SHARED, {}).items():
-        if name not in shared_decl:
-            raise UsageError(f"{where(SHARED, name)}: no shared value {name!r}{_suggest(name, shared_decl)}")
-        d = shared_decl[name]
-        try:
-            param_check.check(SHARED, name, d["default"], value, d.get("choices"), d.get("ranges"), d.get("kinds"),
-                              origin=origin(SHARED, name))
-        except param_check.ParamError as exc:
-            raise UsageError(str(exc)) from None
-    for stage, params in values.items():
-        if stage == SHARED:
-            continue
-        if stage not in stages:
-            first = next(iter(params), "")
-            prefix = f"{origin(stage, first)}.{stage}: " if file else "--set names "
-            raise UsageError(f"{prefix}unknown stage {stage!r}{_suggest(stage, stages)}")
-        st = stages[stage]
-        for name, value in params.items():
-            if name in st.shared:
-                raise UsageError(f"{where(stage, name)} is a shared value, the same for every stage that uses it: "
-                                 f"{how(SHARED, name, value)}")
-            if name not in st.params:
-                near = [s for s in st.shared if s.endswith("_" + name)]   # hold_time -> shared sim_hold_time
-                hint = (f"; it reads the shared value {near[0]}: {how(SHARED, near[0], value)}"
-                        if near else _suggest(name, st.params))
-                raise UsageError(f"{where(stage, name) + ': ' if file else ''}stage {stage} has no parameter "
-                                 f"{name!r}{hint}")
-            try:
-                param_check.check(stage, name, st.params[name], value, st.choices.get(name), st.ranges.get(name),
-                                  st.kinds.get(name), origin=origin(stage, name))
-            except param_check.ParamError as exc:
-                raise UsageError(str(exc)) from None
+__all__ = ["RunConfig", "Runner", "UsageError", "keyed_exclusions", "parse_override", "run_catalog"]
 
 
 # ---------------------------------------------------------------- the runner
 
 
 def keyed_exclusions(exc: pd.DataFrame, stage: Stage) -> pd.DataFrame:
-    """A stage's exclusion rows as saved: the key (a row's "key", else its "trial_id"), its kind (a row's own, else
-    the stage's: Stage.excludes), trial_id on trial rows only, the stage's name; every column as text, a missing
-    value as ""."""
+    """A stage's exclusion rows as saved: the key (a row's "key", else its value in the package's EXCLUSION_KEY
+    column), its kind (a row's own, else the stage's: Stage.excludes), the EXCLUSION_KEY column on rows of that kind
+    only, the stage's name; every column as text, a missing value as ""."""
     exc = exc.copy()
+    main = exclusion_key()
     key = exc["key"] if "key" in exc else pd.Series(None, index=exc.index, dtype=object)
-    if TRIAL_KEY in exc:
-        key = key.where(key.notna() & (key.astype(str) != ""), exc[TRIAL_KEY])
+    if main in exc:
+        key = key.where(key.notna() & (key.astype(str) != ""), exc[main])
     exc["key"] = key
     kind = exc["key_kind"] if "key_kind" in exc else pd.Series(None, index=exc.index, dtype=object)
     exc["key_kind"] = kind.where(kind.notna() & (kind.astype(str) != ""), stage.excludes)
-    exc[TRIAL_KEY] = exc["key"].where(exc["key_kind"] == TRIAL_KEY, "")
-    exc = exc.reindex(columns=EXCLUSION_COLUMNS)
+    if main:
+        exc[main] = exc["key"].where(exc["key_kind"] == main, "")
+    exc = exc.reindex(columns=exclusion_columns())
     exc["stage"] = stage.name
     # cast first: pandas refuses "" as a float column's fill
     return exc.astype(object).where(exc.notna(), "").astype(str)
@@ -250,13 +60,9 @@ class Runner:
         stages = graph.load_stages()
         self.order = [s.name for s in stages]  # recorded in the lock, so the catalog need not import stages
         self._reload_lock()
-        # An import stands in for a stage's output: that stage is left out, and a run without targets builds what
-        # the imports feed, without the stages reading the sources the left-out stage read (the recordings).
-        replaced = [s for s in stages if set(s.outputs) & set(self.catalog.imports)]
-        self.bypassed = _sources_read(replaced, graph.producers(stages))
-        self.stages = [s for s in stages if s.name not in {r.name for r in replaced}]
-        self.by_name = {s.name: s for s in self.stages}
-        self.producer = graph.producers(self.stages)
+        self.graph = Plan(stages, self.catalog.imports)   # without the stages an import replaces
+        self.stages, self.by_name = self.graph.stages, self.graph.by_name
+        self.producer, self.bypassed = self.graph.producer, self.graph.bypassed
         self.shared = graph.shared_declarations()
         self.all_stages = {s.name: s for s in stages}   # the workspace file may set a bypassed stage's parameters
         settings = cfg.settings
@@ -267,7 +73,7 @@ class Runner:
                                             if settings.cache_max_bytes is not None else run_cache.DEFAULT_MAX_BYTES)
         for name in cfg.force:
             if name not in self.by_name:
-                raise UsageError(f"--force names unknown stage {name!r}{_suggest(name, self.by_name)}")
+                raise UsageError(f"--force names unknown stage {name!r}{suggest(name, self.by_name)}")
 
     # --- graph
 
@@ -317,7 +123,7 @@ class Runner:
             def param(stage, name):
                 return self.params(self.all_stages[stage]).get(name) if stage in self.all_stages else None
 
-            self._context = json.loads(_canonical(describe(info, load, param) if describe else info))
+            self._context = json.loads(canonical(describe(info, load, param) if describe else info))
         return self._context
 
     def param_sources(self, stage: Stage) -> dict[str, str]:
@@ -335,43 +141,13 @@ class Runner:
         return out
 
     def plan(self, targets: list[str] | None) -> list[Stage]:
-        """The stages needed for the targets (stage or artifact names), in graph order."""
-        if not targets:
-            wanted = {s.name for s in self.stages if not s.on_demand and (
-                      not self.catalog.imports or (any(self._depends_on(s, i) for i in self.catalog.imports)
-                                                      and not any(self._depends_on(s, b) for b in self.bypassed)))}
-        else:
-            wanted = set()
-            for t in targets:
-                if t in self.by_name:
-                    wanted.add(t)
-                elif t in self.producer:
-                    wanted.add(self.producer[t].name)
-                else:
-                    raise UsageError(f"unknown target {t!r}: neither a stage nor an artifact"
-                                     f"{_suggest(t, [*self.by_name, *self.producer])}")
-        needed, todo = set(), list(wanted)
-        while todo:
-            name = todo.pop()
-            if name in needed:
-                continue
-            needed.add(name)
-            for inp in self.by_name[name].inputs:
-                if inp == "exclusions":  # every stage before it that produces exclusions: all its ancestors do
-                    continue
-                if inp in self.producer:
-                    todo.append(self.producer[inp].name)
-        return [s for s in self.stages if s.name in needed]
-
-    def _depends_on(self, stage: Stage, artifact: str) -> bool:
-        if artifact in stage.inputs:
-            return True
-        return any(self._depends_on(self.producer[i], artifact) for i in stage.inputs if i in self.producer)
+        """The stages needed for the targets (stage or artifact names), in graph order (planning.Plan)."""
+        return self.graph.plan(targets)
 
     # --- staleness
 
     def upstream(self, stage: Stage) -> list[Stage]:
-        return [s for s in self.plan([stage.name]) if s.name != stage.name]
+        return self.graph.upstream(stage)
 
     def input(self, name: str, stage: Stage | None = None):
         """The dataset a stage reads as `name` ("exclusions": the exclusion rows of every stage upstream of it)."""
@@ -396,8 +172,8 @@ class Runner:
             reasons.append("forced")
         if entry.get("code") != self.code_hash(stage):
             reasons.append("code changed")
-        old, new = entry.get("params", {}), json.loads(_canonical(self.call_params(stage)))
-        changed = sorted(k for k in set(old) | set(new) if _canonical(old.get(k)) != _canonical(new.get(k)))
+        old, new = entry.get("params", {}), json.loads(canonical(self.call_params(stage)))
+        changed = sorted(k for k in set(old) | set(new) if canonical(old.get(k)) != canonical(new.get(k)))
         if changed:
             reasons.append("params changed: " + ", ".join(changed))
         for name in stage.inputs:
@@ -437,7 +213,13 @@ class Runner:
     # --- execution
 
     def _load_inputs(self, stage: Stage) -> dict[str, pd.DataFrame]:
-        return {name: self.input(name, stage).load() for name in stage.inputs}
+        """Every input's table; an optional input that does not exist is left out."""
+        tables = {}
+        for name in stage.inputs:
+            ds = self.input(name, stage)
+            if name not in stage.optional_inputs or ds.exists():
+                tables[name] = ds.load()
+        return tables
 
     def _chunks(self, keys: list, stage: Stage) -> list[list]:
         per_task = max(1, min(stage.keys_per_task or self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
@@ -475,16 +257,17 @@ class Runner:
     def _execute(self, stage: Stage, executor: Executor, stage_key: str | None = None) -> tuple[list[dict], int, int]:
         """(results, keys, tasks): one result per task (a chunk of keys), in key order."""
         params = self.call_params(stage)
-        if not stage.per_trial:
+        if not stage.fans_out:
             return [stage.call(self._load_inputs(stage), params)], 1, 1
         driver = self.input(stage.fan_out_from, stage)
-        if isinstance(driver, datasets.RawSource):  # recordings: each one read on the worker that runs it
+        if isinstance(driver, datasets.DirectorySource):  # a folder: each item read on the worker that runs it
             chunks = self._chunks(driver.load(), stage)
-            items = [(stage.module, stage.name, chunk, params) for chunk in chunks]
+            items = [(stage.module, stage.name, driver.reader_name, chunk, params) for chunk in chunks]
             n = sum(map(len, chunks))
+            what = getattr(driver.reader(), "WHAT", "items")
             results = self._map_cached(stage, executor, fanout.run_sources, items,
                                        [[s.get("path", "") for s in c] for c in chunks],
-                                       f"{stage.name} ({n} trials, {len(items)} tasks)", stage_key)
+                                       f"{stage.name} ({n} {what}, {len(items)} tasks)", stage_key)
         else:
             tables = self._load_inputs(stage)
             key = stage.fan_out_by
@@ -502,7 +285,7 @@ class Runner:
         """The run cache's key of the stage as this run would run it: its code, parameters and input hashes."""
         code = code or self.code_hash(stage)
         inputs = inputs if inputs is not None else {n: self.input_hash(n, stage) for n in stage.inputs}
-        return run_cache.key(stage.name, code, json.loads(_canonical(self.call_params(stage))), inputs)
+        return run_cache.key(stage.name, code, json.loads(canonical(self.call_params(stage))), inputs)
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
         t0 = time.perf_counter()
@@ -525,10 +308,7 @@ class Runner:
                 df = pd.DataFrame(columns=stage.columns.get(name, []))
             frames[name] = df
         exc = keyed_exclusions(fanout.concat([r.get("exclusions") for r in results]), stage)
-        trial_rows = exc["key_kind"] == TRIAL_KEY
-        record["excluded"] = {"trials": int(exc.loc[trial_rows, "key"].nunique()),
-                              "other_keys": {k: int(v) for k, v in exc.loc[~trial_rows, "key_kind"].value_counts()
-                                             .sort_index().items()},
+        record["excluded"] = {"keys": {k: int(n) for k, n in exc.groupby("key_kind")["key"].nunique().items()},
                               "by_rule": {k: int(v) for k, v in exc["rule"].value_counts().sort_index().items()}}
         for name, df in frames.items():
             table = self.catalog.dataset(name)
@@ -538,7 +318,8 @@ class Runner:
         if empty:   # its tables are saved, to be read, but not recorded in the lock: the stage stays stale, and fails
             by_rule = ", ".join(f"{r} {n}" for r, n in sorted(record["excluded"]["by_rule"].items(),  # again
                                                               key=lambda kv: -kv[1])[:5])
-            raise StageError(stage.name, "", f"{stage.nonempty[empty[0]]}: {record['excluded']['trials']} excluded"
+            n = sum(record["excluded"]["keys"].values())
+            raise StageError(stage.name, "", f"{stage.nonempty[empty[0]]}: {n} excluded"
                              f"{f' ({by_rule})' if by_rule else ''}; nothing after {stage.name} was built or "
                              f"changed; `acqlib show exclusions` lists the rows")
         for r in results:
@@ -550,7 +331,7 @@ class Runner:
                 self.catalog.files.remove(rel, digest, self.cache)
         record["wall_time_s"] = round(time.perf_counter() - t0, 3)
         self.lock["stages"][stage.name] = {
-            "code": record["code"], "params": json.loads(_canonical(record["params"])), "inputs": record["inputs"],
+            "code": record["code"], "params": json.loads(canonical(record["params"])), "inputs": record["inputs"],
             "outputs": {n: o["hash"] for n, o in record["outputs"].items()}, "exclusions": exc_hash,
             "files": record["files"],
         }
@@ -631,21 +412,21 @@ class Runner:
             source.check()
 
     def exclusion_summary(self) -> dict | None:
-        """{"trials", "excluded", "by_rule"}: every trial found on disk is accepted or excluded (None before ingest)."""
-        trials = self.catalog.dataset("trials")
-        if not trials.exists():
+        """The stage package's account of the run's exclusions (its "exclusion_summary" hook, given every stage's
+        rows and a loader of artifacts), e.g. every input accepted or excluded; None without the hook."""
+        try:
+            summarise = graph.hook("exclusion_summary")
+        except Exception:  # noqa: BLE001 - a stage package without the hook: no summary
             return None
-        parts = [t.load([TRIAL_KEY, "key_kind", "rule"]) for s in self.stages
+        main = exclusion_key()
+        parts = [t.load([*([main] if main else []), "key", "key_kind", "rule"]) for s in self.stages
                  if (t := self.catalog.exclusions(s.name)).exists()]
-        accepted = set(trials.load([TRIAL_KEY])[TRIAL_KEY].astype(str))
-        exc = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=EXCLUSION_COLUMNS)
-        # only trial rows are excluded trials (a food or a plan key is not); tables written before key_kind existed
-        # have none, and count as trial rows
-        exc = exc[exc["key_kind"].fillna(TRIAL_KEY).isin([TRIAL_KEY, ""]) & (exc[TRIAL_KEY].astype(str) != "")]
-        exc = exc.drop_duplicates(TRIAL_KEY)  # a trial's first exclusion is its root cause
-        by_rule = exc["rule"].value_counts()
-        return {"trials": len(accepted | set(exc[TRIAL_KEY].astype(str))), "excluded": int(len(exc)),
-                "by_rule": {str(k): int(v) for k, v in by_rule.items()}}
+        rows = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=exclusion_columns())
+
+        def load(name, columns=None):
+            ds = self.catalog.dataset(name)
+            return ds.load(columns) if ds.exists() else None
+        return summarise(rows, load)
 
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
@@ -723,11 +504,11 @@ class Runner:
                                                "key": failure.key, "error": failure.error})
                     manifest["failed"] = {"stage": failure.stage, "key": failure.key, "error": failure.error}
                     break
-                n_exc = record["excluded"]["trials"]
+                excluded = ", ".join(f"{n} by {kind}" for kind, n in record["excluded"]["keys"].items())
                 rows = ", ".join([*(f"{n} {o['rows']} rows" for n, o in record["outputs"].items()),
                                   *([f"{len(record['files'])} file(s)"] if record["files"] else [])])
                 self.log(f"  {st.name}: done in {record['wall_time_s']:.1f} s ({rows}"
-                         f"{f'; {n_exc} trials excluded' if n_exc else ''})")
+                         f"{f'; excluded {excluded}' if excluded else ''})")
                 manifest["stages"].append(record)
             completed = True
         finally:

@@ -35,9 +35,9 @@ def _umask() -> int:
                 return int(line.split()[1], 8)
     except OSError:
         pass
-    mask = os.umask(0o022)  # elsewhere the only way to read it is to set it, briefly
-    os.umask(mask)
-    return mask
+    bits = os.umask(0o022)  # elsewhere the only way to read it is to set it, briefly
+    os.umask(bits)
+    return bits
 
 
 def table_path(root: Path, name: str) -> Path:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import re
-import shutil
 import tomllib
 from pathlib import Path
 
@@ -27,11 +26,11 @@ format = 1
 
 # Parameters that stick: every `acqlib run` here uses them, `--set STAGE.PARAM=VALUE` overrides one for a run, and
 # `acqlib params` shows each value with where it came from. One table per stage (`acqlib dag` lists the parameters),
-# and [parameters.shared] for the values several stages share. For example:
-#   [parameters.cluster]
-#   k = 8
+# and [parameters.shared] for the values several stages share:
+#   [parameters.STAGE]
+#   PARAM = VALUE          # a TOML value: 8, 2.0, "text", true, [1, 2]
 #   [parameters.shared]
-#   sim_hold_time = 2.0
+#   NAME = VALUE
 [parameters]
 
 # The run cache under the artifact root (data/.acqlib-cache): stage outputs kept by what made them, so going back to
@@ -131,13 +130,14 @@ def settings(root: Path | None) -> Settings:
 
 
 def init(root: Path) -> list[Path]:
-    """Make `root` a workspace: the marker, data/ (with an empty data/raw for recordings), manifests/ with the paper's manual exclusion list, reports/.
-    Existing files are never overwritten. Returns the paths created."""
-    from pipeline import graph
+    """Make `root` a workspace: the marker, data/, manifests/, reports/, and what each source the stage package
+    declares puts there (pipeline/sources.py: an empty folder for inputs, a copy of a shipped file). Existing files
+    are never overwritten. Returns the paths created."""
+    from pipeline import sources
     root = Path(root)
     created = []
     root.mkdir(parents=True, exist_ok=True)
-    for sub in ("data", "data/raw", "manifests", "reports"):
+    for sub in ("data", "manifests", "reports"):
         if not (root / sub).exists():
             (root / sub).mkdir()
             created.append(root / sub)
@@ -145,8 +145,4 @@ def init(root: Path) -> list[Path]:
     if not marker.exists():
         marker.write_text(MARKER_TEXT)
         created.append(marker)
-    manual = root / "manifests" / "manual_exclusions.csv"
-    if not manual.exists():
-        shutil.copyfile(graph.hook("manual_exclusions")(), manual)  # the paper's list, shipped with its data
-        created.append(manual)
-    return created
+    return created + sources.init(root, root / "data")

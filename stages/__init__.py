@@ -46,20 +46,72 @@ SHARED = {
     **criteria.DECLARATIONS,
 }
 
-# What the engine (pipeline/) takes from the domain, named as strings, so that pipeline/ imports nothing from stages/
-# (an import-linter contract checks it). "module" or "module:attribute".
+# The inputs no stage makes, declared once: the engine builds the run's catalog, RunConfig's keywords, the CLI flags
+# and `acqlib init` from this table (pipeline/sources.py; its docstring lists the keys). A location is a path
+# template ({data}: the artifact root, {workspace}: the workspace); "shipped" names the file used where the template
+# cannot apply (no workspace) or there is no template. With "stands_for", the source is an import: given, it replaces
+# that stage output (and the stages that make it); not given, it is not part of the run.
+SOURCES = {
+    "raw": {"kind": "directory", "reader": "stages.common.raw", "location": "{data}/raw", "init": "mkdir",
+            "when_empty": "stages.common.synth:default_dataset",
+            "flag": "--raw", "metavar": "DIR", "help": "raw recordings directory (default: <data>/raw)"},
+    "manual_exclusions": {
+        "kind": "csv", "columns": ["participant", "food", "trial", "reason"], "what": "manual exclusion list",
+        "location": "{workspace}/manifests/manual_exclusions.csv", "init": "copy",
+        "shipped": "stages.reference:manual_exclusions_file",   # the paper's list, shipped with its data
+        "missing": "restore it (`acqlib init DIR` writes the paper's) or pass --manual-exclusions FILE",
+        "flag": "--manual-exclusions", "metavar": "FILE",
+        "help": "CSV of manual exclusions (default: <workspace>/manifests/manual_exclusions.csv)"},
+    "instance_masks": {   # label images subject{N}_{food}/{trial}.png, keyed by trial_id; none by default
+        "kind": "files", "pattern": "*.png", "key": "trial_id", "column": "png",
+        "flag": "--masks", "metavar": "DIR", "help": "external instance masks: subject{N}_{food}/{trial}.png label images"},
+    "observed_outcomes": {   # the on-demand calibrate stage's input
+        "kind": "import", "convert": "stages.calibrate:observed_table", "comment": "#", "what": "observed outcomes",
+        "shipped": "stages.common.sim:observed_outcomes_file",
+        "flag": "--observed", "metavar": "FILE",
+        "help": "observed robot outcomes for the on-demand calibrate stage (default: the paper's baselines)"},
+    "schema_csv": {   # the regression entry point: the paper's published schema points instead of the extraction
+        "kind": "import", "stands_for": "schema_points", "convert": "stages.common.schema:from_paper_csv",
+        "flag": "--schema-csv", "metavar": "FILE",
+        "help": "take schema points from a CSV in the paper's format instead of extracting them"},
+}
+
+# The key most exclusion rows name (a stage that fans out over another key, or declares "exclusion_key", names that
+# one): its rows are the excluded trials, and the exclusion tables carry it as a column of its own.
+EXCLUSION_KEY = "trial_id"
+
+# The libraries whose versions decide the numbers in the artifacts (every run manifest records them).
+LIBRARIES = ("numpy", "scipy", "pandas", "pyarrow", "opencv-python-headless", "pillow", "scikit-learn",
+             "scikit-learn-extra", "kneed", "pybullet", "dask", "distributed", "mcap", "mcap-ros2-support")
+
+# Commands the stage package adds to the CLI: {name: {"help", "arguments": [(flags, argparse keywords)], "run":
+# "module:function"}}; run(args, progress) -> exit code, progress(label, total) -> a progress line with step/close.
+COMMANDS = {
+    "synth": {
+        "help": "write a synthetic dataset in the published layout (or as MCAP)",
+        "arguments": [
+            (["dir"], {"metavar": "DIR", "help": "where to write the recordings (created if missing)"}),
+            (["--size"], {"choices": ["default", "small", "paper"], "default": "default",
+                          "help": "default: 60 trials (6 participants x 5 foods x 2); small: its first 30 "
+                                  "(3 participants); paper: 524 trials like the study"}),
+            (["--seed"], {"type": int, "default": 0,
+                          "help": "random seed; the same seed gives byte-identical files"}),
+            (["--format"], {"choices": ["csv", "mcap"], "default": "csv",
+                            "help": "csv: the published CSV/PNG/JPG layout; mcap: one ROS 2 MCAP file per trial"}),
+            (["--scene"], {"choices": ["realistic", "clean"], "default": "realistic",
+                           "help": "realistic (default): first frames with depth holes, a hand, the marker fork, "
+                                   "tape, a mat, touching pieces, poses at ~110 Hz; clean: the plain plate scene at "
+                                   "~50 Hz"}),
+        ],
+        "run": "stages.common.synth:command",
+    },
+}
+
+# What else the engine (pipeline/) takes from the domain, named as strings, so that pipeline/ imports nothing from
+# stages/ (an import-linter contract checks it). "module" or "module:attribute".
 ENGINE_HOOKS = {
-    # the "raw" source: discover(dir) -> trials on disk, input_files(dir) -> what they read, read(source, params)
-    "raw": "stages.common.raw",
-    # `--schema-csv`: a paper-format CSV -> the schema_points table
-    "schema_csv": "stages.common.schema:from_paper_csv",
-    # the manual exclusion list shipped with the paper's data (workspaces start from a copy)
-    "manual_exclusions": "stages.reference:manual_exclusions_file",
-    # the on-demand calibrate stage's input: a CSV of observed robot outcomes -> the checked table, and its default file
-    "observed_outcomes": "stages.calibrate:observed_table",
-    "observed_outcomes_file": "stages.common.sim:observed_outcomes_file",
-    # `acqlib synth`
-    "synthesize": "stages.common.synth:synthesize",
     # what a run's report pages were made from (the line each page opens with): (info, load, param) -> dict
     "run_context": "stages.common.report:run_context",
+    # the run's exclusion summary: (rows of every stage, load) -> {"line", ...} or None (stages.common.exclusions)
+    "exclusion_summary": "stages.common.exclusions:summary",
 }

@@ -1,13 +1,16 @@
 """Calibration: fit the food parameters no datasheet gives to observed robot outcomes, within physical bounds.
 
-An on-demand stage (STAGE["on_demand"]): a run without targets leaves it out, because the project ships its result
-(stages/common/sim/calibration.toml, which food_models applies only with outcome_calibration=true: by default no
-outcome enters the food models, and the findings stay predictions). Run it by name, one task per observed food:
+An on-demand stage (STAGE["on_demand"]): a run without targets leaves it out. Its result is the `calibration`
+artifact under the data root, which food_models reads when it exists (so the lock sees it) and applies only with
+outcome_calibration=true: by default no outcome enters the food models, and the findings stay predictions. No
+calibration is shipped: without a run of this stage, food_models keeps the hand-set values. Run it by name, one task
+per observed food:
 
     acqlib run calibrate                              # the paper's baseline outcomes (Sec. 5.2) on your library
     acqlib run calibrate --observed MY.csv            # your own robot trials (same columns)
-    python3 -m stages.calibrate [--foods a,b] [--write]   # refit the shipped file: the paper's baselines, in a
-                                                      # scratch workspace; --write puts it in calibration.toml
+    acqlib run --set food_models.outcome_calibration=true   # then simulate with the fitted factors
+    python3 -m stages.calibrate [--foods a,b] [--out F]   # the paper's baselines on the paper's library, in a
+                                                      # scratch workspace
 
 What is fitted, per food with an observation: two dimensionless factors on the hand-set values of foods.toml,
   hold   - the grip of a pierced piece: hold_per_cm and lateral_per_cm (every layer of a layered food; a particle
@@ -48,10 +51,10 @@ OBSERVED_CSV = observed_outcomes_file()
 OBSERVED_COLUMNS = ["food", "actions", "aggregate", "n", "success_low", "success_high", "source"]
 STAGE = {
     "name": "calibrate",
-    "inputs": ["actions", "food_models", "observed_outcomes"],
+    "inputs": ["actions", "observed_outcomes"],
     "outputs": ["calibration"],
-    "partition_by": "food",
-    "trials_from": "observed_outcomes",
+    "fan_out_by": "food",
+    "fan_out_from": "observed_outcomes",
     "params": {
         "bound": 3.0,    # the hold and pierce factors are searched within [1/bound, bound] of the hand-set values
         "grid": 5,       # points of the brute-force grid over [1/bound, bound] (log-spaced), per factor
@@ -156,7 +159,7 @@ def run(tables, params):
     """Pure stage function: one calibration row per observed food (foods without a model or actions are excluded)."""
     acts_all, excl = executor.valid_actions(tables["actions"])
     by_name = {a["action"]: a for a in acts_all}
-    models = {r["food"]: json.loads(r["params_json"]) for r in tables["food_models"].to_dict("records")}
+    models = sim_foods.load_foods()   # fitted from the hand-set values (food_models applies the result)
     rows = []
     for obs in tables["observed_outcomes"].to_dict("records"):
         names = [s.strip() for s in str(obs["actions"]).split("|") if s.strip()]
@@ -167,36 +170,11 @@ def run(tables, params):
             excl.append({"key": str(obs["food"]), "rule": "observed_outcome", "file": "", "value": np.nan,
                          "threshold": np.nan, "reason": why})
             continue
-        model = models[obs["food"]]
-        base = model.get("calibration", {})   # fit from the hand-set values, not from an earlier fit
-        model = scaled(model, 1.0 / float(base.get("hold", 1.0)), 1.0 / float(base.get("pierce", 1.0)))
-        model.pop("calibration", None)
-        rows.append(fit_food(obs["food"], model, [by_name[a] for a in names], obs, params))
+        rows.append(fit_food(obs["food"], models[obs["food"]], [by_name[a] for a in names], obs, params))
     out = {"calibration": pd.DataFrame(rows, columns=COLUMNS)}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)
     return out
-
-
-def sections(cal: pd.DataFrame) -> dict:
-    """{food: its calibration.toml section} for a calibration table."""
-    return {r["food"]: {"hold": float(r["hold"]), "pierce": float(r["pierce"]),
-                        "observed": f"{r['actions']} {r['aggregate']}: {r['observed_low']:g}-{r['observed_high']:g} "
-                                    f"of {r['n']}",
-                        "simulated_prior": float(f"{r['rate_prior']:.6g}"),
-                        "simulated_fitted": float(f"{r['rate_fitted']:.6g}"),
-                        "residual": float(f"{r['residual_fitted']:.6g}")} for r in cal.to_dict("records")}
-
-
-def to_toml(by_food: dict, observed_name: str) -> str:
-    lines = ["# Calibrated food parameters, written by `python3 -m stages.calibrate --write` (do not edit by hand).",
-             f"# Fitted to: {observed_name} (baseline actions only). Factors on the hand-set values of foods.toml:",
-             "# hold scales hold_per_cm and lateral_per_cm (a particle food's cohesion too), pierce scales pierce_force"
-             " (every layer).", ""]
-    for food, sec in sorted(by_food.items()):
-        lines += [f"[{food}]"] + [f"{k} = {json.dumps(v) if isinstance(v, str) else repr(v)}" for k, v in sec.items()]
-        lines.append("")
-    return "\n".join(lines)
 
 
 def calibrate_all(observed: Path | str = OBSERVED_CSV, foods_subset: list[str] | None = None, workers: int = 2,
@@ -213,13 +191,10 @@ def calibrate_all(observed: Path | str = OBSERVED_CSV, foods_subset: list[str] |
     if foods_subset:
         obs = obs[obs["food"].isin(foods_subset)]
     obs.to_csv(root / "observed.csv", index=False)
-    # fit from the hand-set values: every food model without its calibration
-    hand = sim_foods.load_foods(calibration=None)
     cfg = RunConfig(data=root / "data", raw=root / "raw", reports=root / "r", manifests=root / "m", workers=workers,
                     schema_csv=reference.path("action_schema_data.csv"), observed_outcomes=root / "observed.csv",
-                    overrides={"calibrate": {"grid": grid}, "shared": {"sim_seed": seed},
-                               "food_models": {"foods": hand}})
-    Runner(cfg, log=lambda *x: None).run(["actions", "food_models"])
+                    overrides={"calibrate": {"grid": grid}, "shared": {"sim_seed": seed}})
+    Runner(cfg, log=lambda *x: None).run(["actions"])
     t = time.perf_counter()
     Runner(cfg, log=lambda *x: None).run(["calibrate"])
     return catalog.load("calibration", cfg.data), time.perf_counter() - t
@@ -233,8 +208,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--foods", default="", help="comma-separated subset of the observed foods")
     ap.add_argument("--out", default="", help="write the calibration table here (Parquet)")
-    ap.add_argument("--write", action="store_true",
-                    help="write the fitted foods into the shipped stages/common/sim/calibration.toml (others kept)")
     a = ap.parse_args(argv)
     cal, wall = calibrate_all(a.observed, a.foods.split(",") if a.foods else None, a.workers, a.grid, a.seed)
     with pd.option_context("display.width", 200):
@@ -244,20 +217,7 @@ def main(argv=None) -> int:
           f"on {a.workers} workers")
     if a.out:
         cal.to_parquet(a.out)
-    if a.write:
-        # the refitted foods replace their sections; a --foods subset keeps the others
-        sim_foods.CALIBRATION_TOML.write_text(to_toml(shipped_sections() | sections(cal), Path(a.observed).name))
-        print(f"wrote {sim_foods.CALIBRATION_TOML}")
     return 0
-
-
-def shipped_sections() -> dict:
-    """The shipped calibration.toml's sections ({} without one)."""
-    import tomllib
-    if not sim_foods.CALIBRATION_TOML.is_file():
-        return {}
-    with open(sim_foods.CALIBRATION_TOML, "rb") as f:
-        return tomllib.load(f)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ STAGE = {
     "params": {
         "k": None,  # None = the elbow's chosen k
     },
-    "per_trial": False,
     "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state"],
     "ranges": {"k": [1, None]},
     "versions": ["scikit-learn", "scikit-learn-extra"],

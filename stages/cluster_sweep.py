@@ -23,7 +23,6 @@ STAGE = {
         "compare_pam": False,   # also sweep with method "pam", for comparison (the k is still the main method's)
         "knee_S": 1.0,          # kneedle's sensitivity S (larger: a more pronounced knee is needed)
     },
-    "per_trial": False,
     "shared": ["kmedoids_method", "kmedoids_init", "kmedoids_max_iter", "kmedoids_random_state", "k_min"],
     "versions": ["scipy", "scikit-learn", "scikit-learn-extra", "kneed"],
 }

@@ -30,8 +30,8 @@ STAGE = {
         "min_rate_fraction": 0.5,    # exclude when the mean rate <= 0.5 * expected_hz
         "max_gap_samples": 25,       # exclude when a gap >= 25 / expected_hz s (0.5 s)
     },
-    "per_trial": True,
-    "trials_from": "trials",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "trials",
     "nonempty": {"accepted": "no trial was accepted by exclude"},
     "shared": ["expected_hz"],
 }

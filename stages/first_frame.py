@@ -70,8 +70,8 @@ STAGE = {
         # segmentation, lsq plane), for agreement and speed checks
         "image_path": "fast",
     },
-    "per_trial": True,
-    "trials_from": "images",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "images",
 }
 
 SURFACE_COLUMNS = ["trial_id", "plate_u", "plate_v", "plate_r", "plane_a", "plane_b", "plane_c", "surface_png",

@@ -41,8 +41,8 @@ STAGE = {
         "max_contact_depth_m": 0.06,
     },
     "nonempty": {"schema_points": "no schema point was fitted"},
-    "per_trial": True,
-    "trials_from": "accepted",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "accepted",
     "versions": ["scipy"],
 }
 

@@ -1,9 +1,10 @@
 """Stage food_models: the simulator's food models (stages/common/sim/foods.toml) as a table, one row per food.
 
-The whole data file is the stage's params, so editing it changes the params hash and reruns the grid. The food models
-are physics only: the optional outcome calibration (stages/common/sim/calibration.toml, written by
-`python3 -m stages.calibrate --write` from the paper's baseline outcomes) is applied only with
-`--set food_models.outcome_calibration=true`, never by default, so every finding stays a prediction.
+foods.toml is a data file the food module declares (sim.foods.DATA_FILES), so editing it changes this stage's code
+hash and reruns the grid. The food models are physics only: the optional outcome calibration, the `calibration`
+artifact the on-demand calibrate stage writes under the data root (`acqlib run calibrate`), is read when it exists
+and applied only with `--set food_models.outcome_calibration=true`, never by default, so every finding stays a
+prediction. Without a calibration run the shipped default applies: the hand-set values, no factor.
 """
 from __future__ import annotations
 
@@ -17,14 +18,14 @@ from stages.common.sim import foods as sim_foods
 STAGE = {
     "name": "food_models",
     "exclusion_key": "food",   # its exclusion rows name foods
-    "inputs": [],
+    "inputs": ["calibration"],
+    "optional_inputs": ["calibration"],   # the calibrate stage's output when it ran; never built for this stage
     "outputs": ["food_models"],
     "params": {
-        # {food: model}: the simulator's food models as read from stages/common/sim/foods.toml (form "piece",
-        # "layers" or "particles", sizes in m, masses in kg, forces in N); editing that file changes this value
-        "foods": sim_foods.load_foods(),
-        # true: apply the hold and pierce factors of stages/common/sim/calibration.toml (written by `python3 -m
-        # stages.calibrate --write`; no file: no change); false: physics only, every finding stays a prediction
+        # only these foods of foods.toml (e.g. ["grape", "jello"] for a quick grid); empty: every food
+        "only_foods": [],
+        # true: apply the hold and pierce factors of the calibration artifact (`acqlib run calibrate`; none yet:
+        # the hand-set values); false: physics only, every finding stays a prediction
         "outcome_calibration": False,
     },
 }
@@ -57,10 +58,21 @@ def _problem(name: str, m) -> str | None:
 
 
 def run(tables, params):
+    foods = sim_foods.load_foods()
+    if params.get("only_foods"):
+        unknown = sorted(set(params["only_foods"]) - set(foods))
+        if unknown:
+            raise ValueError(f"food_models.only_foods names {', '.join(unknown)}, not in foods.toml "
+                             f"(foods: {', '.join(sorted(foods))})")
+        foods = {name: foods[name] for name in params["only_foods"]}
+    if params.get("outcome_calibration") and "calibration" in tables:
+        foods = sim_foods.calibrated(foods, tables["calibration"])
+    return food_table(foods)
+
+
+def food_table(foods: dict) -> dict:
+    """{"food_models": a row per valid food model, "exclusions": the others, each with the reason}."""
     rows, excl = [], []
-    foods = params["foods"]
-    if params.get("outcome_calibration"):
-        foods = sim_foods.calibrated(foods, sim_foods.CALIBRATION_TOML)
     for name in sorted(foods):
         m = foods[name]
         try:

@@ -64,7 +64,7 @@ STAGE = {
         # (rule repeated_samples), or "keep" them as recorded (what the paper's script did; noted too)
         "repeated_samples": "drop",
     },
-    "per_trial": True,
+    "fan_out_by": "trial_id",
     "nonempty": {"trials": "no trial was accepted by ingest"},
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
     # a trial needs world -> camera and world -> mouth (the stationary objects' poses)

@@ -47,7 +47,6 @@ STAGE = {
         # frame; the robot's food frame is the mask's centre at its mean depth); None keeps the demonstrated ones.
         "robot_pre_offset": [0.0, 0.0, -0.03],
     },
-    "per_trial": False,
     "shared": ROBOT_SHARED + ["export_profile", "utensil"],
     "versions": ["scipy", "pyyaml"],
 }

@@ -70,8 +70,8 @@ STAGE = {
     "name": "online",
     "inputs": ["online_runs", "online_pool", "visual_contexts", "context_training", "actions", "template_actions"],
     "outputs": ["online_trials", "online_stops", "online_weights", "online_template_map", "online_classifier"],
-    "partition_by": "run",
-    "trials_from": "online_runs",
+    "fan_out_by": "run",
+    "fan_out_from": "online_runs",
     "shared": ["benchmark", "cv_folds"],   # online_stops' first_benchmark_round: the first round with mean success >= it
     "params": {
         "policies": POLICIES,          # the policies every run plays, in order (each described in stages/online.py)

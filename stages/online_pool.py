@@ -20,7 +20,7 @@ one perturbed piece (pose, size, friction) that every action met. That makes it 
   "ada_feeding", contexts.hapticnet_crop: from one sample before |fz| passes 10% of its peak); `posthoc_ok` is
   False where that crop fails, and the post hoc policy then refuses the trial as ada_feeding does ("Bad Posthoc").
 
-One task per food (partition_by "food").
+One task per food (fan_out_by "food").
 """
 from __future__ import annotations
 
@@ -40,8 +40,8 @@ STAGE = {
     "name": "online_pool",
     "inputs": ["rollouts", "template_rollouts", "food_models"],
     "outputs": ["visual_contexts", "online_pool", "context_training"],
-    "partition_by": "food",
-    "trials_from": "food_models",
+    "fan_out_by": "food",
+    "fan_out_from": "food_models",
     "params": {
         "image_size": 200,          # px, square
         "camera_height": 0.35,      # m above the table, looking straight down at the plate centre

@@ -1,6 +1,6 @@
 """Stage online_runs: the seeded runs of the online experiment (Experiment 2), one row per run.
 
-It exists so that `online` can fan out one task per run through the runner (partition_by "run"), as rollouts fans out
+It exists so that `online` can fan out one task per run through the runner (fan_out_by "run"), as rollouts fans out
 per food: the runner partitions by a key column of an input table. Each run's seed decides the food order of every
 round and which pool trial (food instance) each trial replays; every policy of a run sees the same sequence.
 """

@@ -31,7 +31,6 @@ STAGE = {
     },
     "kinds": {"sample": ["int", "list"]},  # how many trials, or which
     "shared": ["sample_seed", "path_steps", "continuity_threshold"],
-    "per_trial": False,
 }
 
 AXES = [("x", "x (m)"), ("y", "y, height (m)"), ("z", "z (m)"), ("rx", "rx (rad)"), ("ry", "ry (rad)"),

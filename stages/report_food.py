@@ -29,7 +29,6 @@ STAGE = {
     "params": {
         "n_sample": 12,   # how many trials' first images to draw
     },
-    "per_trial": False,
     "shared": ["camera_frame", "world_frame", "sample_seed"],
 }
 

@@ -20,7 +20,6 @@ STAGE = {
         "fork_axis_length": 0.02,   # m, length of the drawn handle direction
     },
     "shared": ["path_steps"],
-    "per_trial": False,
     "versions": ["matplotlib"],
 }
 

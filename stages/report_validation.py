@@ -231,8 +231,8 @@ def _calibration(fm: pd.DataFrame) -> str:
                 "demonstrations' recorded forces (stages/common/sim/force_fit.py: the human schema points replayed "
                 "on their own foods, their simulated grasp peaks matched to the recorded ones). The outcome "
                 "calibration on the paper's baseline results stays an option "
-                "(<code>--set food_models.outcome_calibration=true</code> after "
-                "<code>python3 -m stages.calibrate --write</code>), reported separately.</p>")
+                "(<code>acqlib run calibrate</code>, then "
+                "<code>--set food_models.outcome_calibration=true</code>), reported separately.</p>")
     fitted = {r["food"] for r in rows}
     rest = sorted(set(fm["food"]) - fitted)
     return ("<p>Fitted by <code>python3 -m stages.calibrate</code> to the paper's baseline outcomes only (Sec. 5.2: "

@@ -24,8 +24,8 @@ STAGE = {
     "name": "rollouts",
     "inputs": ["rollout_plan", "actions", "food_models"],
     "outputs": ["rollouts"],
-    "partition_by": "plan_key",
-    "trials_from": "rollout_plan",
+    "fan_out_by": "plan_key",
+    "fan_out_from": "rollout_plan",
     # one (food, action) pair a task: a pair costs 0.1-8 s (mashed potatoes the most), and chunks of 6 pairs left a
     # 40 s potato chunk running alone at the end of the grid
     "keys_per_task": 1,

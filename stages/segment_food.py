@@ -24,8 +24,8 @@ STAGE = {
     "inputs": ["food_items", "static_transforms", "segments", "smoothed_poses"],
     "outputs": ["food_frames"],
     "params": {},
-    "per_trial": True,
-    "trials_from": "food_items",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "food_items",
     "shared": ["camera_frame", "world_frame"],
 }
 

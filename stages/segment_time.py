@@ -70,8 +70,8 @@ STAGE = {
         "extraction_epsilon": 0.01,          # m above the minimum, extraction
         "schema_window": 0.5,                # s before contact, for the initial-transform direction pose
     },
-    "per_trial": True,
-    "trials_from": "trials",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "trials",
     "shared": ["expected_hz", "window_hz", "world_frame", "camera_frame", "mouth_frame"],   # the distance filter's
     # window is the poses' smoothing window (signal.window_samples)
     "versions": ["scipy", "opencv-python-headless"],

@@ -29,8 +29,8 @@ STAGE = {
     "outputs": ["smoothed_poses"],
     "params": {
     },
-    "per_trial": True,
-    "trials_from": "trials",
+    "fan_out_by": "trial_id",
+    "fan_out_from": "trials",
     "shared": ["expected_hz", "window_hz", "continuity_threshold"],   # window = int(expected_hz / window_hz)
     "versions": ["scipy"],
 }

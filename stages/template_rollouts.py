@@ -3,7 +3,7 @@
 Same simulator, same food instances as `rollouts`: trial k of a food is seeded by (seed, food, k) in the simulator's
 run_food, and the trial count, the seed and the simulator's settings are the shared values rollouts reads (sim_*,
 sim_trials, sim_seed), so a template meets exactly the pieces the medoids and baselines met. One task per food
-(partition_by "food").
+(fan_out_by "food").
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ STAGE = {
     "name": "template_rollouts",
     "inputs": ["template_actions", "food_models"],
     "outputs": ["template_rollouts"],
-    "partition_by": "food",
-    "trials_from": "food_models",
+    "fan_out_by": "food",
+    "fan_out_from": "food_models",
     "shared": SIM_SHARED,
 }
 

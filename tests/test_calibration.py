@@ -33,7 +33,7 @@ def test_bad_observed_table_is_a_clear_error(tmp_path):
 def test_residual_and_factors():
     assert calibrate.residual(0.65, 0.6, 0.7) == 0 and calibrate.residual(0.3, 0.6, 0.7) == pytest.approx(0.3)
     assert calibrate.residual(1.0, 0.0, 0.0) == 1.0
-    m = foods.load_foods(calibration=None)
+    m = foods.load_foods()
     s = foods.apply_factors(m["sandwich"], 2.0, 0.5)
     assert [x["hold_per_cm"] for x in s["layers"]] == [2 * x["hold_per_cm"] for x in m["sandwich"]["layers"]]
     assert [x["pierce_force"] for x in s["layers"]] == [0.5 * x["pierce_force"] for x in m["sandwich"]["layers"]]
@@ -43,15 +43,22 @@ def test_residual_and_factors():
     assert s["size"] == m["sandwich"]["size"] and sp["friction"] == m["spinach"]["friction"]
 
 
-def test_outcome_calibration_is_an_option_never_the_default(tmp_path, monkeypatch):
+def _calibration_table(**factors):
+    """A calibration artifact as the calibrate stage writes it: {food: (hold, pierce)}."""
+    return pd.DataFrame([{"food": f, "hold": h, "pierce": p, "actions": "VS", "aggregate": "best", "n": 10,
+                          "observed_low": 0.0, "observed_high": 0.0, "residual_fitted": 0.0}
+                         for f, (h, p) in factors.items()])
+
+
+def test_outcome_calibration_is_an_option_never_the_default():
     """The food models are physics by default (issue 29): no outcome factor is applied unless
-    food_models.outcome_calibration is set, and then exactly the calibration file's factors."""
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    food_models.outcome_calibration is set, and then exactly the calibration artifact's factors."""
+    cal = {"calibration": _calibration_table(jello=(0.5, 2.0))}
+    fm = run_stage(food_models, cal, food_models.STAGE["params"])["food_models"]
     assert not any("calibration" in json.loads(j) for j in fm["params_json"])
-    cal = tmp_path / "calibration.toml"
-    cal.write_text('[jello]\nhold = 0.5\npierce = 2.0\nobserved = "test"\n')
-    monkeypatch.setattr(foods, "CALIBRATION_TOML", cal)
-    on = food_models.run({}, food_models.STAGE["params"] | {"outcome_calibration": True})["food_models"]
+    none = run_stage(food_models, {}, {"outcome_calibration": True})["food_models"]   # never calibrated: hand-set
+    pd.testing.assert_frame_equal(none, fm)
+    on = run_stage(food_models, cal, food_models.STAGE["params"] | {"outcome_calibration": True})["food_models"]
     jello = json.loads(on.set_index("food").loc["jello", "params_json"])
     hand = foods.load_foods()["jello"]
     assert jello["calibration"]["hold"] == 0.5
@@ -65,10 +72,9 @@ def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):
     """Jello, whose hand-set grip holds it on VS's pull, observed never to come up: the fit weakens the grip, and
     the same inputs and seed give the same parameters."""
     acts = paper_actions[paper_actions["action"] == "VS"].reset_index(drop=True)
-    fm = food_models.run({}, {"foods": {"jello": foods.load_foods(calibration=None)["jello"]}})["food_models"]
     obs = pd.DataFrame([{"food": "jello", "actions": "VS", "aggregate": "best", "n": 2, "success_low": 0.0,
                          "success_high": 0.0, "source": "test"}])
-    tables = {"actions": acts, "food_models": fm, "observed_outcomes": obs}
+    tables = {"actions": acts, "observed_outcomes": obs}
     a = run_stage(calibrate, tables, {"grid": 3, "sim_hold_time": 1.0})["calibration"]
     b = run_stage(calibrate, tables, {"grid": 3, "sim_hold_time": 1.0}, each=True)["calibration"]
     r = a.iloc[0]
@@ -80,20 +86,23 @@ def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):
 
 def test_calibrate_is_an_on_demand_stage_of_the_runner(tmp_path):
     """`acqlib run` leaves calibrate out; asked for by name it fits the observed table given with --observed
-    (a source dataset, checked when read), one task per observed food, and writes the calibration table."""
+    (a source dataset, checked when read), one task per observed food, and writes the calibration artifact under the
+    data root. food_models reads it when it exists (the lock sees it: food_models goes stale) and applies it only
+    when asked."""
     from pipeline import catalog
     from pipeline.runner import RunConfig, Runner
     from stages import reference
     obs = tmp_path / "observed.csv"
     obs.write_text("# my robot's trials\nfood,actions,aggregate,n,success_low,success_high,source\n"
                    "kiwi,VS,best,1,1.0,1.0,test\nmystery,VS,best,1,0.0,0.0,test\n")
-    foods_ = food_models.STAGE["params"]["foods"]
     cfg = dict(data=tmp_path / "data", raw=tmp_path / "no-raw", reports=tmp_path / "r", manifests=tmp_path / "m",
                workers=1, schema_csv=reference.path("action_schema_data.csv"), observed_outcomes=obs,
-               overrides={"food_models": {"foods": {"kiwi": foods_["kiwi"]}}, "calibrate": {"grid": 2},
-                          "shared": {"sim_hold_time": 0.5}})
+               overrides={"calibrate": {"grid": 2}, "shared": {"sim_hold_time": 0.5}})
     runner = Runner(RunConfig(**cfg), log=lambda *a: None)
     assert "calibrate" not in [s.name for s in runner.plan(None)]
+    assert "calibrate" not in [s.name for s in runner.plan(["food_models"])]   # never built for food_models
+    runner.run(["food_models"])
+    before = catalog.load("food_models", cfg["data"])
     m = runner.run(["calibrate"])
     assert "calibrate" in m["executed"]
     cal = catalog.load("calibration", cfg["data"])
@@ -101,20 +110,15 @@ def test_calibrate_is_an_on_demand_stage_of_the_runner(tmp_path):
     ex = catalog.load("exclusions", cfg["data"])
     mine = ex[ex["stage"] == "calibrate"]
     assert "mystery" in set(mine["key"]) and set(mine["key_kind"]) == {"food"}   # a food, not a trial
+    status = dict(Runner(RunConfig(**cfg), log=lambda *a: None).status(["food_models"]))
+    assert status["food_models"] == ["input calibration changed"]
+    Runner(RunConfig(**cfg), log=lambda *a: None).run(["food_models"])
+    pd.testing.assert_frame_equal(catalog.load("food_models", cfg["data"]), before)   # physics only by default
+    on = {**cfg, "overrides": {**cfg["overrides"], "food_models": {"outcome_calibration": True}}}
+    Runner(RunConfig(**on), log=lambda *a: None).run(["food_models"])
+    kiwi = json.loads(catalog.load("food_models", cfg["data"]).set_index("food").loc["kiwi", "params_json"])
+    assert kiwi["calibration"]["hold"] == cal["hold"].iloc[0]
     bad = tmp_path / "bad.csv"
     bad.write_text("food,actions\nkiwi,VS\n")
     with pytest.raises(Exception, match="lacks column"):
         Runner(RunConfig(**{**cfg, "observed_outcomes": bad}), log=lambda *a: None).run(["calibrate"])
-
-
-def test_written_calibration_round_trips_and_keeps_foods_not_refitted():
-    """--write: the refitted foods' sections replace theirs, the others' are kept, at full precision."""
-    import tomllib
-    shipped = calibrate.shipped_sections()
-    refit = pd.DataFrame([{"food": "kiwi", "hold": 1 / 3, "pierce": 2.0, "actions": "VS", "aggregate": "best",
-                           "observed_low": 1.0, "observed_high": 1.0, "n": 10, "rate_prior": 0.5,
-                           "rate_fitted": 1.0, "residual_fitted": 0.0}])
-    text = calibrate.to_toml(shipped | calibrate.sections(refit), "mine.csv")
-    back = tomllib.loads(text)
-    assert {k: v for k, v in back.items() if k != "kiwi"} == shipped
-    assert back["kiwi"]["hold"] == 1 / 3 and back["kiwi"]["observed"] == "VS best: 1-1 of 10"

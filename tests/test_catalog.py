@@ -125,15 +125,15 @@ def test_hash_cache_remembers_a_written_file_without_reading_it(tmp_path, monkey
 
 def test_exclusions_join_stage_tables_in_the_order_given(tmp_path):
     from pipeline import datasets
-    from pipeline.stage import EXCLUSION_COLUMNS
+    from pipeline.stage import exclusion_columns
     cat = catalog.Catalog(tmp_path)
-    row = {c: "" for c in EXCLUSION_COLUMNS}
+    row = {c: "" for c in exclusion_columns()}
     cat.exclusions("b").save(pd.DataFrame([{**row, "trial_id": "t2", "stage": "b"}]))
     cat.exclusions("a").save(pd.DataFrame([{**row, "trial_id": "t1", "stage": "a"}]))
     joined = cat.joined_exclusions(["a", "b", "never_ran"])
     assert isinstance(joined, datasets.Exclusions) and joined.exists()
     out = joined.load()
-    assert list(out.columns) == EXCLUSION_COLUMNS and list(out["stage"]) == ["a", "b"]
+    assert list(out.columns) == exclusion_columns() and list(out["stage"]) == ["a", "b"]
     assert list(cat.joined_exclusions(["b", "a"]).load()["stage"]) == ["b", "a"]
     before = joined.hash()
     cat.exclusions("never_ran").save(pd.DataFrame([{**row, "trial_id": "t3", "stage": "never_ran"}]))
@@ -170,24 +170,25 @@ def test_file_table_is_one_row_per_file(tmp_path):
     assert none.hash() == "none" and list(none.load().columns) == ["trial_id", "png"] and none.load().empty
 
 
-def test_raw_source_reads_through_the_hook_and_is_never_written(synth_raw, tmp_path):
+def test_raw_source_reads_through_its_reader_and_is_never_written(synth_raw, tmp_path):
     from pipeline import datasets, graph
-    src = datasets.RawSource(synth_raw)
+    reader = graph.declared("SOURCES")["raw"]["reader"]
+    src = datasets.DirectorySource(synth_raw, reader, name="raw")
     found = src.load()
-    assert len(found) == 30 and found == graph.hook("raw").discover(synth_raw)
+    assert len(found) == 30 and found == graph.resolve(reader).discover(synth_raw)
     src.check()
-    files = graph.hook("raw").input_files(synth_raw)
+    files = graph.resolve(reader).input_files(synth_raw)
     assert src.hash() == datasets.tree_hash(synth_raw, None, files)
     assert "stages.common.raw" in src.code_modules() and len(src.code_modules()) > 1
     with pytest.raises(datasets.DatasetError, match="never written"):
         src.save(pd.DataFrame())
-    missing = datasets.RawSource(tmp_path / "nowhere")
+    missing = datasets.DirectorySource(tmp_path / "nowhere", reader, name="raw")
     assert missing.hash() == "missing"
-    with pytest.raises(datasets.DatasetError, match="does not exist"):
+    with pytest.raises(datasets.DatasetError, match="raw directory .* does not exist"):
         missing.load()
     (tmp_path / "empty").mkdir()
     with pytest.raises(datasets.DatasetError, match="no recordings found under"):
-        datasets.RawSource(tmp_path / "empty").check()
+        datasets.DirectorySource(tmp_path / "empty", reader, name="raw").check()
 
 
 def test_csv_table_round_trips_as_stripped_strings(tmp_path):
@@ -213,14 +214,15 @@ def test_csv_import_converts_the_papers_csv_and_is_never_written(tmp_path):
     from pipeline import datasets
     from stages import reference
     path = reference.path("action_schema_data.csv")
-    imp = datasets.CsvImport(path, hook="schema_csv")
+    convert = "stages.common.schema:from_paper_csv"   # as the stage package's SOURCES declares it
+    imp = datasets.CsvImport(path, convert, name="schema_csv")
     df = imp.load()
     assert len(df) == 407 and "Food" in df.columns and imp.name == "schema_csv"
     assert imp.hash() == store.file_hash(path)
     with pytest.raises(datasets.DatasetError, match="schema_csv import .* is read, never written"):
         imp.save(df)
     with pytest.raises(datasets.DatasetError, match="not found"):
-        datasets.CsvImport(tmp_path / "none.csv", hook="schema_csv").check()
+        datasets.CsvImport(tmp_path / "none.csv", convert, name="schema_csv").check()
 
 
 def test_reading_some_columns_tolerates_a_table_written_without_them(tmp_path):

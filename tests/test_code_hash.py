@@ -1,5 +1,6 @@
 """The code hash that makes a stage stale: its module, the stages.* modules it imports (found by walking the AST, so
-an imported constant counts), their data files, and the versions of the libraries it declares."""
+an imported constant counts), the data files they declare (DATA_FILES), and the versions of the libraries it
+declares."""
 from __future__ import annotations
 
 import importlib
@@ -52,9 +53,13 @@ def test_imported_constant_and_data_file_and_version_change_the_hash(temp_stages
     temp_stages("probe_shared", "LIMIT = 2\n")  # only the imported module's constant changes
     second = _hash()
     assert second != first
-    (tmp_path / "probe_table.csv").write_text("a,b\n1,2\n")  # a data file beside the modules
+    (tmp_path / "probe_table.csv").write_text("a,b\n1,2\n")  # a data file beside the modules, declared by none
+    assert _hash() == second
+    temp_stages("probe_shared", "LIMIT = 2\nDATA_FILES = ('probe_table.csv',)\n")   # now declared
+    declared = _hash()
+    (tmp_path / "probe_table.csv").write_text("a,b\n1,3\n")  # its content counts
     third = _hash()
-    assert third != second
+    assert third != declared != second
     real = provenance.dist_version
     monkeypatch.setattr(provenance, "dist_version", lambda d: "0.0.0-other" if d == "kneed" else real(d))
     assert _hash() != third  # a declared library's version

@@ -128,7 +128,7 @@ def run_chain(tables: dict, manual: pd.DataFrame | None = None) -> dict:
     out["accepted"] = r["accepted"]
     excl.append(r.get("exclusions"))
     if len(out["accepted"]):
-        r = fit_schema.run({k: out[k] for k in fit_schema.STAGE["inputs"]}, params_of(fit_schema))
+        r = run_stage(fit_schema, {k: out[k] for k in fit_schema.STAGE["inputs"]}, params_of(fit_schema))
         out["schema_points"] = r["schema_points"]
         excl.append(r.get("exclusions"))
     else:
@@ -364,7 +364,8 @@ def test_zero_duration_becomes_non_finite_exclusion():
     seg.loc[:, "extraction"] = seg["contact"]
     seg.loc[:, "t_extraction"] = seg["t_contact"]
     seg.loc[:, "pose_extraction"] = seg["pose_contact"] + 3
-    r = fit_schema.run({**{k: out[k] for k in fit_schema.STAGE["inputs"]}, "segments": seg}, params_of(fit_schema))
+    r = run_stage(fit_schema, {**{k: out[k] for k in fit_schema.STAGE["inputs"]}, "segments": seg},
+                  params_of(fit_schema))
     assert r["schema_points"].empty
     assert r["exclusions"]["rule"].tolist() == ["non_finite_schema"]
     assert "Grasp_In_Food_Twist_Linear_X" in r["exclusions"]["value"].iloc[0]
@@ -417,8 +418,8 @@ def test_rows_out_of_order_give_the_same_outputs():
     seg = run_stage(segment_time, {**{k: want[k] for k in segment_time.STAGE["inputs"]}, "smoothed_poses": sp},
                            params_of(segment_time))["segments"]
     pd.testing.assert_frame_equal(seg, want["segments"], check_exact=True)
-    pts = fit_schema.run({**{k: want[k] for k in fit_schema.STAGE["inputs"]}, "smoothed_poses": sp,
-                          "wrenches": shuffle["wrenches"]}, params_of(fit_schema))["schema_points"]
+    pts = run_stage(fit_schema, {**{k: want[k] for k in fit_schema.STAGE["inputs"]}, "smoothed_poses": sp,
+                                 "wrenches": shuffle["wrenches"]}, params_of(fit_schema))["schema_points"]
     pd.testing.assert_frame_equal(pts, want["schema_points"], check_exact=True)
 
 

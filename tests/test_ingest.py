@@ -247,11 +247,12 @@ def test_a_fifo_is_never_opened(synth_raw, tmp_path):
     (rawdir / "camera_intrinsics.csv").unlink()
     os.mkfifo(rawdir / "camera_intrinsics.csv")
     os.mkfifo(rawdir / sub / "2.mcap")
-    out = {}
-    t = threading.Thread(target=lambda: out.update(ingest(rawdir, tmp_path)[0]), daemon=True)
+    out = {}   # every trial is excluded here, so the run fails and ingest() returns no manifest
+    t = threading.Thread(target=lambda: out.update(done=ingest(rawdir, tmp_path)[1]), daemon=True)
     t.start()
     t.join(120)
     assert not t.is_alive(), "ingest blocked on a FIFO"
+    assert out["done"] == tmp_path / "data"   # ingest returned (no error in the thread)
     exc = catalog.load("exclusions", tmp_path / "data").set_index("trial_id")
     assert exc.loc[ids[0], "rule"] == "not_regular_file"
     assert exc.loc[ids[0], "file"] == str(rawdir / "camera_intrinsics.csv")

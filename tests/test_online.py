@@ -351,9 +351,8 @@ def test_small_online_run_through_the_runner(tmp_path):
     the online runs, the summary and the report page, through the runner; a second run does nothing."""
     from pipeline import catalog
     from pipeline.runner import RunConfig, Runner
-    from stages import food_models, reference
-    foods = food_models.STAGE["params"]["foods"]
-    ov = {"food_models": {"foods": {f: foods[f] for f in ("broccoli", "jello")}},
+    from stages import reference
+    ov = {"food_models": {"only_foods": ["broccoli", "jello"]},
           "shared": {"sim_hold_time": 0.5, "sim_trials": 1},
           "templates": {"min_points": 34},   # broccoli (35 points) and riceandbeans (34) only: a small grid
           "online_pool": {"training_renders": 3},

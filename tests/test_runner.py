@@ -132,7 +132,7 @@ def test_chunked_tasks_give_the_same_bytes_as_one_trial_per_task(synth_raw, tmp_
     assert {s["stage"]: s["tasks"] for s in one["stages"]}["smooth"] == 30
     hashes = artifact_hashes(tmp_path / "one" / "data")
     assert "schema_points.parquet" in hashes and "exclusions/exclude.parquet" in hashes
-    assert sum(s["excluded"]["trials"] for s in one["stages"] if s.get("ran")) > 0  # exclusion rows are merged too
+    assert sum(s["excluded"]["keys"].get("trial_id", 0) for s in one["stages"] if s.get("ran")) > 0  # exclusion rows are merged too
     assert artifact_hashes(tmp_path / "four" / "data") == hashes
     assert artifact_hashes(tmp_path / "four2" / "data") == hashes
 
@@ -227,10 +227,10 @@ def test_exclusion_rows_carry_their_key_and_kind_and_only_trials_count_as_exclud
     import pandas as pd
 
     from pipeline.runner import keyed_exclusions
-    from pipeline.stage import EXCLUSION_COLUMNS, Stage
+    from pipeline.stage import Stage, exclusion_columns
     by_plan, by_trial, whole = (Stage.from_module(f"stages.{m}") for m in ("rollouts", "exclude", "food_models"))
     rows = keyed_exclusions(pd.DataFrame([{"key": "rice|A0", "rule": "simulation", "value": float("nan")}]), by_plan)
-    assert list(rows.columns) == EXCLUSION_COLUMNS
+    assert list(rows.columns) == exclusion_columns()
     assert rows.iloc[0][["trial_id", "key", "key_kind", "stage", "value"]].tolist() == [
         "", "rice|A0", "plan_key", "rollouts", ""]
     rows = keyed_exclusions(pd.DataFrame([{"trial_id": "s1_rice/1", "rule": "x", "value": 1.5}]), by_trial)

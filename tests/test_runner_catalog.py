@@ -39,13 +39,44 @@ def test_runner_names_no_domain_dataset():
 
 def test_run_catalog_supplies_every_source_of_the_graph(tmp_path):
     cat = run_catalog(_cfg(tmp_path))
-    assert set(cat.sources) == graph.SOURCES and cat.imports == {}
-    assert isinstance(cat.dataset("raw"), datasets.RawSource)
+    assert set(cat.sources) == graph.source_names() and cat.imports == {}
+    assert isinstance(cat.dataset("raw"), datasets.DirectorySource)
     assert isinstance(cat.dataset("poses"), datasets.Table) and cat.dataset("poses").path == tmp_path / "data" / "poses.parquet"
     assert cat.files.path("reports/library.html") == tmp_path / "reports" / "library.html"
     assert cat.files.path("library/acquisition_library.yaml") == tmp_path / "data" / "library" / "acquisition_library.yaml"
     with_csv = run_catalog(_cfg(tmp_path, schema_csv=REFERENCE / "action_schema_data.csv"))
     assert isinstance(with_csv.imports["schema_points"], datasets.CsvImport)
+
+
+def test_a_source_declared_by_the_stage_package_is_a_flag_a_keyword_and_a_dataset(tmp_path, monkeypatch):
+    """Adding an external input is one row of the stage package's SOURCES: the CLI option, RunConfig's keyword, the
+    run's catalog and `acqlib init` follow from it, with no edit to pipeline/."""
+    from pipeline import cli
+    extra = {"kind": "csv", "columns": ["a", "b"], "location": "{workspace}/manifests/extra.csv", "init": "copy",
+             "shipped": "conftest:extra_csv_file", "flag": "--extra-list", "metavar": "FILE", "help": "an extra list"}
+    monkeypatch.setattr(stages, "SOURCES", {**stages.SOURCES, "extra_list": extra})
+    shipped = tmp_path / "shipped.csv"
+    shipped.write_text("a,b\n1,2\n")
+    import conftest
+    monkeypatch.setattr(conftest, "extra_csv_file", lambda: shipped, raising=False)
+    assert "extra_list" in graph.source_names()
+    args = cli.build_parser().parse_args(["run", "--extra-list", str(shipped), "--data", str(tmp_path / "d")])
+    assert args.extra_list == str(shipped)
+    cfg = _cfg(tmp_path, extra_list=shipped)
+    assert cfg.extra_list == shipped and cfg.where()["extra_list"] == str(shipped.resolve())
+    cat = run_catalog(cfg)
+    assert isinstance(cat.dataset("extra_list"), datasets.CsvTable)
+    assert cat.dataset("extra_list").load().to_dict("records") == [{"a": "1", "b": "2"}]
+    created = workspace_init(tmp_path / "ws")
+    assert (tmp_path / "ws" / "manifests" / "extra.csv").read_text() == shipped.read_text()
+    assert tmp_path / "ws" / "manifests" / "extra.csv" in created
+    with pytest.raises(ValueError, match="no source 'extra_lsit'; did you mean extra_list"):
+        _cfg(tmp_path, extra_lsit=shipped)
+
+
+def workspace_init(root):
+    from pipeline import workspace
+    return workspace.init(root)
 
 
 class ParquetImport(datasets.Dataset):
@@ -166,7 +197,7 @@ def test_keys_per_task_sets_the_task_size_and_is_checked(probe_stage, tmp_path):
     assert runner._chunks(keys, rollouts) == [[k] for k in keys]
     chunks = runner._chunks(keys, first_frame)
     assert len(chunks) == 33 and max(map(len, chunks)) == 6 and sum(chunks, []) == keys
-    for bad in ('"keys_per_task": 1', '"per_trial": True, "keys_per_task": 0'):
+    for bad in ('"keys_per_task": 1', '"fan_out_by": "trial_id", "keys_per_task": 0'):
         probe_stage(f"""
             STAGE = {{"name": "probe", "inputs": ["x"], "outputs": ["probe_out"], {bad}}}
 

@@ -6,9 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import run_stage
 from stages import coverage, food_models, report_validation, rollouts
 from stages.common import criteria
-from stages.common.sim import executor
+from pipeline.stage import StageError
+from stages.common.sim import executor, foods
 
 
 
@@ -18,12 +20,13 @@ def _params(module, **kw) -> dict:
     return Stage.from_module(module.__name__).full_params(kw)
 
 
-def _rollouts(actions, fm, params, plan=None) -> dict:
-    """The rollouts stage as the runner feeds it: its plan from the rollout_plan stage (every action on every food)."""
+def _rollouts(actions, fm, params, plan=None, each=True) -> dict:
+    """The rollouts stage as the runner feeds it: its plan from the rollout_plan stage (every action on every food),
+    run once per plan key (each=False: one call on the whole plan)."""
     from stages import rollout_plan
     if plan is None:
-        plan = rollout_plan.run({"actions": actions, "food_models": fm}, {})["rollout_plan"]
-    return rollouts.run({"rollout_plan": plan, "actions": actions, "food_models": fm}, params)
+        plan = run_stage(rollout_plan, {"actions": actions, "food_models": fm}, {})["rollout_plan"]
+    return run_stage(rollouts, {"rollout_plan": plan, "actions": actions, "food_models": fm}, params, each=each)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +70,7 @@ def test_coverage_tables(acts):
     rates = {("VS", "jello"): 0.0, ("A8", "jello"): 0.9, ("A0", "jello"): 0.5,
              ("VS", "carrot"): 0.8, ("A8", "carrot"): 0.7, ("A0", "carrot"): 1.0}
     sub = acts[acts["action"].isin(["VS", "A0", "A8"])].reset_index(drop=True)
-    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
+    out = run_stage(coverage, {"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
     cov = out["coverage"].set_index(["action", "food"])
     assert cov.loc[("A8", "jello"), "successes"] == 9
     assert cov.loc[("A8", "jello"), "wilson_low"] == pytest.approx(criteria.wilson([9], [10])[0][0])
@@ -86,7 +89,8 @@ def test_coverage_tables(acts):
     bk = out["coverage_by_k"]
     assert bk["k_rule"].iloc[0] == "largest clusters kept"
     params = _params(coverage, k_min=1)
-    bk = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, params)["coverage_by_k"].set_index("k")
+    bk = run_stage(coverage, {"rollouts": _fake_rollouts(rates), "actions": sub}, params)["coverage_by_k"]
+    bk = bk.set_index("k")
     assert bk.loc[2, "coverage"] and not bk.loc[1, "coverage"] and bk.loc[1, "foods_below_benchmark"] == "jello"
 
 
@@ -96,28 +100,31 @@ def test_a_finding_not_reproduced_says_how_the_rollouts_went(acts):
     mechanisms behind them (pierced, the thresholds that ended a phase, how much of the grasp ran); a paper medoid
     by its action number (A0 is the paper's action 2)."""
     sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
-    out = coverage.run({"rollouts": _fake_rollouts({("VS", "grape"): 1.0, ("A0", "grape"): 0.6}), "actions": sub},
-                       _params(coverage))
+    out = run_stage(coverage, {"rollouts": _fake_rollouts({("VS", "grape"): 1.0, ("A0", "grape"): 0.6}),
+                               "actions": sub}, _params(coverage))
     why = out["validation_findings"].set_index("finding").loc[1, "why_not"]
     assert why == ("foods below 90%: grape (action 2 60%: 4 failed attempt; pierced 6/10; approach ended on its threshold "
                    "10/10; grasp cut short 10/10 (a median 20% of its motion ran))")
 
 def test_food_models_table_and_bad_entry():
     params = food_models.STAGE["params"]
-    fm = food_models.run({}, params)["food_models"]
+    fm = run_stage(food_models, {}, params)["food_models"]
     assert len(fm) == 14 and set(fm["form"]) == {"piece", "layers", "particles"}
-    bad = {"foods": {**params["foods"], "mystery": {"form": "piece", "shape": "box"}}}
-    out = food_models.run({}, bad)
+    only = run_stage(food_models, {}, {"only_foods": ["kiwi", "grape"]})["food_models"]
+    assert sorted(only["food"]) == ["grape", "kiwi"]
+    with pytest.raises(StageError, match="only_foods names mango, not in foods.toml"):
+        run_stage(food_models, {}, {"only_foods": ["kiwi", "mango"]})
+    out = food_models.food_table({**foods.load_foods(), "mystery": {"form": "piece", "shape": "box"}})
     assert "mystery" not in set(out["food_models"]["food"])
     assert out["exclusions"]["key"].tolist() == ["mystery"]
 
 
 def test_small_grid_end_to_end(acts):
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"].isin(["carrot", "banana"])].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS", "A1"])].reset_index(drop=True)
     params = _params(rollouts, sim_trials=2, sim_hold_time=1.0)
-    ro = _rollouts(sub, fm, params)["rollouts"]
+    ro = _rollouts(sub, fm, params, each=False)["rollouts"]   # one call on both foods
     assert len(ro) == 2 * 2 * 2 and list(ro.columns) == rollouts.COLUMNS
     assert set(ro.loc[~ro["success"], "failure"]) <= set(coverage.FAILURES)
     assert (ro.loc[ro["success"], "failure"] == "").all()
@@ -126,10 +133,10 @@ def test_small_grid_end_to_end(acts):
                           for i in range(len(fm))], ignore_index=True)
     pd.testing.assert_frame_equal(per_food.sort_values(["food", "action", "trial"]).reset_index(drop=True),
                                   ro.sort_values(["food", "action", "trial"]).reset_index(drop=True))
-    cov = coverage.run({"rollouts": ro, "actions": sub}, _params(coverage))
+    cov = run_stage(coverage, {"rollouts": ro, "actions": sub}, _params(coverage))
     assert cov["coverage"]["n"].eq(2).all()
-    rep = report_validation.run({**cov, "rollouts": ro, "actions": sub, "food_models": fm},
-                                _params(report_validation, sim_hold_time=1.0))
+    rep = run_stage(report_validation, {**cov, "rollouts": ro, "actions": sub, "food_models": fm},
+                    _params(report_validation, sim_hold_time=1.0))
     page = rep["files"]["reports/validation.html"]
     assert page.startswith(b"<!doctype html>") and page.count(b"data:image/png") >= 4
     # the in-food paragraph: how far the library's grasp moves the fork down, and the plate the fork meets
@@ -140,7 +147,7 @@ def test_small_grid_end_to_end(acts):
 
 
 def test_bad_action_row_is_excluded(acts):
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"] == "kiwi"]
     sub = acts[acts["action"].isin(["TA"])].copy()
     bad = sub.copy()
@@ -148,17 +155,17 @@ def test_bad_action_row_is_excluded(acts):
     bad["Grasp_Duration"] = np.nan
     from stages import rollout_plan
     both = pd.concat([sub, bad])
-    plan = rollout_plan.run({"actions": both, "food_models": fm}, {})
+    plan = run_stage(rollout_plan, {"actions": both, "food_models": fm}, {})
     out = _rollouts(both, fm, _params(rollouts, sim_trials=1, sim_hold_time=0.5), plan["rollout_plan"])
     assert set(out["rollouts"]["action"]) == {"TA"} and "exclusions" not in out   # the plan excluded it, once
     assert plan["exclusions"]["key"].tolist() == ["BAD"] and plan["exclusions"]["key_kind"].tolist() == ["action"]
 
 
 def test_a_food_value_of_the_wrong_kind_is_an_exclusion():
-    params = dict(food_models.STAGE["params"])
-    params["foods"] = {**params["foods"], "kiwi": {**params["foods"]["kiwi"], "parts": "two"}}
-    out = food_models.run({}, params)
-    assert "kiwi" not in set(out["food_models"]["food"]) and len(out["food_models"]) == len(params["foods"]) - 1
+    models = foods.load_foods()
+    models["kiwi"] = {**models["kiwi"], "parts": "two"}
+    out = food_models.food_table(models)
+    assert "kiwi" not in set(out["food_models"]["food"]) and len(out["food_models"]) == len(models) - 1
     assert list(out["exclusions"]["key"]) == ["kiwi"] and "ValueError" in out["exclusions"]["reason"].iloc[0]
 
 
@@ -174,7 +181,7 @@ def test_best_foods_lists_every_food_at_the_best_rate_and_findings_have_nine_row
     rates = {("A0", "banana"): 1.0, ("A0", "carrot"): 1.0, ("A0", "jello"): 0.2, ("VS", "banana"): 0.9,
              ("VS", "carrot"): 0.8, ("VS", "jello"): 0.0}
     sub = acts[acts["action"].isin(["VS", "A0"])].reset_index(drop=True)
-    out = coverage.run({"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
+    out = run_stage(coverage, {"rollouts": _fake_rollouts(rates), "actions": sub}, _params(coverage))
     ca = out["coverage_actions"].set_index("action")
     assert ca.loc["A0", "best_foods"] == "banana,carrot" and ca.loc["A0", "paper_action"] == 2
     assert ca.loc["A0", "n_foods_benchmark"] == 2 and ca.loc["VS", "n_foods_acceptable"] == 2
@@ -186,7 +193,7 @@ def test_best_foods_lists_every_food_at_the_best_rate_and_findings_have_nine_row
 
 
 def test_contact_trace_layout(acts):
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"] == "kiwi"].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS"])].reset_index(drop=True)
     ro = _rollouts(sub, fm, _params(rollouts, sim_trials=1))["rollouts"]
@@ -203,7 +210,7 @@ def test_contact_trace_layout(acts):
 def test_speed_work_leaves_outcomes_alone(acts):
     """The hold ends once the scene is at rest and the free-space part of the approach is skipped: the same
     outcomes and masses as the full simulation, on these rollouts."""
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"].isin(["banana", "kiwi", "jello"])].reset_index(drop=True)
     sub = acts[acts["action"].isin(["VS", "TA", "A6"])].reset_index(drop=True)
     base = _params(rollouts, sim_trials=2)
@@ -217,13 +224,13 @@ def test_speed_work_leaves_outcomes_alone(acts):
 
 def test_rollouts_split_by_plan_key_equal_one_call(acts):
     from stages import rollout_plan
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     fm = fm[fm["food"].isin(["kiwi", "banana"])].reset_index(drop=True)
     sub = acts[acts["action"].isin(["TV", "A3"])].reset_index(drop=True)
-    plan = rollout_plan.run({"actions": sub, "food_models": fm}, {})["rollout_plan"]
+    plan = run_stage(rollout_plan, {"actions": sub, "food_models": fm}, {})["rollout_plan"]
     assert plan["plan_key"].tolist() == ["banana/000", "banana/001", "kiwi/000", "kiwi/001"]
     params = _params(rollouts, sim_trials=1, sim_hold_time=1.0)
-    whole = _rollouts(sub, fm, params)["rollouts"]
+    whole = _rollouts(sub, fm, params, each=False)["rollouts"]
     parts = pd.concat([_rollouts(sub, fm, params, plan.iloc[[i]])["rollouts"] for i in range(len(plan))],
                       ignore_index=True)
     pd.testing.assert_frame_equal(whole, parts)
@@ -275,7 +282,7 @@ def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     against the library's approach angles, a continuous food whose one cluster already makes a success, and the
     leaf's wedge and pierce rules."""
     from stages.common import schema
-    fm = food_models.run({}, food_models.STAGE["params"])["food_models"]
+    fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     page = report_validation._limits(fm, acts, _params(report_validation))
     lib = acts[acts["kind"] != "baseline"]
     xyz = lib[schema.INITIAL_TRANSLATION].to_numpy(float)

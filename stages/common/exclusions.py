@@ -1,4 +1,4 @@
-"""One exclusion row, the same shape from every stage (columns of pipeline.stage.EXCLUSION_COLUMNS; the runner fills
+"""One exclusion row, the same shape from every stage (columns of pipeline.stage.exclusion_columns(); the runner fills
 "stage").
 
 `file` is the path of the offending file on disk (ingest's `trials.file`: the trial's wrenches_poses CSV or its .mcap,
@@ -50,3 +50,23 @@ def image_file(trial, kind: str, stamp) -> str:
     if main.endswith(suffix):
         return f"{main[:-len(suffix)]}/{stamp}_{'rgb.jpg' if kind == 'rgb' else 'depth.png'}"
     return main
+
+
+def summary(rows: pd.DataFrame, load) -> dict | None:
+    """The run's exclusion summary (the engine's "exclusion_summary" hook): every trial found on disk is accepted or
+    excluded. rows: every stage's exclusion rows (at least trial_id, key_kind, rule); load(name, columns) -> an
+    artifact, or None when it does not exist (None here too: before ingest there is nothing to count)."""
+    trials = load("trials", ["trial_id"])
+    if trials is None:
+        return None
+    accepted = set(trials["trial_id"].astype(str))
+    # only trial rows are excluded trials (a food or a plan key is not); tables written before key_kind existed
+    # have none, and count as trial rows
+    rows = rows[rows["key_kind"].fillna("trial_id").isin(["trial_id", ""]) & (rows["trial_id"].astype(str) != "")]
+    rows = rows.drop_duplicates("trial_id")  # a trial's first exclusion is its root cause
+    by_rule = {str(k): int(v) for k, v in rows["rule"].value_counts().items()}
+    total, excluded = len(accepted | set(rows["trial_id"].astype(str))), int(len(rows))
+    top = ", ".join(f"{rule} {n}" for rule, n in list(by_rule.items())[:3])
+    return {"trials": total, "excluded": excluded, "by_rule": by_rule,
+            "line": f"{excluded} of {total} trials excluded{f' ({top})' if top else ''}; "
+                    f"`acqlib show exclusions` for the rows"}

@@ -14,6 +14,9 @@ from importlib import resources
 from pathlib import Path
 
 FILES = ("action_schema_data.csv", "kmedoids_centers_k_11.csv", "kmedoids_by_k.png", "manual_exclusions.csv")
+# What a stage that uses this module may read: its code hash covers them (the manual exclusion list is a source of
+# the run instead, hashed as its input wherever it is).
+DATA_FILES = tuple(f"corl23/{name}" for name in FILES if name != "manual_exclusions.csv")
 
 
 def path(name: str) -> Path:

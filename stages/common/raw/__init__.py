@@ -165,7 +165,12 @@ def input_files(raw_dir) -> list[str]:
     return sorted(set(layout["files"]) | {rel for rel, _ in layout["unrecognised"]})
 
 
-def has_recordings(raw_dir) -> bool:
+# How the engine's messages name what this reader finds, and what a raw folder should hold (pipeline.datasets).
+WHAT = "recordings"
+EXPECTED = "subject{N}_{food}/ folders of the published layout, or *.mcap recordings"
+
+
+def any_found(raw_dir) -> bool:
     """Whether any trial of either layout is on disk (a listing only: no file is opened)."""
     layout = scan(raw_dir)
     return bool(layout["csv"] or layout["mcap"])

@@ -46,6 +46,7 @@ from stages.common.raw import ros2_msgdefs
 from stages.common.raw.csv_layout import encode_png, image_header
 
 TOPICS_FILE = Path(__file__).with_name("topics.toml")
+DATA_FILES = ("topics.toml",)   # read by this module: the code hash of the stages reading recordings covers it
 METADATA_NAME = "acqlib_trial"
 REQUIRED = ("pose", "wrench", "tf_static", "colour", "depth", "camera_info")
 TYPES = {  # role -> accepted schema types (short form)

@@ -9,9 +9,9 @@ contacts: the contact pairs (tine-food, food-plate, food-food, tine-plate) and t
   combination rules give exactly them.  perception: the robot stack's food frame from a top-down depth image.
 force_fit: the arm's compliance fitted to the demonstrations' recorded forces (no outcome used).
 paper: the paper's Experiment 1 findings as checks, and its Cluster IDs for its medoids.
-foods.toml holds the hand-set food models; stages/calibrate.py --write puts factors fitted to the baseline outcomes
-of observed_baselines_corl23.csv in calibration.toml, which food_models applies only when asked
-(outcome_calibration).
+foods.toml holds the hand-set food models; the on-demand calibrate stage (`acqlib run calibrate`) fits factors to the
+baseline outcomes of observed_baselines_corl23.csv into the `calibration` artifact, which food_models applies only
+when asked (outcome_calibration).
 settings: SimParams, the simulator's settings, declared once; they are the pipeline's shared values sim_* and
   robot_* (stages/__init__.py SHARED). The package imports none of its modules at import, so reading settings loads no pybullet.
 """

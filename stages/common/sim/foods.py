@@ -12,30 +12,29 @@ from stages.common.sim._pb import p
 from stages.common.sim import contacts, world
 
 FOODS_TOML = Path(__file__).with_name("foods.toml")
-# Factors fitted to the baselines' robot outcomes (stages/calibrate.py --write) on the hand-set hold strength and
-# pierce force: an option (food_models.outcome_calibration), never the default, so findings stay predictions.
-CALIBRATION_TOML = Path(__file__).with_name("calibration.toml")
+DATA_FILES = ("foods.toml",)   # what this module reads: the code hash of every stage using it covers the file
 COLORS = {"piece": [0.9, 0.6, 0.2, 1], "layers": [0.95, 0.85, 0.6, 1], "particles": [0.97, 0.97, 0.9, 1]}
 
 
-def load_foods(path: Path | str = FOODS_TOML, calibration: Path | str | None = None) -> dict:
-    """The food models: foods.toml (calibration: a calibration.toml whose factors to apply, e.g. CALIBRATION_TOML).
-    A calibrated food carries {"calibration": {"hold": h, "pierce": p, ...}}."""
+def load_foods(path: Path | str = FOODS_TOML) -> dict:
+    """The food models as hand-set in foods.toml: {food: model}."""
     with open(path, "rb") as f:
-        foods = tomllib.load(f)
-    return calibrated(foods, calibration) if calibration is not None else foods
+        return tomllib.load(f)
 
 
-def calibrated(foods: dict, calibration: Path | str) -> dict:
-    """The food models with a calibration file's factors applied (a missing file: unchanged)."""
+def calibrated(foods: dict, calibration) -> dict:
+    """The food models with a calibration table's factors applied (stages/calibrate.py's output: a row per food with
+    hold, pierce and what they were fitted to); a calibrated food carries {"calibration": {"hold", "pierce", ...}}.
+    A food the table does not name is unchanged."""
     foods = dict(foods)
-    if Path(calibration).is_file():
-        with open(calibration, "rb") as f:
-            cal = tomllib.load(f)
-        for name, c in sorted(cal.items()):
-            if name in foods:
-                foods[name] = apply_factors(foods[name], float(c["hold"]), float(c["pierce"]))
-                foods[name]["calibration"] = dict(c)
+    for row in calibration.sort_values("food").to_dict("records"):
+        name = row["food"]
+        if name in foods:
+            foods[name] = apply_factors(foods[name], float(row["hold"]), float(row["pierce"]))
+            foods[name]["calibration"] = {
+                "hold": float(row["hold"]), "pierce": float(row["pierce"]),
+                "observed": f"{row['actions']} {row['aggregate']}: {row['observed_low']:g}-{row['observed_high']:g} "
+                            f"of {row['n']}", "residual": float(f"{row['residual_fitted']:.6g}")}
     return foods
 
 
