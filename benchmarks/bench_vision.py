@@ -45,8 +45,9 @@ from stages import first_frame, ingest, segment_food  # noqa: E402
 
 def call(module, tables, params=None):
     """A stage of this checkout called as the runner calls it (defaults and shared values under params)."""
+    from pipeline import invoke
     from pipeline.stage import Stage
-    return Stage.from_module(module.__name__).call(tables, params)
+    return invoke.call(Stage.from_module(module.__name__), tables, params)
 
 
 def call_params(module, params):

@@ -1,6 +1,6 @@
 """Fan-out of a stage over a key (a trial, a food, a rollout): slicing the input tables by key, calling the stage once
 per key, and joining the per-key results in key order. The runner sends chunks of keys to workers with these; tests
-and benchmarks call a stage per key through Stage.call_each, which uses the same code in-process.
+and benchmarks call a stage per key through invoke.call_each, which uses the same code in-process.
 """
 from __future__ import annotations
 

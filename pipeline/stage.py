@@ -18,7 +18,7 @@ Each module under stages/ that is a pipeline step defines, at module level:
         ...
 
 `run` is a pure function: it never opens a path. It gets its parameters complete (defaults, shared values, overrides:
-call it through Stage.call / call_each, as the runner does). It returns one DataFrame per declared output, and may also
+call it through pipeline.invoke's call / call_each, as the runner does). It returns one DataFrame per declared output, and may also
 return
 - "exclusions": rows with columns exclusion_columns(), one per key it dropped: "key" (or the column named by the
   package's EXCLUSION_KEY) names it, and the runner fills "key_kind" (the stage's fan-out column, or its
@@ -34,21 +34,13 @@ not depend on the scheduler. (Keys travel to the workers in chunks of consecutiv
 """
 from __future__ import annotations
 
-import fnmatch
-import functools
-import hashlib
 import importlib
-import re
-import sys
-import types
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 STAGE_PACKAGE = "stages"   # the package whose modules are the stages (named as a string: pipeline/ imports none)
 # The columns of every exclusion row after the stage package's EXCLUSION_KEY (exclusion_columns)
 EXCLUSION_FIELDS = ["key", "key_kind", "stage", "rule", "file", "value", "threshold", "reason"]
-ALWAYS_VERSIONED = ("numpy", "pandas", "pyarrow")
 
 
 def exclusion_key(package: str = STAGE_PACKAGE) -> str | None:
@@ -93,7 +85,6 @@ DECLARATION_KEYS = {
     "keys_per_task": "most keys one worker task takes (default: the runner's chunk_size); 1 for keys whose cost "
                      "varies a lot, so that no long chunk is left running alone at the end",
     "files": "non-table files it writes (relative paths; glob patterns such as reports/x/*.png)",
-    "columns": "{output: columns} of each output table (what is written when it has no row)",
     "shared": "names of shared parameters (the stage package's SHARED, stages/__init__.py) the stage reads in its params",
     "choices": "{param: allowed values}",
     "ranges": "{param: [low, high]}",
@@ -106,7 +97,6 @@ DECLARATION_KEYS = {
                      "package's EXCLUSION_KEY; a row may name its own key_kind)",
     "on_demand": "true: left out of a run without targets (minutes of work few runs need); `acqlib run NAME` runs it",
 }
-RESULT_KEYS = ("exclusions", "files")
 
 
 def _fail(module: str, what: str) -> None:
@@ -165,6 +155,8 @@ class Stage:
         inputs, outputs = list(spec["inputs"]), list(spec["outputs"])
         if not isinstance(name, str) or not name.isidentifier():
             _fail(module_name, f"STAGE name must be an identifier, got {name!r}")
+        if name != module_name.rpartition(".")[2]:   # the catalog lists stages by module, importing none
+            _fail(module_name, f"STAGE name {name!r} must be the module's name {module_name.rpartition('.')[2]!r}")
         for what, names in (("inputs", inputs), ("outputs", outputs)):
             if not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
                 _fail(module_name, f"STAGE {what} must be distinct names, got {names!r}")
@@ -203,10 +195,10 @@ class Stage:
                                    f"(declared: {', '.join(declared) or 'none'})")
             if s in params:
                 _fail(module_name, f"{s!r} is both a parameter and a shared value; declare it once, in SHARED")
-        columns = {**_legacy_columns(mod, outputs), **dict(spec.get("columns", {}))}
+        columns = _declared_columns(mod, outputs)
         extra = sorted(set(columns) - set(outputs))
         if extra:
-            _fail(module_name, f"STAGE columns names {extra[0]!r}, which is not an output")
+            _fail(module_name, f"OUTPUT_COLUMNS names {extra[0]!r}, which is not an output")
         nonempty = dict(spec.get("nonempty", {}))
         extra = sorted(set(nonempty) - set(outputs))
         if extra:
@@ -222,133 +214,15 @@ class Stage:
                    exclusion_key=spec.get("exclusion_key") or getattr(package, "EXCLUSION_KEY", None),
                    nonempty=nonempty)
 
-    # --- calling a stage on tables (the runner, tests and benchmarks all go through these)
-
-    def check_result(self, result, whole: bool) -> None:
-        """A run() result must be a dict of the declared outputs (all of them for a whole-table stage; a fanned-out
-        stage may return none for a key it excluded), "exclusions" and declared "files"."""
-        if not isinstance(result, dict):
-            raise StageError(self.name, "", f"run() returned {type(result).__name__}, expected a dict of tables")
-        extra = sorted(set(result) - set(self.outputs) - set(RESULT_KEYS))
-        if extra:
-            raise StageError(self.name, "", f"run() returned {extra[0]!r}, which is not a declared output "
-                                            f"(outputs: {', '.join(self.outputs) or 'none'})")
-        missing = [o for o in self.outputs if o not in result]
-        if whole and missing:
-            raise StageError(self.name, "", f"run() returned no table for {missing}")
-        for rel in result.get("files") or {}:
-            if not any(fnmatch.fnmatchcase(rel, pattern) for pattern in self.files):
-                raise StageError(self.name, "", f"run() wrote {rel!r}, which matches no declared file "
-                                                f"({', '.join(self.files) or 'none declared'})")
-
     def full_params(self, params: dict | None = None) -> dict:
         """Its defaults, the shared values' defaults, then `params` on top."""
         return {**self.params, **{s: d["default"] for s, d in self.shared_defaults.items()}, **(params or {})}
 
-    def call(self, tables: dict, params: dict | None = None) -> dict:
-        """run() once on whole tables, with the defaults under `params`; the result checked."""
-        from pipeline import fanout
-        result = fanout.call(self.name, "", lambda: self.func(tables, self.full_params(params)))
-        self.check_result(result, whole=not self.fans_out)
-        return result
 
-    def call_each(self, tables: dict, params: dict | None = None, keys: list | None = None) -> dict:
-        """run() once per fan-out key on that key's rows (as the runner does it), results joined in key order."""
-        from pipeline import fanout
-        if not self.fans_out:
-            return self.call(tables, params)
-        keys = fanout.keys_of(tables, self.fan_out_by, self.fan_out_from) if keys is None else list(keys)
-        [(chunk, part, offsets)] = fanout.chunk_items(tables, self.fan_out_by, [keys])
-        result = fanout.run_chunk((self.module, self.name, self.full_params(params), chunk, part, offsets))
-        self.check_result(result, whole=False)
-        return result
-
-    def code_hash(self, readers=()) -> str:
-        """Hash of the stage's code: its module, every project module it uses (transitively), the data files those
-        modules declare in DATA_FILES (paths relative to the module, e.g. ("foods.toml",)), the modules in `readers`
-        (those its input datasets read through: see datasets.Dataset.code_modules), and the versions of the
-        libraries that decide its numbers. A file nobody declares is not covered: editing it reruns nothing."""
-        names = _project_modules(sys.modules[self.module]) | set(readers)
-        h = hashlib.sha256()
-        data_files = set()
-        for name in sorted(names):
-            mod = sys.modules[name]
-            h.update(name.encode())
-            h.update(_source(mod).encode())
-            folder = Path(mod.__file__).parent
-            data_files.update((folder / rel, f"{name}:{rel}") for rel in getattr(mod, "DATA_FILES", ()))
-        for path, label in sorted(data_files, key=lambda x: x[1]):
-            h.update(label.encode())
-            h.update(path.read_bytes())
-        # Upgrading a library that decides the numbers reruns the stage: every stage writes its tables through
-        # numpy/pandas/pyarrow, and declares the rest (e.g. opencv for the image stages) in STAGE["versions"].
-        from pipeline.provenance import dist_version
-        for dist in sorted({*ALWAYS_VERSIONED, *self.versions}):
-            h.update(f"{dist}=={dist_version(dist)}".encode())
-        return h.hexdigest()
-
-
-def _legacy_columns(mod, outputs: list[str]) -> dict:
-    """Output columns a module declares beside STAGE: OUTPUT_COLUMNS = {output: [...]}, or COLUMNS for one output."""
+def _declared_columns(mod, outputs: list[str]) -> dict:
+    """The columns of each output (what is written when it has no row), declared beside STAGE: OUTPUT_COLUMNS =
+    {output: [...]}, or COLUMNS for a stage with one output."""
     declared = dict(getattr(mod, "OUTPUT_COLUMNS", {}))
     if len(outputs) == 1 and hasattr(mod, "COLUMNS") and outputs[0] not in declared:
         declared[outputs[0]] = list(mod.COLUMNS)
     return declared
-
-
-def _source(module: types.ModuleType) -> str:
-    return Path(module.__file__).read_text()
-
-
-_FROM_IMPORT = re.compile(r"^[ \t]*from[ \t]+([A-Za-z_][\w.]*)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)", re.M)
-_IMPORT = re.compile(r"^[ \t]*import[ \t]+([^\n]*)", re.M)
-
-
-def _names(text: str) -> list[str]:
-    """`a.b as c, d` or `(x,\n y as z,)` -> the imported names (comments and aliases dropped)."""
-    text = re.sub(r"#[^\n]*", "", text).strip().strip("()")
-    return [part.split()[0] for part in text.split(",") if part.split()]
-
-
-@functools.lru_cache(maxsize=None)
-def _import_names(source: str) -> frozenset[str]:
-    """Every module name an import statement in `source` names, at any depth (in functions, blocks, match cases):
-    read from the import lines themselves, which costs a fraction of parsing the module (ast.parse of the ~40
-    modules the stages share was a fifth of a no-op run). Relative imports are not followed, as before. A line in a
-    docstring that reads like an import counts too: it can only add a module to a hash, never drop one."""
-    source = source.replace("\\\n", " ")   # backslash continuations
-    names = set()
-    for m in _FROM_IMPORT.finditer(source):
-        module = m.group(1)
-        names.add(module)
-        names.update(f"{module}.{n}" for n in _names(m.group(2)))   # `from stages.common import schema`
-    for m in _IMPORT.finditer(source):
-        names.update(_names(m.group(1).split(";")[0]))
-    return frozenset(names)
-
-
-def _imported_stage_modules(module: types.ModuleType) -> set[str]:
-    """stages.* modules named by the module's import statements (so imported constants count too)."""
-    names = _import_names(_source(module))
-    # A package (stages.common) is only a namespace here: its attributes are whatever submodules happen to be loaded.
-    return {n for n in names if n.startswith(STAGE_PACKAGE + ".") and n in sys.modules
-            and not hasattr(sys.modules[n], "__path__")}
-
-
-def _project_modules(root: types.ModuleType) -> set[str]:
-    """The module and every stages.* module it imports or refers to, transitively."""
-    seen: set[str] = set()
-    todo = [root.__name__]
-    while todo:
-        name = todo.pop()
-        if name in seen or name not in sys.modules:
-            continue
-        seen.add(name)
-        refs = _imported_stage_modules(sys.modules[name])
-        for value in vars(sys.modules[name]).values():
-            ref = value.__name__ if isinstance(value, types.ModuleType) else getattr(value, "__module__", None)
-            if isinstance(ref, str) and ref.startswith(STAGE_PACKAGE + ".") \
-                    and not hasattr(sys.modules.get(ref), "__path__"):
-                refs.add(ref)
-        todo.extend(refs - seen)
-    return seen

@@ -300,7 +300,7 @@ def play(policy: str, sched, data, p, seed: int):
 
 
 def run(tables, params):
-    p = dict(params)   # complete: defaults and shared values (Stage.call, the runner)
+    p = dict(params)   # complete: defaults and shared values (pipeline.invoke, the runner)
     data, excl = _prepare(tables, p)
     rounds = int(p["max_rounds"])
     trials, stops, weights = [], [], []

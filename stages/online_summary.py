@@ -244,7 +244,7 @@ def _classified(tr: pd.DataFrame, tm: pd.DataFrame, pool: pd.DataFrame) -> pd.Da
 
 
 def run(tables, params):
-    prm = dict(params)   # complete: defaults and shared values (Stage.call, the runner)
+    prm = dict(params)   # complete: defaults and shared values (pipeline.invoke, the runner)
     bench, z = float(prm["benchmark"]), float(prm["wilson_z"])
     tr, stops, pool, acts = tables["online_trials"], tables["online_stops"], tables["online_pool"], tables["actions"]
     tm, vis = tables["online_template_map"], tables["visual_contexts"]

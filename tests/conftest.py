@@ -16,9 +16,10 @@ REFERENCE = Path(str(reference.path("action_schema_data.csv"))).parent   # the p
 def run_stage(module, tables, params=None, each=False):
     """A stage called as the runner calls it (its defaults and shared values under `params`, the result checked);
     each=True runs it once per fan-out key."""
+    from pipeline import invoke
     from pipeline.stage import Stage
     st = Stage.from_module(module.__name__)
-    return st.call_each(tables, params) if each else st.call(tables, params)
+    return invoke.call_each(st, tables, params) if each else invoke.call(st, tables, params)
 
 
 @pytest.fixture(scope="session")

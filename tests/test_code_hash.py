@@ -10,7 +10,7 @@ import textwrap
 import pytest
 
 import stages
-from pipeline import provenance
+from pipeline import codehash, provenance
 from pipeline.stage import Stage
 
 
@@ -34,7 +34,7 @@ def temp_stages(tmp_path, monkeypatch):
 STAGE_SOURCE = """
     from stages.probe_shared import LIMIT
 
-    STAGE = {"name": "probe", "inputs": [], "outputs": [], "params": {}, "versions": ["kneed"]}
+    STAGE = {"name": "probe_stage", "inputs": [], "outputs": [], "params": {}, "versions": ["kneed"]}
 
     def run(tables, params):
         return {"limit": LIMIT}
@@ -42,7 +42,7 @@ STAGE_SOURCE = """
 
 
 def _hash(module="stages.probe_stage"):
-    return Stage.from_module(module).code_hash()
+    return codehash.code_hash(Stage.from_module(module))
 
 
 def test_imported_constant_and_data_file_and_version_change_the_hash(temp_stages, tmp_path, monkeypatch):

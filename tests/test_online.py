@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import run_stage
+from pipeline import invoke
 from pipeline.stage import Stage
 from stages.common import contexts
 
@@ -126,7 +127,7 @@ def test_templates_are_per_food_means_with_rotation_mean():
     from stages import library, reference, templates
     from stages.common.schema import INITIAL_ROTATION, SCHEMA_COLUMNS, from_paper_csv
     sp = from_paper_csv(pd.read_csv(reference.path("action_schema_data.csv")))
-    out = Stage.from_module(templates.__name__).call({"schema_points": sp})
+    out = invoke.call(Stage.from_module(templates.__name__), {"schema_points": sp})
     t = out["template_actions"]
     assert list(t.columns) == library.ACTION_COLUMNS
     assert len(t) == sp["Food"].nunique() == 13 and (t["kind"] == "template").all()

@@ -93,10 +93,10 @@ def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path, use_cache):
 
 
 def test_code_change_is_detected(raw4, tmp_path, monkeypatch):
-    from pipeline.stage import Stage
+    from pipeline import codehash
     make(tmp_path, raw4).run([TARGET])
-    real = Stage.code_hash
-    monkeypatch.setattr(Stage, "code_hash", lambda self, *a: "edited" if self.name == "smooth" else real(self, *a))
+    real = codehash.code_hash
+    monkeypatch.setattr(codehash, "code_hash", lambda st, *a: "edited" if st.name == "smooth" else real(st, *a))
     status = dict(make(tmp_path, raw4).status([TARGET]))
     assert status["ingest"] == [] and status["smooth"] == ["code changed"]
     assert status["segment_time"] == ["upstream smoothed_poses stale (reruns if they change)"]

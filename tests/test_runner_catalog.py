@@ -1,5 +1,5 @@
 """The runner goes through the catalog: every name is a dataset (pipeline/datasets.py), an import stands in for a
-stage's output whatever it is, and a whole-table stage is called and checked by Stage.call."""
+stage's output whatever it is, and a whole-table stage is called and checked by invoke.call."""
 from __future__ import annotations
 
 import ast
@@ -96,7 +96,7 @@ class ParquetImport(datasets.Dataset):
 def test_any_import_stands_in_for_its_stage_and_whole_stages_go_through_stage_call(paper_actions, tmp_path,
                                                                                   monkeypatch):
     """Importing `actions` (not the schema CSV) drops the library stage, plans only what needs no recordings, and
-    the whole-table stages are called through Stage.call."""
+    the whole-table stages are called through invoke.call."""
     src = tmp_path / "elsewhere" / "actions.parquet"
     src.parent.mkdir()
     paper_actions.to_parquet(src)
@@ -108,8 +108,9 @@ def test_any_import_stands_in_for_its_stage_and_whole_stages_go_through_stage_ca
         return cat
     monkeypatch.setattr(runner_mod, "run_catalog", with_import)
     called = []
-    real_call = Stage.call
-    monkeypatch.setattr(Stage, "call", lambda self, *a, **k: called.append(self.name) or real_call(self, *a, **k))
+    from pipeline import invoke
+    real_call = invoke.call
+    monkeypatch.setattr(invoke, "call", lambda st, *a, **k: called.append(st.name) or real_call(st, *a, **k))
     r = Runner(_cfg(tmp_path), log=lambda *a: None)
     assert "library" not in r.by_name and r.bypassed == {"raw", "manual_exclusions", "instance_masks"}
     planned = {s.name for s in r.plan(None)}
@@ -141,25 +142,25 @@ def probe_stage(tmp_path, monkeypatch):
 def test_a_whole_table_result_is_checked_once_by_stage_call(probe_stage, tmp_path):
     probe_stage("""
         import pandas as pd
-        STAGE = {"name": "probe", "inputs": [], "outputs": ["probe_out"], "files": ["reports/probe.html"]}
+        STAGE = {"name": "probe_catalog", "inputs": [], "outputs": ["probe_out"], "files": ["reports/probe.html"]}
 
         def run(tables, params):
             return {"probe_out": pd.DataFrame({"x": [1]}), "surprise": pd.DataFrame(), "files": {"reports/probe.html": b"p"}}
     """)
     with pytest.raises(StageError, match="'surprise', which is not a declared output") as err:
-        Runner(_cfg(tmp_path), log=lambda *a: None).run(["probe"])
+        Runner(_cfg(tmp_path), log=lambda *a: None).run(["probe_catalog"])
     manifest = json.loads(Path(err.value.manifest).read_text())
-    assert manifest["status"] == "failed" and manifest["failed"]["stage"] == "probe"
+    assert manifest["status"] == "failed" and manifest["failed"]["stage"] == "probe_catalog"
     assert not (tmp_path / "data" / "probe_out.parquet").exists()
     probe_stage("""
         import pandas as pd
-        STAGE = {"name": "probe", "inputs": [], "outputs": ["probe_out"], "files": ["reports/probe.html"]}
+        STAGE = {"name": "probe_catalog", "inputs": [], "outputs": ["probe_out"], "files": ["reports/probe.html"]}
 
         def run(tables, params):
             return {"probe_out": pd.DataFrame({"x": [1]}), "files": {"reports/probe.html": b"p"}}
     """)
-    manifest = Runner(_cfg(tmp_path), log=lambda *a: None).run(["probe"])
-    assert manifest["executed"] == ["probe"]
+    manifest = Runner(_cfg(tmp_path), log=lambda *a: None).run(["probe_catalog"])
+    assert manifest["executed"] == ["probe_catalog"]
     assert (tmp_path / "reports" / "probe.html").read_bytes() == b"p"  # routed by the catalog's files
 
 
@@ -199,10 +200,23 @@ def test_keys_per_task_sets_the_task_size_and_is_checked(probe_stage, tmp_path):
     assert len(chunks) == 33 and max(map(len, chunks)) == 6 and sum(chunks, []) == keys
     for bad in ('"keys_per_task": 1', '"fan_out_by": "trial_id", "keys_per_task": 0'):
         probe_stage(f"""
-            STAGE = {{"name": "probe", "inputs": ["x"], "outputs": ["probe_out"], {bad}}}
+            STAGE = {{"name": "probe_catalog", "inputs": ["x"], "outputs": ["probe_out"], {bad}}}
 
             def run(tables, params):
                 return {{}}
         """)
         with pytest.raises(StageDeclarationError, match="keys_per_task must be a positive int"):
             Stage.from_module("stages.probe_catalog")
+
+
+def test_a_stage_is_named_as_its_module(probe_stage):
+    """The catalog lists stages by module name without importing them, so a STAGE name that is not the module's is a
+    declaration error naming both."""
+    probe_stage("""
+        STAGE = {"name": "probe", "inputs": [], "outputs": ["probe_out"]}
+
+        def run(tables, params):
+            return {}
+    """)
+    with pytest.raises(StageDeclarationError, match="STAGE name 'probe' must be the module's name 'probe_catalog'"):
+        Stage.from_module("stages.probe_catalog")
