@@ -1,14 +1,14 @@
 """Stage rollout_plan: which (food, action) pairs the rollouts stage simulates, one row each.
 
 It is the key the rollouts stage fans out over (one call per pair, `trials` rollouts each), so progress moves per pair,
-not per food, and the work spreads evenly over the workers. plan_key = "<food>/<action position, 3 digits>" sorts as
-food, then the actions table's order. Actions lacking a column the simulator needs are excluded here, once.
+not per food, and the work spreads evenly over the workers (stages/common/sim/grid.py; template_plan is the same for
+the templates). Actions lacking a column the simulator needs are excluded here, once.
 """
 from __future__ import annotations
 
 import pandas as pd
 
-from stages.common.sim import executor
+from stages.common.sim import grid
 
 STAGE = {
     "name": "rollout_plan",
@@ -16,14 +16,12 @@ STAGE = {
     "outputs": ["rollout_plan"],
     "params": {},
 }
-COLUMNS = ["plan_key", "food", "action", "action_order"]
+COLUMNS = grid.PLAN_COLUMNS
 
 
 def run(tables, params):
-    good, excl = executor.valid_actions(tables["actions"])
-    rows = [{"plan_key": f"{food}/{i:03d}", "food": food, "action": a["action"], "action_order": i}
-            for food in sorted(tables["food_models"]["food"]) for i, a in enumerate(good)]
-    out = {"rollout_plan": pd.DataFrame(rows, columns=COLUMNS)}
+    plan, excl = grid.plan(tables["actions"], tables["food_models"])
+    out = {"rollout_plan": plan}
     if excl:
         out["exclusions"] = pd.DataFrame(excl)
     return out

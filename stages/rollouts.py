@@ -17,7 +17,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from stages.common.sim import executor
+from stages.common.sim import executor, grid
 from stages.common.sim.settings import SIM_SHARED
 
 STAGE = {
@@ -46,20 +46,9 @@ COLUMNS = (["action", "kind", "food", "trial", "seed", "success", "failure", "ma
 def run(tables, params):
     prm = executor.params_from(params)
     acts, _ = executor.valid_actions(tables["actions"])   # rollout_plan excluded the others, once
-    by_name = {a["action"]: a for a in acts}
     kinds = {a["action"]: a.get("kind", "") for a in acts}
     models = {fm["food"]: json.loads(fm["params_json"]) for fm in tables["food_models"].to_dict("records")}
-    plan = tables["rollout_plan"].sort_values("plan_key")
-    rows, excl = [], []
-    for key, food, action in plan[["plan_key", "food", "action"]].itertuples(index=False):
-        if food not in models or action not in by_name:
-            continue
-        try:
-            rows += executor.run_food(food, models[food], [by_name[action]], int(params["sim_trials"]),
-                                      int(params["sim_seed"]), prm)
-        except Exception as e:  # a broken food model must not stop the grid
-            excl.append({"key": key, "rule": "simulation", "file": "", "value": np.nan,
-                         "threshold": np.nan, "reason": f"{food}, {action}: {type(e).__name__}: {e}"})
+    rows, excl = grid.run_pairs(tables["rollout_plan"], acts, models, params, prm)
     df = pd.DataFrame(rows)
     if len(df):
         df["kind"] = df["action"].map(kinds)
