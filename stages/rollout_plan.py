@@ -6,8 +6,6 @@ the templates). Actions lacking a column the simulator needs are excluded here, 
 """
 from __future__ import annotations
 
-import pandas as pd
-
 from stages.common.sim import grid
 
 STAGE = {
@@ -20,8 +18,4 @@ COLUMNS = grid.PLAN_COLUMNS
 
 
 def run(tables, params):
-    plan, excl = grid.plan(tables["actions"], tables["food_models"])
-    out = {"rollout_plan": plan}
-    if excl:
-        out["exclusions"] = pd.DataFrame(excl)
-    return out
+    return grid.plan(tables["actions"], tables["food_models"], "rollout_plan")

@@ -6,8 +6,6 @@ needs are excluded here, once.
 """
 from __future__ import annotations
 
-import pandas as pd
-
 from stages.common.sim import grid
 
 STAGE = {
@@ -20,8 +18,4 @@ COLUMNS = grid.PLAN_COLUMNS
 
 
 def run(tables, params):
-    plan, excl = grid.plan(tables["template_actions"], tables["food_models"])
-    out = {"template_plan": plan}
-    if excl:
-        out["exclusions"] = pd.DataFrame(excl)
-    return out
+    return grid.plan(tables["template_actions"], tables["food_models"], "template_plan")

@@ -14,12 +14,13 @@ from stages.common.sim import executor
 PLAN_COLUMNS = ["plan_key", "food", "action", "action_order"]
 
 
-def plan(actions: pd.DataFrame, food_models: pd.DataFrame) -> tuple[pd.DataFrame, list[dict]]:
-    """(the plan: every simulable action on every food, exclusion rows of the actions the simulator cannot run)."""
+def plan(actions: pd.DataFrame, food_models: pd.DataFrame, name: str) -> dict:
+    """A plan stage's result: {name: every simulable action on every food, "exclusions": the actions the simulator
+    cannot run, if any}."""
     good, excl = executor.valid_actions(actions)
     rows = [{"plan_key": f"{food}/{i:03d}", "food": food, "action": a["action"], "action_order": i}
             for food in sorted(food_models["food"]) for i, a in enumerate(good)]
-    return pd.DataFrame(rows, columns=PLAN_COLUMNS), excl
+    return {name: pd.DataFrame(rows, columns=PLAN_COLUMNS), **({"exclusions": pd.DataFrame(excl)} if excl else {})}
 
 
 def run_pairs(plan_rows: pd.DataFrame, actions: list[dict], models: dict, params: dict, prm
