@@ -210,7 +210,7 @@ def cmd_dag(args) -> int:
     for st in stages:
         kind = f"per {st.fan_out_by}" if st.fans_out else "whole tables"
         print(f"{st.name}  [{kind}{'; on demand: acqlib run ' + st.name if st.on_demand else ''}]")
-        print(f"    in:  {', '.join(st.inputs) or '-'}")
+        print(f"    in:  {', '.join(i + (' (optional)' if i in st.optional_inputs else '') for i in st.inputs) or '-'}")
         print(f"    out: {', '.join(st.outputs) or '-'}{' + files' if st.files else ''}")
         for name in st.params:
             print(f"    {name} = {_value(values[st.name][name])}  {docs.get((st.name, name), '')}".rstrip())

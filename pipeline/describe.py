@@ -131,8 +131,9 @@ def dot(stages) -> str:
     for st in stages:
         extra = ", style=dashed" if st.on_demand else ""
         lines.append(f"  {q('s:' + st.name)} [label={q(st.name)}, shape=box{extra}];")
-        for i in st.inputs:
-            lines.append(f"  {q('a:' + i)} -> {q('s:' + st.name)};")
+        for i in st.inputs:   # an optional input (read when it exists, never built for the reader): dashed
+            extra = " [style=dashed]" if i in st.optional_inputs else ""
+            lines.append(f"  {q('a:' + i)} -> {q('s:' + st.name)}{extra};")
         for o in st.outputs:
             lines.append(f"  {q('s:' + st.name)} -> {q('a:' + o)};")
     lines.append("}")

@@ -292,8 +292,10 @@ def test_init_dag_and_messages_outside_a_workspace(tmp_path):
     names = re.findall(r"^  (\w+) = ", shared, re.M)
     assert len(names) == len(set(names)) and "kmedoids_method" in names
     assert re.search(r"^    k = None  None = the elbow's chosen k$", dag.stdout, re.M)
+    assert "    in:  calibration (optional)\n" in dag.stdout   # food_models reads it when calibrate ran
     dot = acqlib("dag", "--dot", cwd=tmp_path / "ws")
     assert dot.stdout.startswith("digraph acqlib {") and '"s:cluster" -> "a:medoids";' in dot.stdout
+    assert '"a:calibration" -> "s:food_models" [style=dashed];' in dot.stdout
     outside = tmp_path / "elsewhere"
     outside.mkdir()
     for cmd in (["list"], ["show", "trials"]):
