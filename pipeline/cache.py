@@ -20,7 +20,7 @@ import pickle
 import shutil
 from pathlib import Path
 
-from pipeline import store
+from pipeline import fs, store
 
 CACHE_DIR = ".acqlib-cache"
 DEFAULT_MAX_BYTES = 2 * 1024 ** 3
@@ -39,7 +39,7 @@ def task_key(stage_key: str, keys: list) -> str:
 
 class RunCache:
     def __init__(self, data_root: Path, max_bytes: int = DEFAULT_MAX_BYTES):
-        self.root = Path(data_root) / CACHE_DIR
+        self.root = fs.path(data_root) / CACHE_DIR
         self.max_bytes = int(max_bytes)
 
     # --- stage runs
@@ -59,7 +59,8 @@ class RunCache:
             return None
         if not all(self._object(d).is_file() for d in entry.get("objects", {}).values()):
             return None
-        os.utime(path)   # least recently used goes first
+        if not fs.is_remote(path):
+            os.utime(path)   # least recently used goes first (an object store: by when it was written)
         return entry
 
     def put(self, k: str, entry: dict, paths: dict[str, tuple[Path, str]]) -> bool:
@@ -70,7 +71,7 @@ class RunCache:
             target = self._object(digest)
             if not target.is_file():
                 try:
-                    data = Path(path).read_bytes()
+                    data = fs.path(path).read_bytes()
                 except OSError:
                     return False
                 if store.sha256(data) != digest:
@@ -105,7 +106,7 @@ class RunCache:
 
     def tasks_done(self, stage_key: str) -> None:
         """Drop a stage run's task results once the whole run is kept."""
-        shutil.rmtree(self._tasks(stage_key), ignore_errors=True)
+        _rmtree(self._tasks(stage_key))
 
     # --- size
 
@@ -122,7 +123,7 @@ class RunCache:
         limit = self.max_bytes if max_bytes is None else int(max_bytes)
         before = self.usage()["bytes"]
         runs_dir = self.root / "runs"
-        entries = sorted(runs_dir.glob("*.json"), key=lambda p: p.stat().st_mtime_ns) if runs_dir.is_dir() else []
+        entries = sorted(runs_dir.glob("*.json"), key=_mtime) if runs_dir.is_dir() else []
         named = {}
         for p in entries:
             try:
@@ -137,7 +138,7 @@ class RunCache:
         tasks_dir = self.root / "tasks"
         task_bytes = sum(p.stat().st_size for p in tasks_dir.rglob("*") if p.is_file()) if tasks_dir.is_dir() else 0
         if limit <= 0 and tasks_dir.is_dir():
-            shutil.rmtree(tasks_dir, ignore_errors=True)
+            _rmtree(tasks_dir)
             task_bytes = 0
 
         def total(live):
@@ -156,3 +157,18 @@ class RunCache:
                 self._object(digest).unlink(missing_ok=True)
         after = self.usage()["bytes"]
         return {"removed_runs": removed, "freed_bytes": before - after, "bytes": after}
+
+
+def _mtime(p) -> float:
+    st = p.stat()
+    return getattr(st, "st_mtime_ns", None) or st.st_mtime
+
+
+def _rmtree(p) -> None:
+    if fs.is_remote(p):
+        try:
+            p.fs.rm(p.path, recursive=True)
+        except (FileNotFoundError, OSError):
+            pass
+        return
+    shutil.rmtree(p, ignore_errors=True)

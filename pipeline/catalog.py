@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline import datasets, store, workspace
+from pipeline import datasets, fs, store, workspace
 
 
 class Catalog:
@@ -31,10 +31,10 @@ class Catalog:
 
     def __init__(self, data: Path, reports: Path | None = None, sources: dict | None = None,
                  imports: dict | None = None):
-        self.data = Path(data)
+        self.data = fs.path(data)
         self.sources = dict(sources or {})
         self.imports = dict(imports or {})
-        self.files = datasets.Files({"": self.data, **({"reports/": Path(reports)} if reports else {})})
+        self.files = datasets.Files({"": self.data, **({"reports/": fs.path(reports)} if reports else {})})
         self.written: dict = {}   # the tables saved through this catalog (datasets.Table: loaded without a re-read)
 
     def dataset(self, name: str):
@@ -68,8 +68,8 @@ class Catalog:
 
     def tables(self) -> list[str]:
         """Names of the Parquet tables that exist, plus "exclusions" when a stage has written exclusion rows."""
-        names = sorted(p.stem for p in self.data.glob("*.parquet"))
-        if any((self.data / "exclusions").glob("*.parquet")):
+        names = sorted(p.stem for p in fs.fresh(self.data).glob("*.parquet"))
+        if any(fs.fresh(self.data / "exclusions").glob("*.parquet")):
             names.append("exclusions")
         return sorted(names)
 
@@ -80,9 +80,9 @@ class CatalogError(FileNotFoundError):
 
 def root_dir(root=None) -> Path:
     if root:
-        return Path(root)
+        return fs.path(root)   # a local path or an fsspec URL (s3://bucket/prefix: credentials as s3fs reads them)
     if os.environ.get("ACQLIB_DATA"):
-        return Path(os.environ["ACQLIB_DATA"])
+        return fs.path(os.environ["ACQLIB_DATA"])
     ws = workspace.find()
     if ws is None:
         raise CatalogError(f"{Path.cwd()} is not inside an acqlib workspace (no {workspace.MARKER} here or above), "
@@ -92,8 +92,8 @@ def root_dir(root=None) -> Path:
 
 def _existing_root(root) -> Path:
     r = root_dir(root)
-    if not r.is_dir():
-        raise CatalogError(f"artifact root {r.resolve()} does not exist; run `acqlib run` or pass root=")
+    if not fs.fresh(r).is_dir():
+        raise CatalogError(f"artifact root {fs.resolve(r)} does not exist; run `acqlib run` or pass root=")
     return r
 
 
@@ -101,7 +101,7 @@ def list(root=None) -> list[str]:  # noqa: A001 - the name users asked for
     r = _existing_root(root)
     names = Catalog(r).tables()
     if not names:
-        raise CatalogError(f"no artifacts under {r.resolve()}; run `acqlib run` there first")
+        raise CatalogError(f"no artifacts under {fs.resolve(r)}; run `acqlib run` there first")
     return names
 
 
@@ -114,9 +114,9 @@ def load(name: str, root=None) -> pd.DataFrame:
     cat = Catalog(r)
     ds = cat.dataset(name)  # "exclusions": only the stages in the graph, so rows an older version left never count
     if name == "exclusions" and not ds.exists():
-        raise CatalogError(f"no exclusion tables under {(r / 'exclusions').resolve()}; run `acqlib run` first")
+        raise CatalogError(f"no exclusion tables under {fs.resolve(r / 'exclusions')}; run `acqlib run` first")
     if not ds.exists():
         available = ", ".join(n for n in cat.tables() if n != "exclusions") or "none"
-        raise CatalogError(f"no artifact {name!r} under {r.resolve()} (available: {available}); "
+        raise CatalogError(f"no artifact {name!r} under {fs.resolve(r)} (available: {available}); "
                            f"run `acqlib run {name}`")
     return ds.load()

@@ -11,7 +11,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from pipeline import graph, sources, workspace
+from pipeline import fs, graph, sources, workspace
 from pipeline.catalog import CatalogError
 from pipeline.datasets import DatasetError
 from pipeline.runner import RunConfig, Runner, UsageError, parse_override
@@ -27,7 +27,7 @@ def _version() -> str:
 
 
 def _path(text):
-    return Path(text) if text else None
+    return fs.path(text) if text else None   # a local path or an fsspec URL (s3://bucket/prefix)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -81,7 +81,7 @@ def _fill_empty_sources(runner: Runner, args) -> None:
     read = {i for s in runner.plan(args.targets) for i in s.inputs}
     for name in sorted(read & set(runner.catalog.sources)):
         if name not in runner.cfg.given and runner.cfg.sources.get(name) is not None:
-            sources.fill_empty(name, Path(runner.cfg.sources[name]), progress=_progress)
+            sources.fill_empty(name, fs.path(runner.cfg.sources[name]), progress=_progress)
 
 
 def cmd_run(args) -> int:
@@ -231,7 +231,7 @@ def _inside_or_explicit(args) -> bool:
 
 def _root(args) -> Path | None:
     if args.data:
-        return Path(args.data)
+        return fs.path(args.data)
     if args.workspace:
         return Path(args.workspace) / "data"
     ws = workspace.find()

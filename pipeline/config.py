@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline import provenance, sources, workspace
+from pipeline import fs, provenance, sources, workspace
 from pipeline.catalog import Catalog
 from pipeline.stage import Stage
 
@@ -42,9 +42,9 @@ class RunConfig:
             self.workspace = workspace.find()
         ws_data = Path(self.workspace).resolve() / "data" if self.workspace is not None else None
         # In a workspace, another data root keeps its own reports and manifests (outside one, every path is explicit)
-        if self.data is not None and ws_data is not None and Path(self.data).resolve() != ws_data:
-            self.reports = self.reports or Path(self.data) / "reports"
-            self.manifests = self.manifests or Path(self.data) / "manifests" / "runs"
+        if self.data is not None and ws_data is not None and fs.resolve(self.data) != ws_data:
+            self.reports = self.reports or fs.path(self.data) / "reports"
+            self.manifests = self.manifests or fs.path(self.data) / "manifests" / "runs"
         if None in (self.data, self.reports, self.manifests):
             root = workspace.require(self.workspace, "acqlib") if self.workspace is None else Path(self.workspace)
             if not (root / workspace.MARKER).is_file():
@@ -56,8 +56,8 @@ class RunConfig:
             self.manifests = self.manifests or root / "manifests" / "runs"
         elif self.workspace is None:
             self.workspace = workspace.find()
-        self.data = Path(self.data)
-        self.reports, self.manifests = Path(self.reports), Path(self.manifests)
+        self.data = fs.path(self.data)   # a local path, or a URL (pipeline/fs.py)
+        self.reports, self.manifests = fs.path(self.reports), fs.path(self.manifests)
         ws = Path(self.workspace) if self.workspace is not None else None
         self.sources = {name: sources.location(name, self.given, self.data, ws) for name in sources.declarations()}
         if self.settings is None:
@@ -71,8 +71,8 @@ class RunConfig:
 
     def where(self) -> dict:
         """The artifact root and every source's location, as a manifest records them."""
-        return {"data": str(self.data.resolve()),
-                **{n: str(Path(p).resolve()) for n, p in self.sources.items() if p is not None}}
+        return {"data": str(fs.resolve(self.data)),
+                **{n: str(fs.resolve(p)) for n, p in self.sources.items() if p is not None}}
 
 
 def run_catalog(cfg: RunConfig) -> Catalog:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline import store
+from pipeline import fs, store
 
 
 class DatasetError(Exception):
@@ -44,6 +44,13 @@ def _cache(cache):
 
 def walk(root: Path):
     """Every non-hidden regular file under root, following symlinked folders (each real folder once)."""
+    if fs.is_remote(fs.path(root)):
+        root = fs.path(root)
+        for folder, entries in sorted(fs.listing(root).items()):
+            if not any(b.startswith(".") for b in folder.split("/") if b):
+                yield from (root / folder / n if folder else root / n for n, is_dir, _ in entries
+                            if not is_dir and not n.startswith("."))
+        return
     seen = set()
     for folder, dirs, names in os.walk(root, followlinks=True):
         real = os.path.realpath(folder)
@@ -60,13 +67,13 @@ def walk(root: Path):
 def tree_hash(root: Path, cache=None, files: list[str] | None = None) -> str:
     """Hash of the relative paths and contents of `files` under root (default: every non-hidden file below it,
     symlinked folders followed). A listed path that is missing or not a regular file hashes as what it is."""
-    cache = _cache(cache)
+    cache, root = _cache(cache), fs.path(root)
     h = hashlib.sha256()
     if files is None:
         files = sorted(str(p.relative_to(root)) for p in walk(root))
     for rel in files:
         h.update(rel.encode())
-        h.update((cache(Path(root) / rel) or "missing").encode())
+        h.update((cache.identity(root / rel) or "missing").encode())
     return h.hexdigest()
 
 
@@ -97,7 +104,7 @@ class Table(Dataset):
     so both give the same DataFrame, dtypes included (tests/test_catalog.py checks it)."""
 
     def __init__(self, path: Path, written: dict | None = None):
-        self.path = Path(path)
+        self.path = fs.path(path)
         self.written = written
 
     def __repr__(self) -> str:
@@ -153,7 +160,7 @@ class Files(Dataset):
     "reports/": reports}: "reports/library.html" -> reports/library.html, "library/x.yaml" -> data/library/x.yaml)."""
 
     def __init__(self, roots: dict[str, Path]):
-        self.roots = {prefix: Path(root) for prefix, root in roots.items()}
+        self.roots = {prefix: fs.path(root) for prefix, root in roots.items()}
 
     def path(self, rel: str) -> Path:
         prefix = max((p for p in self.roots if rel.startswith(p)), key=len, default=None)
@@ -179,8 +186,9 @@ class Files(Dataset):
         return True
 
     def leftovers(self) -> list[Path]:
-        """Half-written temporary files of an interrupted write (store.write_atomic names them .NAME.*.tmp)."""
-        roots = dict.fromkeys(r for r in self.roots.values() if r.is_dir())
+        """Half-written temporary files of an interrupted write (store.write_atomic names them .NAME.*.tmp); an object
+        store has none (an object is put whole)."""
+        roots = dict.fromkeys(r for r in self.roots.values() if not fs.is_remote(r) and r.is_dir())
         return sorted(dict.fromkeys(p for r in roots for p in r.rglob(".*.tmp")))
 
 
@@ -189,7 +197,7 @@ class FileTable(Dataset):
     without its suffix, `column` = the bytes. No folder (None) is an empty table."""
 
     def __init__(self, root: Path | None, pattern: str = "*", key: str = "key", column: str = "data"):
-        self.root = Path(root) if root else None
+        self.root = fs.path(root) if root else None
         self.pattern, self.key, self.column = pattern, key, column
         self._digest = None
 
@@ -225,7 +233,7 @@ class DirectorySource(Dataset):
     items are called) and EXPECTED (what the folder should hold)."""
 
     def __init__(self, root: Path, reader: str, name: str = "input"):
-        self.root, self.reader_name, self.name = Path(root), reader, name
+        self.root, self.reader_name, self.name = fs.path(root), reader, name
         self._digest = None
 
     def __repr__(self) -> str:
@@ -284,13 +292,13 @@ class CsvTable(Dataset):
     says what to do), never a silent empty table."""
 
     def __init__(self, path: Path, columns: list[str], what: str = "CSV", missing: str = ""):
-        self.path, self.columns, self.what, self.missing = Path(path), list(columns), what, missing
+        self.path, self.columns, self.what, self.missing = fs.path(path), list(columns), what, missing
         self._digest = None
 
     def load(self) -> pd.DataFrame:
         if not self.path.is_file():
             raise DatasetError(f"{self.what} {self.path} not found{'; ' + self.missing if self.missing else ''}")
-        df = pd.read_csv(self.path, comment="#", dtype=str, keep_default_na=False)
+        df = pd.read_csv(fs.pandas(self.path), comment="#", dtype=str, keep_default_na=False)
         lacking = [c for c in self.columns if c not in df.columns]
         if lacking:
             raise DatasetError(f"{self.path} lacks column(s) {', '.join(lacking)} (needs {', '.join(self.columns)})")
@@ -318,7 +326,7 @@ class CsvImport(Dataset):
     observed robot outcomes). `name` labels it in messages and the manifest."""
 
     def __init__(self, path: Path, convert: str, name: str | None = None, comment: str | None = None):
-        self.path, self.convert, self.name, self.comment = Path(path), convert, name or convert, comment
+        self.path, self.convert, self.name, self.comment = fs.path(path), convert, name or convert, comment
         self._table = None   # read once per run: check() before anything runs, load() when it is used
 
     def __repr__(self) -> str:
@@ -333,7 +341,7 @@ class CsvImport(Dataset):
                 raise DatasetError(f"{self.name}: {self.path} not found")
             from pipeline import graph
             try:
-                self._table = graph.resolve(self.convert)(pd.read_csv(self.path, comment=self.comment))
+                self._table = graph.resolve(self.convert)(pd.read_csv(fs.pandas(self.path), comment=self.comment))
             except (ValueError, KeyError, TypeError) as exc:   # the conversion's check of the format
                 raise DatasetError(f"{self.name} {self.path}: {exc}") from None
         return self._table.copy()

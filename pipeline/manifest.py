@@ -6,7 +6,7 @@ import json
 import os
 from datetime import datetime, timezone
 
-from pipeline import provenance, store
+from pipeline import fs, provenance, store
 
 
 def start(cfg, targets: list[str] | None) -> dict:
@@ -31,7 +31,9 @@ def finish(manifest: dict, planned: set[str], failed: bool, completed: bool, sum
 
 def write(folder, manifest: dict):
     """The manifest written atomically as run-<started>-<pid>.json in `folder`; its path (also under "path")."""
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = fs.path(folder)
+    if not fs.is_remote(folder):   # an object store has no folders to make
+        folder.mkdir(parents=True, exist_ok=True)
     started = datetime.fromisoformat(manifest["started"])
     path = folder / f"run-{started.strftime('%Y%m%dT%H%M%S%fZ')}-{os.getpid()}.json"
     store.write_atomic(path, json.dumps(manifest, indent=1, default=str).encode())

@@ -15,7 +15,7 @@ import json
 
 import pandas as pd
 
-from pipeline import cache as run_cache, fanout, graph, manifest, store
+from pipeline import cache as run_cache, fanout, fs, graph, manifest, store
 from pipeline.config import RunConfig, run_catalog, run_info, writes_pages
 from pipeline.execute import Executor
 from pipeline.execution import Execution, keyed_exclusions
@@ -158,7 +158,8 @@ class Runner(Staleness, Execution):
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
         self.preflight(targets)
-        cfg.data.mkdir(parents=True, exist_ok=True)
+        if not fs.is_remote(cfg.data):   # an object store has no folders to make
+            cfg.data.mkdir(parents=True, exist_ok=True)
         with store.run_lock(cfg.data):  # one run at a time per artifact root
             # The lock file is (re)read only now that this run holds the root: a run that waited for another sees
             # what that one built, instead of redoing it from the copy read before waiting.

@@ -21,7 +21,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from pipeline import datasets, graph
+from pipeline import datasets, fs, graph
 
 
 class SourceError(ValueError):
@@ -48,10 +48,10 @@ def location(name: str, given: dict, data: Path, ws: Path | None) -> Path | None
     shipped file, else None (an optional source left out, or an import not asked for)."""
     d = declarations()[name]
     if given.get(name) is not None:
-        return Path(given[name])
+        return fs.path(given[name])
     pattern = d.get("location")
     if pattern and ("{workspace}" not in pattern or ws is not None):
-        return Path(pattern.format(data=data, workspace=ws))
+        return fs.path(pattern.format(data=data, workspace=ws))
     if d.get("shipped"):
         return Path(graph.resolve(d["shipped"])())
     return None
@@ -81,7 +81,7 @@ def add_flags(parser) -> None:
 
 def given(args) -> dict:
     """{source: path} of the options a command line set."""
-    return {name: Path(v) for name in declarations() if (v := getattr(args, name, None))}
+    return {name: fs.path(v) for name in declarations() if (v := getattr(args, name, None))}
 
 
 def init(root: Path, data: Path) -> list[Path]:

@@ -23,6 +23,8 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline import fs
+
 LOCK_NAME = "acqlib.lock.json"
 
 
@@ -41,11 +43,11 @@ def _umask() -> int:
 
 
 def table_path(root: Path, name: str) -> Path:
-    return Path(root) / f"{name}.parquet"
+    return fs.path(root) / f"{name}.parquet"
 
 
 def exclusions_path(root: Path, stage: str) -> Path:
-    return Path(root) / "exclusions" / f"{stage}.parquet"
+    return fs.path(root) / "exclusions" / f"{stage}.parquet"
 
 
 def arrow_table(df: pd.DataFrame) -> pa.Table:
@@ -67,14 +69,19 @@ def sha256(data: bytes) -> str:
 
 def file_hash(path: Path) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with fs.path(path).open("rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
 
 
 def write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary file in the same directory, fsync, then rename: a reader sees the old file or the new one."""
+    """Write to a temporary file in the same directory, fsync, then rename: a reader sees the old file or the new one.
+    An object store has no rename: the object is put whole in one request, which is just as atomic for a reader
+    (pipeline/fs.py), and what it holds counts only once the lock file records its hash."""
+    if fs.is_url(path) or fs.is_remote(path):
+        fs.write_whole(path, data)
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -94,6 +101,15 @@ def write_atomic(path: Path, data: bytes) -> None:
 def write_if_changed(path: Path, data: bytes) -> tuple[str, bool]:
     """Write data unless the file already holds exactly it (keeps mtimes of unchanged artifacts); (hash, written)."""
     digest = sha256(data)
+    if fs.is_url(path) or fs.is_remote(path):
+        # An object whose single-part ETag is the MD5 of these bytes holds them: no download to compare.
+        found = fs.info(path)
+        if found and found.get("type") == "file" and found.get("size") == len(data) and (
+                hashlib.md5(data).hexdigest() == fs.md5_etag(found) if fs.md5_etag(found)
+                else file_hash(path) == digest):
+            return digest, False
+        write_atomic(path, data)
+        return digest, True
     if Path(path).exists() and Path(path).stat().st_size == len(data) and file_hash(path) == digest:
         return digest, False
     write_atomic(path, data)
@@ -101,11 +117,16 @@ def write_if_changed(path: Path, data: bytes) -> tuple[str, bool]:
 
 
 def read_table(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
-    """The table, or those of `columns` it has (a column an older version did not write comes back empty)."""
+    """The table, or those of `columns` it has (a column an older version did not write comes back empty). A URL is
+    read through its fsspec filesystem, only the column chunks asked for."""
+    opts = {}
+    if fs.is_url(path) or fs.is_remote(path):
+        filesystem, path = fs.parts(path)
+        opts = {"filesystem": filesystem}
     if not columns:
-        return pq.read_table(path).to_pandas()
-    have = set(pq.read_schema(path).names)
-    return pq.read_table(path, columns=[c for c in columns if c in have]).to_pandas().reindex(columns=columns)
+        return pq.read_table(path, **opts).to_pandas()
+    have = set(pq.read_schema(path, **opts).names)
+    return pq.read_table(path, columns=[c for c in columns if c in have], **opts).to_pandas().reindex(columns=columns)
 
 
 class Lock(dict):
@@ -117,10 +138,10 @@ class Lock(dict):
 
 
 def _read_lock(p: Path) -> dict:
-    if not p.exists():
-        return {"stages": {}, "files": {}}
     try:
-        lock = json.loads(p.read_text())
+        lock = json.loads(fs.fresh(p).read_bytes())   # read anew (never a cached listing): another run may commit
+    except (FileNotFoundError, NotADirectoryError):
+        return {"stages": {}, "files": {}}
     except (json.JSONDecodeError, UnicodeDecodeError):  # a lock is always written atomically, but never trust it
         return {"stages": {}, "files": {}}
     if not isinstance(lock, dict) or not isinstance(lock.get("stages", {}), dict) \
@@ -132,7 +153,7 @@ def _read_lock(p: Path) -> dict:
 
 
 def load_lock(root: Path) -> Lock:
-    return Lock(_read_lock(Path(root) / LOCK_NAME))
+    return Lock(_read_lock(fs.path(root) / LOCK_NAME))
 
 
 def save_lock(root: Path, lock: dict) -> None:
@@ -140,7 +161,7 @@ def save_lock(root: Path, lock: dict) -> None:
     the lock replace those on disk; every other entry on disk is kept, so a run never forgets what another run
     recorded. (Runs on one root are serialised by run_lock; the merge also covers a process that read the lock
     before another run finished.)"""
-    p = Path(root) / LOCK_NAME
+    p = fs.path(root) / LOCK_NAME
     base = getattr(lock, "base", None)
     disk = _read_lock(p) if base is not None else {"stages": {}, "files": {}}
     merged = {k: v for k, v in disk.items()}
@@ -162,7 +183,10 @@ def save_lock(root: Path, lock: dict) -> None:
 
 def stamp(path: Path) -> dict | None:
     """What says a file is unchanged without reading it (as git's index): size, mtime, ctime, inode, device; None
-    when it does not exist or is not a regular file."""
+    when it does not exist or is not a regular file. An object's stamp is its size and the store's checksum (its
+    mtime where the store keeps none)."""
+    if fs.is_url(path) or fs.is_remote(path):
+        return _object_stamp(fs.info(path))
     try:
         st = Path(path).stat()
     except OSError:
@@ -171,6 +195,15 @@ def stamp(path: Path) -> dict | None:
         return None
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "inode": st.st_ino,
             "device": st.st_dev}
+
+
+def _object_stamp(found: dict | None) -> dict | None:
+    if not found or found.get("type") != "file":
+        return None
+    tag = fs.checksum(found)
+    return {"size": found.get("size"), **({"checksum": tag} if tag else {"mtime": str(found.get("mtime") or
+                                                                                  found.get("LastModified") or
+                                                                                  found.get("created"))})}
 
 
 class HashCache:
@@ -183,6 +216,8 @@ class HashCache:
         self.entries = lock.setdefault("files", {})
 
     def __call__(self, path: Path) -> str | None:
+        if fs.is_url(path) or fs.is_remote(path):
+            return self._object(fs.path(path))
         path = Path(path)
         try:
             st = path.stat()
@@ -200,17 +235,53 @@ class HashCache:
         self.entries[key] = {**stamp, "sha256": digest}
         return digest
 
+    def _object(self, path) -> str | None:
+        """An object in a store: its sha256 remembered by (size, the store's checksum), as a file's by its stat."""
+        found = fs.info(path)
+        if found is None:
+            return None
+        if found.get("type") != "file":
+            return "not-a-regular-file:directory"
+        key, stamp_ = str(path), _object_stamp(found)
+        hit = self.entries.get(key)
+        if hit and all(hit.get(k) == v for k, v in stamp_.items()) and set(hit) == {*stamp_, "sha256"}:
+            return hit["sha256"]
+        digest = file_hash(path)
+        self.entries[key] = {**stamp_, "sha256": digest}
+        return digest
+
+    def identity(self, path) -> str | None:
+        """What tells the content of an input apart, without reading it where the store can say: an object's own
+        checksum and size (exact: a different content has a different checksum, see fs.checksum); a local file's
+        sha256 (remembered by stat). Different stores may name the same bytes differently (a rerun, never a missed
+        change)."""
+        if fs.is_url(path) or fs.is_remote(path):
+            found = fs.info(path)
+            if found is None:
+                return None
+            if found.get("type") != "file":
+                return "not-a-regular-file:directory"
+            tag = fs.checksum(found)
+            return f"{tag}:{found.get('size')}" if tag else self._object(fs.path(path))
+        return self(path)
+
     def remember(self, path: Path, digest: str) -> None:
         """The hash of a file this process has just written from bytes it hashed (write_if_changed's digest), so it
         is not read back to hash it. (Runs on one root are serialised by run_lock, so nobody writes in between.)"""
         found = stamp(path)
         if found is not None:
-            self.entries[str(Path(path).resolve())] = {**found, "sha256": digest}
+            self.entries[str(fs.resolve(path))] = {**found, "sha256": digest}
 
 
 @contextlib.contextmanager
 def run_lock(root: Path):
-    """Hold an exclusive lock on the artifact root for the length of a run; a second run waits for the first."""
+    """Hold an exclusive lock on the artifact root for the length of a run; a second run waits for the first. On an
+    object store the lock is an object created only if absent (a conditional put: S3's If-None-Match), deleted at
+    the end; a run killed meanwhile leaves it, and the next run says which object to delete."""
+    if fs.is_url(root) or fs.is_remote(root):
+        with _object_lock(fs.path(root) / ".acqlib.run.lock"):
+            yield
+        return
     Path(root).mkdir(parents=True, exist_ok=True)
     with open(Path(root) / ".acqlib.run.lock", "a") as f:  # "a": opening must not touch the file
         fcntl.flock(f, fcntl.LOCK_EX)
@@ -218,3 +289,28 @@ def run_lock(root: Path):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def _object_lock(lock, poll: float = 1.0):
+    import os as _os
+    import socket
+    import sys
+    import time
+    said = False
+    while True:
+        try:
+            with lock.fs.open(lock.path, "xb") as f:
+                f.write(json.dumps({"host": socket.gethostname(), "pid": _os.getpid(), "since": time.time()}).encode())
+            break
+        except FileExistsError:
+            if not said:
+                print(f"waiting for the run lock {lock} (another run holds it; if none is running, delete it)",
+                      file=sys.stderr)
+                said = True
+            time.sleep(poll)
+    try:
+        yield
+    finally:
+        lock.fs.rm(lock.path)
+        lock.fs.invalidate_cache(lock.path)

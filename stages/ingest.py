@@ -105,7 +105,17 @@ def _files(info) -> dict:
         return {"series": main, "static": main, "camera": main}
     static = main[: -len("_wrenches_poses.csv")] + "_static_transforms.csv" if main.endswith(
         "_wrenches_poses.csv") else main
-    return {"series": main, "static": static, "camera": str(PurePath(main).parent.parent / "camera_intrinsics.csv")}
+    return {"series": main, "static": static, "camera": _beside(main, 2, "camera_intrinsics.csv")}
+
+
+def _beside(file: str, up: int, name: str) -> str:
+    """`name` in the folder `up` levels above `file`, a path or a URL (PurePath would fold a URL's "//")."""
+    if "://" in file:
+        return f"{file.rsplit('/', up)[0]}/{name}"
+    parent = PurePath(file)
+    for _ in range(up):
+        parent = parent.parent
+    return str(parent / name)
 
 
 def _check_series(t: np.ndarray, name: str):
@@ -291,7 +301,7 @@ def _first_images(img: dict, info, files: dict) -> dict:
             # the image file itself (CSV layout), or the MCAP with the image's topic@log_time in the value
             ref = str(img["ref"][i])
             if info["source"] == "csv":
-                raise _Excluded(str(PurePath(files["camera"]).parent / ref), "unreadable_image",
+                raise _Excluded(_beside(files["camera"], 1, ref), "unreadable_image",
                                 img["error"][i] or "no data")
             raise _Excluded(files["series"], "unreadable_image", f"{ref}: {img['error'][i] or 'no data'}")
         first[kind] = i

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from pipeline import fs
 from stages.common.tables import frame
 
 RAW_TABLES = ["raw_trial", "raw_poses", "raw_wrenches", "raw_static", "raw_camera", "raw_images", "raw_problems"]
@@ -78,7 +79,10 @@ def parse_subject(name: str) -> tuple[int, str] | None:
 
 
 def is_regular(path) -> bool:
-    """A regular file (after following symlinks); never opens it (a FIFO would block)."""
+    """A regular file (after following symlinks); never opens it (a FIFO would block). An object in a store is one
+    (its metadata comes from the folder's listing when it was listed)."""
+    if fs.is_url(path) or fs.is_remote(path):
+        return fs.path(path).is_file()
     try:
         return stat.S_ISREG(os.stat(path).st_mode)
     except OSError:
@@ -87,6 +91,8 @@ def is_regular(path) -> bool:
 
 def not_regular_kind(path) -> str:
     """What a path that is not a regular file is (the value of a not_regular_file problem)."""
+    if fs.is_url(path) or fs.is_remote(path):
+        return "directory, not a regular file" if fs.path(path).is_dir() else "missing or a broken link"
     try:
         mode = os.stat(path).st_mode
     except OSError:
@@ -106,6 +112,30 @@ def _entries(folder: Path) -> list[os.DirEntry]:
         return []
 
 
+class _Entry:
+    """An entry of an object-store listing, as os.DirEntry looks (name, path, is_dir())."""
+
+    def __init__(self, name: str, path: str, is_dir: bool):
+        self.name, self.path, self._dir = name, path, is_dir
+
+    def is_dir(self) -> bool:
+        return self._dir
+
+
+def lister(raw_dir):
+    """entries(rel) -> the sorted non-hidden entries of the folder raw_dir/rel. Local: os.scandir of that folder
+    only. An object store: one recursive listing of raw_dir (keys, not folders; nothing is opened)."""
+    raw_dir = fs.path(raw_dir)
+    if not fs.is_remote(raw_dir):
+        return lambda rel="": _entries(raw_dir / rel if rel else raw_dir)
+    tree = fs.listing(raw_dir)
+
+    def entries(rel=""):
+        return [_Entry(n, str(raw_dir / rel / n if rel else raw_dir / n), d)
+                for n, d, _ in tree.get(rel, []) if not n.startswith(".")]
+    return entries
+
+
 def _is_dir(entry: os.DirEntry) -> bool:
     try:
         return entry.is_dir()  # follows symlinks, as the readers do
@@ -116,9 +146,10 @@ def _is_dir(entry: os.DirEntry) -> bool:
 def scan(raw_dir) -> dict:
     """The layout on disk, without opening any file: {"csv": [source], "mcap": [rel], "unrecognised": [(rel, why)],
     "files": [rel]} - files are every path a reader may open (relative to raw_dir, posix)."""
-    raw_dir = Path(raw_dir)
+    raw_dir = fs.path(raw_dir)
+    ls = lister(raw_dir)
     csv, mcap, unrecognised, files = [], [], [], []
-    top = _entries(raw_dir)
+    top = ls()
     for e in top:
         if e.name == INTRINSICS:
             files.append(e.name)
@@ -134,7 +165,7 @@ def scan(raw_dir) -> dict:
             unrecognised.append((sub.name, "folder named like a subject but not subject{N}_{food} (N an integer)"))
             continue
         trials: dict[str, None] = {}
-        for e in _entries(Path(sub.path)):
+        for e in ls(sub.name):
             rel = f"{sub.name}/{e.name}"
             if TRIAL_DIR.match(e.name) and _is_dir(e):
                 trials[e.name] = None
@@ -153,7 +184,7 @@ def scan(raw_dir) -> dict:
                         "food_raw": food, "trial": int(trial), "source": "csv", "path": rel,
                         "root": str(raw_dir), "file": str(raw_dir / wp)})
             files += [wp, f"{rel}_static_transforms.csv"]
-            files += [f"{rel}/{i.name}" for i in _entries(raw_dir / rel) if IMAGE_FILE.match(i.name)]
+            files += [f"{rel}/{i.name}" for i in ls(rel) if IMAGE_FILE.match(i.name)]
     files += mcap
     return {"csv": csv, "mcap": mcap, "unrecognised": unrecognised, "files": sorted(set(files))}
 
@@ -181,7 +212,7 @@ def dataset_problems(raw_dir) -> list[str]:
     missing (every CSV trial would be excluded for it)."""
     layout = scan(raw_dir)
     if layout["csv"] and INTRINSICS not in layout["files"]:
-        return [f"{Path(raw_dir) / INTRINSICS} is missing: the CSV layout's camera intrinsics, one file for the whole "
+        return [f"{fs.path(raw_dir) / INTRINSICS} is missing: the CSV layout's camera intrinsics, one file for the whole "
                 f"dataset, so all {len(layout['csv'])} CSV trials will be excluded for it (missing_file); put it there"]
     return []
 
@@ -192,11 +223,11 @@ _LOOSE_SUBJECT = re.compile(r"^subject[_\-\s]*0*(\d{1,9})[_\-\s]+(.+)$", re.IGNO
 def explain(raw_dir, limit: int = 10) -> list[str]:
     """Why nothing under raw_dir is a recording: each entry found and the layout rule it fails, at most `limit`
     lines (a listing: no file is opened)."""
-    raw_dir = Path(raw_dir)
+    raw_dir = fs.path(raw_dir)
     layout = scan(raw_dir)
     why = dict(layout["unrecognised"])
     lines = []
-    for e in _entries(raw_dir):
+    for e in lister(raw_dir)():
         name = e.name + ("/" if _is_dir(e) else "")
         if e.name in why:
             hint = ""
@@ -222,7 +253,7 @@ def discover(raw_dir) -> list[dict]:
     """Every trial on disk (and every unrecognised entry), sorted by trial_id then source and path."""
     from stages.common.raw import mcap_layout
     from stages.common.schema import normalise_food
-    raw_dir = Path(raw_dir)
+    raw_dir = fs.path(raw_dir)
     layout = scan(raw_dir)
     found = list(layout["csv"]) + mcap_layout.sources(raw_dir, layout["mcap"])
     # The same trial recorded twice (CSV and MCAP, or two spellings of one folder) is read once: the first in

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pandas as pd
 
+from pipeline import fs
 from stages.common.raw import IMAGE_FILE, TRIAL_FILE, is_regular, not_regular_kind, scan  # noqa: F401
 from stages.common import frames
 
@@ -51,7 +52,7 @@ WRENCH_COLS = ["fx", "fy", "fz", "tx", "ty", "tz"]
 def discover(raw_dir: Path) -> list[dict]:
     """Every trial of the CSV layout (see stages.common.raw.scan): an integer trial folder or per-trial CSV in a
     subject{N}_{food} folder."""
-    return scan(Path(raw_dir))["csv"]
+    return scan(raw_dir)["csv"]
 
 
 class _Problems(list):
@@ -72,7 +73,7 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
         problems.add(path, "empty_file")
         return None
     try:
-        df = pd.read_csv(path, dtype=str, keep_default_na=False, header=None, skipinitialspace=True)
+        df = pd.read_csv(fs.pandas(path), dtype=str, keep_default_na=False, header=None, skipinitialspace=True)
     except Exception as exc:  # pandas raises several types for unparsable text
         problems.add(path, "unparsable_csv", exc)
         return None
@@ -118,7 +119,7 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
     try:
         if not is_regular(path):
             return None
-        with open(path, encoding="utf-8") as f:
+        with path.open(encoding="utf-8") as f:
             first = f.readline()
         if not _plain_header(first.rstrip("\r\n"), header, ncols):
             return None
@@ -127,7 +128,7 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
             na_values = {j: [""] for j in range(ncols) if j not in text_cols}
         else:
             dtype, na_values = float, [""]
-        df = pd.read_csv(path, header=None, skiprows=1, skipinitialspace=True, keep_default_na=False,
+        df = pd.read_csv(fs.pandas(path), header=None, skiprows=1, skipinitialspace=True, keep_default_na=False,
                          na_values=na_values, dtype=dtype)
     except Exception:  # any problem at all: the careful path names it
         return None
@@ -224,7 +225,7 @@ def _camera(path: Path, problems: _Problems) -> pd.DataFrame:
 def _camera_of(path: str, content: bytes) -> tuple[pd.DataFrame, tuple]:
     # content is the cache key only: the same bytes at the same path give the same table and problems.
     problems = _Problems()
-    return _read_camera(Path(path), problems), tuple(problems)
+    return _read_camera(fs.path(path), problems), tuple(problems)
 
 
 def _read_camera(path: Path, problems: _Problems) -> pd.DataFrame:
@@ -340,8 +341,14 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
 
 
 def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
-    root = Path(source["root"])
+    root = fs.path(source["root"])
     sub, trial = source["path"].rsplit("/", 1)
+    if fs.is_remote(root):   # list the trial's folders once: every later exists/stat/size is then served from that
+        for folder in (root, root / sub, root / sub / str(trial)):
+            try:
+                fs.fresh(folder).fs.ls(folder.path, detail=True)
+            except (FileNotFoundError, OSError):
+                pass
     problems = _Problems()
     poses, wrenches = _wrenches_poses(root / sub / f"{trial}_wrenches_poses.csv", problems)
     if poses is None:

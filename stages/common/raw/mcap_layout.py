@@ -42,6 +42,7 @@ from mcap.stream_reader import StreamReader
 from mcap_ros2._dynamic import generate_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
+from pipeline import fs
 from stages.common.raw import ros2_msgdefs
 from stages.common.raw.csv_layout import encode_png, image_header
 
@@ -81,7 +82,7 @@ def topic_map(overrides: dict | None = None) -> dict:
 def _metadata(path: Path) -> dict | None:
     """The acqlib_trial metadata record: via the summary's index, else by scanning records without decompressing."""
     try:
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             reader = make_reader(f)
             try:
                 summary = reader.get_summary()
@@ -122,7 +123,7 @@ def _identity(path: Path, rel: str) -> dict:
 
 def sources(raw_dir, rels: list[str]) -> list[dict]:
     """One source per MCAP file (paths relative to raw_dir, as stages.common.raw.scan lists them)."""
-    raw_dir = Path(raw_dir).resolve()
+    raw_dir = fs.resolve(raw_dir)
     found = []
     for rel in rels:
         path = raw_dir / rel
@@ -417,7 +418,7 @@ def _empty(source: dict) -> dict[str, pd.DataFrame]:
 
 def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     params = params or {}
-    root = Path(source["root"])
+    root = fs.path(source["root"])
     path = root / source["path"]
     file = str(path)
     tp = topic_map(params.get("topics"))
@@ -428,7 +429,7 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     try:
         if not is_regular(path):  # a FIFO would block open() forever
             raise _NotRegular(path)
-        with open(path, "rb") as f:
+        with path.open("rb") as f:
             reader = make_reader(f, validate_crcs=True)   # raises (-> mcap_unreadable) without the MCAP magic
             reader.get_header()
             try:

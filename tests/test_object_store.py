@@ -1,0 +1,205 @@
+"""Recordings and artifacts on object storage (issue 27): a real S3-compatible server (moto's standalone server, as
+s3fs's own tests use) on a free localhost port, reached through s3fs with dummy credentials and AWS_ENDPOINT_URL as
+botocore reads them; fsspec's memory:// filesystem; the local disk. Every artifact must be byte-identical between
+them, at 1 and 2 workers, and a dask cluster whose scheduler and workers share no disk with anything must build
+them from URLs alone."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from conftest import copy_trials
+from objectstore import DUMMY, differences, moto_server, stop, upload
+
+N_TRIALS = 10
+TARGET = "schema_points"
+
+
+@pytest.fixture(scope="module")
+def s3():
+    """The server, its environment set in this process too (s3fs in the driver and in spawned workers reads it)."""
+    with moto_server() as env:
+        old = {k: os.environ.get(k) for k in env}
+        os.environ.update(env)
+        import fsspec
+        fs = fsspec.filesystem("s3", skip_instance_cache=True)
+        fs.mkdir("acqlib-test")
+        try:
+            yield env
+        finally:
+            for k, v in old.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+            fsspec.filesystem("s3").clear_instance_cache()
+
+
+@pytest.fixture(scope="module")
+def raw(synth_raw, tmp_path_factory):
+    out = tmp_path_factory.mktemp("os") / "raw"
+    copy_trials(synth_raw, out, N_TRIALS)
+    return out
+
+
+@pytest.fixture(scope="module")
+def local_run(raw, tmp_path_factory):
+    """The reference: a run on the local disk, in this process (1 worker)."""
+    root = tmp_path_factory.mktemp("local")
+    _run(raw, root / "data", workers=1)
+    return root / "data"
+
+
+def _run(raw, data, workers=1, scheduler=None):
+    from pipeline import fs
+    from pipeline.runner import RunConfig, Runner
+    data = fs.path(str(data))
+    cfg = RunConfig(data=data, reports=data / "reports", manifests=data / "manifests", raw=fs.path(str(raw)),
+                    workers=workers, scheduler=scheduler, use_cache=False)
+    return Runner(cfg, log=lambda *a: None).run([TARGET])
+
+
+def _reader(url_root):
+    from pipeline import fs
+
+    def read(rel):
+        p = fs.fresh(fs.path(f"{url_root}/{rel}"))
+        try:
+            return p.read_bytes()
+        except FileNotFoundError:
+            return None
+    return read
+
+
+def test_memory_roots_match_local_at_1_and_2_workers(raw, local_run):
+    """memory:// for the recordings and the artifacts: in-process at 1 worker, and on a 2-worker dask cluster of
+    threads (a memory filesystem is one process's)."""
+    import fsspec
+    from distributed import Client, LocalCluster
+    mem = fsspec.filesystem("memory")
+    upload(mem, raw, "/it27/raw")
+    _run("memory://it27/raw", "memory://it27/w1", workers=1)
+    assert differences(local_run, _reader("memory://it27/w1"), str(raw), "memory://it27/raw") == []
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster):
+        _run("memory://it27/raw", "memory://it27/w2", scheduler=cluster.scheduler_address)
+    assert differences(local_run, _reader("memory://it27/w2"), str(raw), "memory://it27/raw") == []
+    mem.rm("/it27", recursive=True)
+
+
+def test_s3_roots_match_local_at_1_and_2_workers(s3, raw, local_run, tmp_path):
+    import fsspec
+    fs = fsspec.filesystem("s3")
+    upload(fs, raw, "acqlib-test/w/raw")
+    # the local reference at 2 worker processes too
+    _run(raw, tmp_path / "local2", workers=2)
+    assert differences(local_run, _reader(str(tmp_path / "local2")), str(raw), str(raw)) == []
+    for workers in (1, 2):
+        record = _run("s3://acqlib-test/w/raw", f"s3://acqlib-test/w/data{workers}", workers=workers)
+        assert record["status"] == "ok"
+        assert differences(local_run, _reader(f"s3://acqlib-test/w/data{workers}"), str(raw),
+                           "s3://acqlib-test/w/raw") == []
+    # a second run on the store reads no recording bytes to know nothing changed (ETags and the lock), and does nothing
+    again = _run("s3://acqlib-test/w/raw", "s3://acqlib-test/w/data1")
+    assert again["executed"] == []
+    # an edited recording on the store is seen (a new ETag), and only what depends on it reruns
+    key = "acqlib-test/w/raw/camera_intrinsics.csv"
+    fs.pipe_file(key, fs.cat_file(key) + b"\n")
+    fs.invalidate_cache()
+    assert "ingest" in _run("s3://acqlib-test/w/raw", "s3://acqlib-test/w/data1")["executed"]
+
+
+def test_catalog_loads_from_s3(s3, raw, local_run):
+    import fsspec
+    from pipeline import catalog
+    fs = fsspec.filesystem("s3")
+    fs.put(str(local_run / "trials.parquet"), "acqlib-test/cat/data/trials.parquet")
+    fs.put(str(local_run / "exclusions"), "acqlib-test/cat/data/exclusions", recursive=True)
+    fs.invalidate_cache()
+    import pandas as pd
+    got = catalog.load("trials", "s3://acqlib-test/cat/data")
+    pd.testing.assert_frame_equal(got, catalog.load("trials", local_run))
+    assert "trials" in catalog.list("s3://acqlib-test/cat/data")
+    with pytest.raises(catalog.CatalogError, match="s3://acqlib-test/cat/data"):
+        catalog.load("poses", "s3://acqlib-test/cat/data")
+    with pytest.raises(catalog.CatalogError, match="does not exist"):
+        catalog.load("trials", "s3://acqlib-test/nothing-here")
+
+
+def _start(cmd, cwd, env, log):
+    return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT)
+
+
+def test_cluster_with_no_shared_disk(s3, raw, local_run, tmp_path):
+    """A real `dask scheduler` and two `dask worker` processes, each in its own empty directory, and a driver in a
+    fourth: the recordings and artifacts only on the S3 server, the local copy of the recordings deleted first."""
+    import fsspec
+    fs = fsspec.filesystem("s3")
+    staged = tmp_path / "staged"
+    shutil.copytree(raw, staged)
+    upload(fs, staged, "acqlib-test/c/raw")
+    shutil.rmtree(staged)   # the only copy of these recordings is on the store now
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ACQLIB")}
+    env.update(s3)
+    bindir = Path(sys.executable).parent
+    dask = [str(bindir / "dask")] if (bindir / "dask").exists() else [sys.executable, "-m", "distributed.cli.dask_spec"]
+    dirs = {n: tmp_path / n for n in ("scheduler", "worker1", "worker2", "driver")}
+    for d in dirs.values():
+        d.mkdir()
+    sched_file = tmp_path / "scheduler.json"
+    procs, logs = [], []
+    try:
+        log = open(tmp_path / "scheduler.log", "wb")
+        logs.append(log)
+        procs.append(_start([*dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                             "--scheduler-file", str(sched_file)], dirs["scheduler"], env, log))
+        deadline = time.monotonic() + 60
+        while not sched_file.exists():
+            assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "scheduler.log").read_text()
+            time.sleep(0.2)
+        time.sleep(0.3)
+        address = json.loads(sched_file.read_text())["address"]
+        for name in ("worker1", "worker2"):
+            log = open(tmp_path / f"{name}.log", "wb")
+            logs.append(log)
+            procs.append(_start([*dask, "worker", address, "--nworkers", "1", "--nthreads", "1", "--no-dashboard",
+                                 "--local-directory", str(dirs[name]), "--name", name], dirs[name], env, log))
+        from distributed import Client
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=90)
+        urls = {"--raw": "s3://acqlib-test/c/raw", "--data": "s3://acqlib-test/c/data",
+                "--reports": "s3://acqlib-test/c/reports", "--manifests": "s3://acqlib-test/c/manifests"}
+        cmd = [str(bindir / "acqlib") if (bindir / "acqlib").exists() else "acqlib", "run", TARGET,
+               *[x for kv in urls.items() for x in kv], "--scheduler", address]
+        done = subprocess.run(cmd, cwd=dirs["driver"], env=env, capture_output=True, text=True, timeout=240)
+        assert done.returncode == 0, done.stdout + done.stderr
+        fs.invalidate_cache()
+        assert differences(local_run, _reader("s3://acqlib-test/c/data"), str(raw), "s3://acqlib-test/c/raw") == []
+        # the workers and the driver wrote nothing where they ran (nothing but dask's own scratch space)
+        for name in ("driver",):
+            assert list(dirs[name].iterdir()) == [], name
+        for name in ("worker1", "worker2"):
+            stray = [p for p in dirs[name].rglob("*") if p.is_file() and "dask-scratch-space" not in str(p)
+                     and not p.name.endswith((".lock", ".dirlock"))]
+            assert stray == [], stray
+        # what the run recorded on the store names no secret
+        texts = [fs.cat_file(p).decode() for p in fs.find("acqlib-test/c/manifests")]
+        texts.append(fs.cat_file("acqlib-test/c/data/acqlib.lock.json").decode())
+        assert texts and all(DUMMY["AWS_SECRET_ACCESS_KEY"] not in t and DUMMY["AWS_ACCESS_KEY_ID"] not in t
+                             for t in texts)
+        manifest = json.loads(texts[0])
+        assert manifest["status"] == "ok" and manifest["raw"] == "s3://acqlib-test/c/raw"
+        assert {s["stage"] for s in manifest["stages"] if s.get("ran")} >= {"ingest", "fit_schema"}
+        assert not fs.exists("acqlib-test/c/data/.acqlib.run.lock")   # the run lock was released
+    finally:
+        for p in reversed(procs):
+            stop(p)
+        for log in logs:
+            log.close()
