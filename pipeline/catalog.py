@@ -36,6 +36,7 @@ class Catalog:
         self.imports = dict(imports or {})
         self.files = datasets.Files({"": self.data, **({"reports/": fs.path(reports)} if reports else {})})
         self.written: dict = {}   # the tables saved through this catalog (datasets.Table: loaded without a re-read)
+        self._partitioned: dict = {}   # {name: whether the table is partitioned}, as first found or last written
 
     def dataset(self, name: str):
         """The dataset called `name`: a source; "exclusions", every stage's exclusion rows in graph order; else the
@@ -44,6 +45,18 @@ class Catalog:
             return self.sources[name]
         if name == "exclusions":
             return self.joined_exclusions(self.stage_order())
+        return self.table(name)
+
+    def table(self, name: str, partitioned: bool | None = None):
+        """A stage's output: a PartitionedTable when {name}/_parts.json exists (or partitioned=True: about to be
+        written so), else the single Parquet file (datasets.Table)."""
+        if partitioned is None:
+            partitioned = self._partitioned.get(name)
+        if partitioned is None:
+            partitioned = (store.parts_dir(self.data, name) / store.PARTS_INDEX).exists()
+        self._partitioned[name] = partitioned
+        if partitioned:
+            return datasets.PartitionedTable(store.parts_dir(self.data, name))
         return datasets.Table(store.table_path(self.data, name), self.written)
 
     def stage_order(self) -> list[str]:
@@ -69,6 +82,7 @@ class Catalog:
     def tables(self) -> list[str]:
         """Names of the Parquet tables that exist, plus "exclusions" when a stage has written exclusion rows."""
         names = sorted(p.stem for p in fs.fresh(self.data).glob("*.parquet"))
+        names += [p.parent.name for p in self.data.glob(f"*/{store.PARTS_INDEX}")]
         if any(fs.fresh(self.data / "exclusions").glob("*.parquet")):
             names.append("exclusions")
         return sorted(names)
@@ -109,7 +123,9 @@ def path(name: str, root=None) -> Path:
     return store.table_path(root_dir(root), name)
 
 
-def load(name: str, root=None) -> pd.DataFrame:
+def load(name: str, root=None, partition=None, columns: list[str] | None = None) -> pd.DataFrame:
+    """The artifact as one DataFrame (`columns`: only those). partition=KEY: only the rows of that fan-out key of a
+    partitioned table (a fanned-out stage's output), read from the part that holds it alone."""
     r = _existing_root(root)
     cat = Catalog(r)
     ds = cat.dataset(name)  # "exclusions": only the stages in the graph, so rows an older version left never count
@@ -119,4 +135,8 @@ def load(name: str, root=None) -> pd.DataFrame:
         available = ", ".join(n for n in cat.tables() if n != "exclusions") or "none"
         raise CatalogError(f"no artifact {name!r} under {fs.resolve(r)} (available: {available}); "
                            f"run `acqlib run {name}`")
-    return ds.load()
+    if partition is None:
+        return ds.load(columns) if columns else ds.load()
+    if not isinstance(ds, datasets.PartitionedTable):
+        raise CatalogError(f"{name!r} under {fs.resolve(r)} is not a partitioned table: load it whole")
+    return ds.load(columns, partition=partition)

@@ -125,11 +125,122 @@ class Table(Dataset):
         digest = store.write_if_changed(self.path, store.parquet_bytes(table))[0]
         if self.written is not None:
             self.written[self.path] = (store.stamp(self.path), table)
+        index = self.path.parent / self.path.stem / store.PARTS_INDEX   # the partitioned form it replaces, if any
+        if self.path.parent.name != "exclusions" and index.exists():
+            index.unlink()
         return digest
 
     def hash(self, cache=None) -> str | None:
         """None when the file does not exist."""
         return _cache(cache)(self.path)
+
+
+class PartitionedTable(Dataset):
+    """A table kept as parts, {root}/{name}/: one Parquet file per fan-out task, written by the worker that ran it
+    (store.write_part: named by position and content hash, never overwritten), and the index _parts.json (the parts
+    in key order, each with its sha256, rows and the fan-out keys it holds), written last by the driver: the index
+    is the commit. A part the index does not name (left by an interrupted run) counts for nothing and is removed at
+    the next commit. load() joins the parts in index order into the one DataFrame a single table would give;
+    load(partition=KEY) reads only the parts that hold KEY, and only KEY's rows."""
+
+    def __init__(self, folder: Path, index: dict | None = None):
+        self.folder = fs.path(folder)
+        self.path = self.folder / store.PARTS_INDEX
+        self._given = index   # the index as the driver read it (a task's Parts): not read again
+        self._index = None    # (stamp, index) of the index as last read
+
+    def __repr__(self) -> str:
+        return f"PartitionedTable({self.folder})"
+
+    def exists(self) -> bool:
+        return self.path.exists()
+
+    def index(self) -> dict:
+        if self._given is not None:
+            return self._given
+        stamp_ = store.stamp(self.path)
+        if self._index is None or self._index[0] != stamp_:
+            import json
+            self._index = (stamp_, json.loads(self.path.read_bytes()))
+        return self._index[1]
+
+    @property
+    def key(self) -> str | None:
+        return self.index().get("key")
+
+    def keys(self) -> list:
+        """Every key the table holds, sorted (from the index: no part is read)."""
+        return sorted({k for p in self.index()["parts"] for k in (p.get("keys") or [])})
+
+    def parts_for(self, keys) -> list[dict]:
+        """The index entries of the parts that hold any of `keys` (in index order)."""
+        want = set(keys)
+        return [p for p in self.index()["parts"] if want.intersection(p.get("keys") or [])]
+
+    def arrow(self, columns: list[str] | None = None, keys=None):
+        """The parts (all, or those holding `keys`, only those keys' rows) as one Arrow table. Parts whose column
+        types differ only where one part's column is all null are unified (pyarrow's type promotion)."""
+        import pyarrow as pa
+        import pyarrow.compute as pc
+        parts = self.index()["parts"] if keys is None else self.parts_for(keys)
+        # zero-row parts exist only when the table has no row at all (one part, for the schema)
+        tables = [store.read_arrow(self.folder / p["file"], columns) for p in parts] or \
+            [store.read_arrow(self.folder / self.index()["parts"][0]["file"], columns).slice(0, 0)]
+        if keys is not None and self.key:
+            keep = pa.array(list(keys))
+            tables = [t.filter(pc.is_in(t[self.key], value_set=keep.cast(t.column(self.key).type)))
+                      for t in tables]
+        return pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
+
+    def load(self, columns: list[str] | None = None, partition=None, keys=None) -> pd.DataFrame:
+        """The table as one DataFrame (or only `columns`); partition=KEY: only that key's rows, keys=[...]: those
+        keys' rows, reading only the parts that hold them."""
+        if partition is not None:
+            keys = [partition]
+        df = self.arrow(columns, keys).to_pandas()
+        return df.reindex(columns=columns) if columns else df
+
+    def save(self, df: pd.DataFrame) -> str:
+        """The whole table saved by the driver as one part (an import, or a stage whose every key was excluded)."""
+        return self.commit([store.write_part(self.folder, 0, df, None)], None)
+
+    def commit(self, parts: list[dict], key: str | None) -> str:
+        """Write the index naming these parts (already written), then remove the parts it does not name and the
+        single-file form of the table; the index's hash."""
+        data = store.index_bytes(parts, key)
+        digest = store.write_if_changed(self.path, data)[0]
+        self._index = None
+        self.remove_unnamed({p["file"] for p in parts})
+        single = self.folder.parent / f"{self.folder.name}.parquet"
+        if single.exists():
+            single.unlink()
+        return digest
+
+    def remove_unnamed(self, named: set) -> None:
+        listing = self.folder.iterdir() if self.folder.is_dir() else []
+        for p in [p for p in listing if p.name.startswith("part-") and p.name not in named]:
+            p.unlink()
+
+    def part_paths(self) -> dict:
+        """{path: sha256} of every part the index names."""
+        return {self.folder / p["file"]: p["sha256"] for p in self.index()["parts"]}
+
+    def hash(self, cache=None) -> str | None:
+        """The index's hash (it names every part's sha256), when every part it names is still what it records (each
+        part's hash from the stat cache, read only when its stat changed); None without an index."""
+        cache = _cache(cache)
+        if fs.is_remote(self.folder):   # one listing: the index's and every part's info come from it
+            try:
+                fs.fresh(self.folder).fs.ls(self.folder.path, detail=True)
+            except FileNotFoundError:
+                return None
+        digest = cache(self.path)
+        if digest is None:
+            return None
+        for path, sha in self.part_paths().items():
+            if cache(path) != sha:
+                return f"modified:{digest}"
+        return digest
 
 
 class Exclusions(Dataset):

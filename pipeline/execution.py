@@ -38,14 +38,21 @@ def keyed_exclusions(exc: pd.DataFrame, stage: Stage) -> pd.DataFrame:
 
 
 class Execution:
-    def _load_inputs(self, stage: Stage) -> dict[str, pd.DataFrame]:
-        """Every input's table; an optional input that does not exist is left out."""
+    def _load_inputs(self, stage: Stage, by: str | None = None) -> dict:
+        """Every input's table; an optional input that does not exist is left out. by: the stage's fan-out key; an
+        input partitioned by it is not loaded (its PartitionedTable comes instead: each task reads its own keys)."""
         tables = {}
         for name in stage.inputs:
             ds = self.input(name, stage)
             if name not in stage.optional_inputs or ds.exists():
-                tables[name] = ds.load()
+                tables[name] = ds if by and isinstance(ds, datasets.PartitionedTable) and ds.key == by \
+                    else ds.load()
         return tables
+
+    def _parts_exist(self, result) -> bool:
+        """Every part a (cached) task result names is still there."""
+        return all((store.parts_dir(self.cfg.data, name) / p["file"]).exists()
+                   for name, p in (result.get("parts") or {}).items())
 
     def _chunks(self, keys: list, stage: Stage) -> list[list]:
         per_task = max(1, min(stage.keys_per_task or self.cfg.chunk_size, len(keys) // max(self.cfg.min_tasks, 1)))
@@ -63,7 +70,7 @@ class Execution:
         cached = {}
         for i, tk in enumerate(tkeys):
             hit = self.run_cache.task_get(stage_key, tk)
-            if hit is not None:
+            if hit is not None and self._parts_exist(hit):
                 cached[i] = hit
         todo = [i for i in range(len(items)) if i not in cached]
         if cached:
@@ -88,23 +95,36 @@ class Execution:
         driver = self.input(stage.fan_out_from, stage)
         if isinstance(driver, datasets.DirectorySource):  # a folder: each item read on the worker that runs it
             chunks = self._chunks(driver.load(), stage)
-            items = [(stage.module, stage.name, driver.reader_name, chunk, params) for chunk in chunks]
+            items = [(stage.module, stage.name, driver.reader_name, chunk, params,
+                      fanout.Out(self.cfg.data, i, stage.fan_out_by, stage.outputs) if stage.partitioned else None)
+                     for i, chunk in enumerate(chunks)]
             n = sum(map(len, chunks))
             what = getattr(driver.reader(), "WHAT", "items")
             results = self._map_cached(stage, executor, fanout.run_sources, items,
                                        [[s.get("path", "") for s in c] for c in chunks],
                                        f"{stage.name} ({n} {what}, {len(items)} tasks)", stage_key)
         else:
-            tables = self._load_inputs(stage)
             key = stage.fan_out_by
-            keys = fanout.keys_of(tables, key, stage.fan_out_from)
-            items = [(stage.module, stage.name, params, chunk, part, offsets)
-                     for chunk, part, offsets in fanout.chunk_items(tables, key, self._chunks(keys, stage))]
+            tables = self._load_inputs(stage, by=key)
+            parted = {n: t for n, t in tables.items() if isinstance(t, datasets.PartitionedTable)}
+            loaded = {n: t for n, t in tables.items() if n not in parted}
+            keys = parted[stage.fan_out_from].keys() if stage.fan_out_from in parted else \
+                fanout.keys_of(loaded, key, stage.fan_out_from)
+            items = []
+            for i, (chunk, part, offsets) in enumerate(fanout.chunk_items(loaded, key, self._chunks(keys, stage))):
+                for n, t in parted.items():   # read on the worker: only the parts holding the chunk's keys
+                    # (none holds them: the first part, for the table's columns; no row of it is a chunk key's)
+                    part[n], offsets[n] = fanout.Parts(t.folder, t.parts_for(chunk) or t.index()["parts"][:1],
+                                                       key), None
+                part = {n: part[n] for n in tables}   # in the declared order of the inputs
+                items.append((stage.module, stage.name, params, chunk, part, offsets,
+                              fanout.Out(self.cfg.data, i, key, stage.outputs) if stage.partitioned else
+                              fanout.Out(self.cfg.data, i, key, [])))
             n = len(keys)
             results = self._map_cached(stage, executor, fanout.run_chunk, items, [it[3] for it in items],
                                        f"{stage.name} ({n} {key}s, {len(items)} tasks)", stage_key)
         for r in results:  # what each task returned, checked as invoke.call checks a whole-table result
-            invoke.check_result(stage, r, whole=False)
+            invoke.check_result(stage, {k: v for k, v in r.items() if k != "parts"}, whole=False)
         return results, n, len(items)
 
     def run_stage(self, stage: Stage, executor: Executor, reasons: list[str]) -> dict:
@@ -121,20 +141,29 @@ class Execution:
                   "param_sources": {k: v for k, v in self.param_sources(stage).items() if v != "default"},
                   "code": code, "inputs": inputs, "outputs": {}, "files": {}}
         # (results are checked: undeclared tables or files are errors, never dropped silently)
-        frames = {}
-        for name in stage.outputs:
-            df = fanout.concat([r.get(name) for r in results])
-            if df.columns.empty:  # every trial excluded: still write the table's columns, so readers see its schema
-                df = pd.DataFrame(columns=stage.columns.get(name, []))
-            frames[name] = df
         exc = keyed_exclusions(fanout.concat([r.get("exclusions") for r in results]), stage)
         record["excluded"] = {"keys": {k: int(n) for k, n in exc.groupby("key_kind")["key"].nunique().items()},
                               "by_rule": {k: int(v) for k, v in exc["rule"].value_counts().sort_index().items()}}
-        for name, df in frames.items():
-            table = self.catalog.dataset(name)
-            record["outputs"][name] = {"hash": table.save(df), "rows": len(df), "path": str(table.path)}
+        parts_written = {}
+        for name in stage.outputs:
+            # A partitioned stage's tables: each task wrote its part; only the index is written here, so the driver
+            # never holds every key's rows. Any other stage's table is one Parquet file.
+            parts = [r["parts"][name] for r in results if name in (r.get("parts") or {})]
+            table = self.catalog.table(name, partitioned=stage.partitioned)
+            if not parts:
+                df = fanout.concat([r.get(name) for r in results])
+                if df.columns.empty:  # every key excluded: still write the table's columns, so readers see them
+                    df = pd.DataFrame(columns=stage.columns.get(name, []))
+                if not stage.partitioned:
+                    record["outputs"][name] = {"hash": table.save(df), "rows": len(df), "path": str(table.path)}
+                    continue
+                parts = [store.write_part(table.folder, 0, df, stage.fan_out_by)]
+            by = stage.fan_out_by if all(p["keys"] is not None for p in parts) else None
+            record["outputs"][name] = {"hash": table.commit(parts, by), "rows": sum(p["rows"] for p in parts),
+                                       "path": str(table.folder), "parts": len(parts)}
+            parts_written.update(table.part_paths())
         exc_hash = self.catalog.exclusions(stage.name).save(exc)
-        empty = [name for name in stage.nonempty if not len(frames[name])]
+        empty = [name for name in stage.nonempty if not record["outputs"][name]["rows"]]
         if empty:   # its tables are saved, to be read, but not recorded in the lock: the stage stays stale, and fails
             by_rule = ", ".join(f"{r} {n}" for r, n in sorted(record["excluded"]["by_rule"].items(),  # again
                                                               key=lambda kv: -kv[1])[:5])
@@ -160,6 +189,7 @@ class Execution:
         written = {self.catalog.files.path(rel): digest for rel, digest in record["files"].items()}
         written[self.catalog.exclusions(stage.name).path] = exc_hash
         written.update({self.catalog.dataset(n).path: o["hash"] for n, o in record["outputs"].items()})
+        written.update(parts_written)
         for path, digest in written.items():
             self.cache.remember(path, digest)
         store.save_lock(self.cfg.data, self.lock)  # after every stage, so an interrupted run keeps finished stages
@@ -171,6 +201,10 @@ class Execution:
         """Put a stage run that just finished into the run cache (its outputs, exclusion rows and files)."""
         entry = self.lock["stages"][stage.name]
         paths = {f"outputs/{n}": (self.catalog.dataset(n).path, h) for n, h in entry["outputs"].items()}
+        for n in entry["outputs"]:   # a partitioned table: its parts too (restore finds them from its index)
+            ds = self.catalog.dataset(n)
+            if isinstance(ds, datasets.PartitionedTable):
+                paths.update({f"outputs/{n}/{p.name}": (p, h) for p, h in ds.part_paths().items()})
         paths["exclusions"] = (self.catalog.exclusions(stage.name).path, entry["exclusions"])
         paths.update({f"files/{rel}": (self.catalog.files.path(rel), h) for rel, h in entry["files"].items()})
         kept = self.run_cache.put(key, {"stage": stage.name, "lock": entry, "excluded": record["excluded"],
@@ -185,7 +219,17 @@ class Execution:
         differ) and record it in the lock as if it had just run; None (nothing written) when an object is missing
         or damaged."""
         lock_entry = entry["lock"]
-        targets = {self.catalog.dataset(n).path: h for n, h in lock_entry["outputs"].items()}
+        targets, indexes = {}, {}
+        for n, h in lock_entry["outputs"].items():
+            blob = self.run_cache.read(h)
+            if blob is None:
+                return None
+            if blob[:4] == b"PAR1":   # a single Parquet file
+                targets[self.catalog.table(n, partitioned=False).path] = h
+                continue
+            table = self.catalog.table(n, partitioned=True)   # a partitioned table's index: its parts first
+            indexes[n] = (table, json.loads(blob))
+            targets.update({table.folder / p["file"]: p["sha256"] for p in indexes[n][1]["parts"]})
         targets[self.catalog.exclusions(stage.name).path] = lock_entry["exclusions"]
         targets.update({self.catalog.files.path(rel): h for rel, h in lock_entry["files"].items()})
         data = {}
@@ -198,6 +242,9 @@ class Execution:
             data[path] = blob
         for path, blob in data.items():
             store.write_atomic(path, blob)
+        for table, index in indexes.values():   # the index last: it commits the parts
+            table.commit(index["parts"], index.get("key"))
+            targets[table.path] = lock_entry["outputs"][table.folder.name]
         for path, digest in targets.items():
             self.cache.remember(path, digest)
         for rel, digest in (self.lock["stages"].get(stage.name) or {}).get("files", {}).items():

@@ -134,10 +134,62 @@ def call(stage_name: str, key: str, work):
         raise StageError(stage_name, key, f"{type(exc).__name__}: {exc}") from exc
 
 
+class Parts:
+    """A partitioned input (datasets.PartitionedTable) as a task receives it: the folder and the parts that hold the
+    task's keys; read on the worker, only those keys' rows (so the driver never holds the whole table)."""
+
+    def __init__(self, folder, parts: list[dict], key: str):
+        self.folder, self.parts, self.key = str(folder), parts, key
+
+    def load(self, keys: list) -> pd.DataFrame:
+        from pipeline import datasets, fs
+        return datasets.PartitionedTable(fs.path(self.folder), {"key": self.key, "parts": self.parts}).load(keys=keys)
+
+
+class Out:
+    """Where a task writes its outputs as parts of partitioned tables: the artifact root, the task's position (the
+    part's number), the fan-out key, the names of the outputs."""
+
+    def __init__(self, root, position: int, key: str, outputs: list[str]):
+        self.root, self.position, self.key, self.outputs = str(root), position, key, list(outputs)
+
+    def write(self, result: dict) -> dict:
+        """The result with each non-empty output table written as a part and replaced by what the index records
+        of it (under "parts"); empty tables stay (the driver needs their columns only if no part has a row)."""
+        from pipeline import fs, store
+        parts = {}
+        for name in self.outputs:
+            df = result.get(name)
+            if df is not None and len(df):
+                parts[name] = store.write_part(store.parts_dir(fs.path(self.root), name), self.position, df,
+                                               self.key)
+                del result[name]
+        if parts:
+            result["parts"] = parts
+        return result
+
+
+def _resolve_parts(tables: dict, offsets: dict, keys: list, key: str) -> tuple[dict, dict]:
+    """The task's tables with every Parts input read (only the task's keys) and cut as chunk_items cuts tables."""
+    if not any(isinstance(t, Parts) for t in tables.values()):
+        return tables, offsets
+    tables, offsets = dict(tables), dict(offsets)
+    for name, t in list(tables.items()):
+        if isinstance(t, Parts):
+            df = t.load(keys)
+            idx = df.groupby(key, sort=False).indices
+            tables[name], offsets[name] = _cut(df, [idx.get(k, _NO_ROWS) for k in keys])
+    return tables, offsets
+
+
 def run_chunk(item):
-    """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract)."""
-    module, name, params, keys, tables, offsets = item
+    """One task: the stage once per key of a chunk, each call on that key's rows only (the stage contract); with an
+    Out, its output tables written as parts on this worker."""
+    module, name, params, keys, tables, offsets, *rest = item
+    out = rest[0] if rest else None
     run = importlib.import_module(module).run
+    if out is not None:
+        tables, offsets = _resolve_parts(tables, offsets, keys, out.key)
     results = []
     # One BLAS thread in every stage call, whatever the scheduler: a threaded BLAS reduction (a long dot product)
     # sums in an order set by its thread count, and dask workers run with 1 thread (distributed even sets
@@ -149,16 +201,19 @@ def run_chunk(item):
             part = {t: df if offsets[t] is None else _rows(df, int(offsets[t][0][i]), int(offsets[t][1][i]))
                     for t, df in tables.items()}
             results.append(call(name, str(key), lambda: run(part, params)))
-    return merge(results)
+    merged = merge(results)
+    return out.write(merged) if out is not None else merged
 
 
 def run_sources(item):
     """One task of a stage fanning out over a folder (datasets.DirectorySource): read each item it discovered with
     the folder's reader module and run the stage on the item's tables."""
     from pipeline import graph
-    module, name, reader, found, params = item
+    module, name, reader, found, params, *rest = item
+    out = rest[0] if rest else None
     read = graph.resolve(reader).read
     run = importlib.import_module(module).run
     with one_thread(), fewer_collections():  # as in run_chunk
-        return merge([call(name, source["path"], lambda s=source: run(read(s, params), params))
-                      for source in found])
+        merged = merge([call(name, source["path"], lambda s=source: run(read(s, params), params))
+                        for source in found])
+    return out.write(merged) if out is not None else merged

@@ -95,6 +95,9 @@ DECLARATION_KEYS = {
                 "built from no data",
     "exclusion_key": "the key column its exclusion rows name, for a stage that does not fan out (default: the "
                      "package's EXCLUSION_KEY; a row may name its own key_kind)",
+    "partitioned": "true on a stage that fans out: each output is a partitioned table (datasets.PartitionedTable), "
+                   "one part per task written by the worker that ran it, so the driver never holds every key's "
+                   "rows (tables that grow with the number of keys)",
     "on_demand": "true: left out of a run without targets (minutes of work few runs need); `acqlib run NAME` runs it",
 }
 
@@ -124,6 +127,7 @@ class Stage:
     versions: tuple[str, ...] = ()                 # distributions whose version decides the outputs (code hash)
     on_demand: bool = False                        # only run when asked for by name (or by what it makes)
     keys_per_task: int | None = None               # most keys per worker task (None: the runner's chunk_size)
+    partitioned: bool = False                      # outputs written as parts by the tasks (a fanned-out stage)
     nonempty: dict = field(default_factory=dict)   # {output: message}: the stage fails when that output has no row
     exclusion_key: str | None = None               # what its exclusion rows name (default: the package's key)
 
@@ -186,6 +190,8 @@ class Stage:
         if per_task is not None and (not key or not isinstance(per_task, int) or isinstance(per_task, bool)
                                      or per_task < 1):
             _fail(module_name, f"keys_per_task must be a positive int on a stage that fans out, got {per_task!r}")
+        if spec.get("partitioned") and not key:
+            _fail(module_name, "partitioned is for a stage that fans out (its tasks write the parts)")
         shared = list(spec.get("shared", ()))
         package = importlib.import_module(module_name.rpartition(".")[0] or module_name)
         declared = getattr(package, "SHARED", {})
@@ -211,6 +217,7 @@ class Stage:
                    choices=dict(spec.get("choices", {})), ranges=dict(spec.get("ranges", {})),
                    kinds=dict(spec.get("kinds", {})), versions=tuple(spec.get("versions", ())),
                    on_demand=bool(spec.get("on_demand", False)), keys_per_task=per_task,
+                   partitioned=bool(spec.get("partitioned", False)),
                    exclusion_key=spec.get("exclusion_key") or getattr(package, "EXCLUSION_KEY", None),
                    nonempty=nonempty)
 

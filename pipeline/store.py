@@ -46,6 +46,37 @@ def table_path(root: Path, name: str) -> Path:
     return fs.path(root) / f"{name}.parquet"
 
 
+PARTS_INDEX = "_parts.json"   # a partitioned table's index (pyarrow's datasets skip names starting with "_")
+
+
+def parts_dir(root: Path, name: str) -> Path:
+    """The folder of a partitioned table: {root}/{name}/ with its parts and their index (datasets.PartitionedTable)."""
+    return fs.path(root) / name
+
+
+def part_name(i: int, digest: str) -> str:
+    """A part's file name: its position and its content hash, so a part is never overwritten with other bytes (an
+    interrupted rewrite leaves the committed parts intact; the index names which ones count)."""
+    return f"part-{i:05d}-{digest[:16]}.parquet"
+
+
+def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
+    """Write one part of a partitioned table (on the worker that made it) if not there already; what the index
+    records of it: file, sha256, rows, and the distinct values of the key column it holds, sorted."""
+    table = arrow_table(df)
+    data = parquet_bytes(table)
+    digest = sha256(data)
+    name = part_name(i, digest)
+    write_if_changed(fs.path(folder) / name, data)
+    keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None
+    return {"file": name, "sha256": digest, "rows": len(df), "keys": keys}
+
+
+def index_bytes(parts: list[dict], key: str | None) -> bytes:
+    """A partitioned table's index, deterministically encoded."""
+    return json.dumps({"format": 1, "key": key, "parts": parts}, sort_keys=True, separators=(",", ":")).encode()
+
+
 def exclusions_path(root: Path, stage: str) -> Path:
     return fs.path(root) / "exclusions" / f"{stage}.parquet"
 
@@ -119,14 +150,20 @@ def write_if_changed(path: Path, data: bytes) -> tuple[str, bool]:
 def read_table(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
     """The table, or those of `columns` it has (a column an older version did not write comes back empty). A URL is
     read through its fsspec filesystem, only the column chunks asked for."""
+    table = read_arrow(path, columns)
+    return table.to_pandas() if not columns else table.to_pandas().reindex(columns=columns)
+
+
+def read_arrow(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """The Arrow table of a Parquet file, or those of `columns` it has."""
     opts = {}
     if fs.is_url(path) or fs.is_remote(path):
         filesystem, path = fs.parts(path)
         opts = {"filesystem": filesystem}
     if not columns:
-        return pq.read_table(path, **opts).to_pandas()
+        return pq.read_table(path, **opts)
     have = set(pq.read_schema(path, **opts).names)
-    return pq.read_table(path, columns=[c for c in columns if c in have], **opts).to_pandas().reindex(columns=columns)
+    return pq.read_table(path, columns=[c for c in columns if c in have], **opts)
 
 
 class Lock(dict):

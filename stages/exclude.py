@@ -31,6 +31,7 @@ STAGE = {
         "max_gap_samples": 25,       # exclude when a gap >= 25 / expected_hz s (0.5 s)
     },
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "trials",
     "nonempty": {"accepted": "no trial was accepted by exclude"},
     "shared": ["expected_hz"],

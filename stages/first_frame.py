@@ -71,6 +71,7 @@ STAGE = {
         "image_path": "fast",
     },
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "images",
 }
 

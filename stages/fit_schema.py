@@ -42,6 +42,7 @@ STAGE = {
     },
     "nonempty": {"schema_points": "no schema point was fitted"},
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "accepted",
     "versions": ["scipy"],
 }

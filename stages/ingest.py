@@ -65,6 +65,7 @@ STAGE = {
         "repeated_samples": "drop",
     },
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "nonempty": {"trials": "no trial was accepted by ingest"},
     "choices": {"repeated_samples": ["drop", "exclude", "keep"]},
     # a trial needs world -> camera and world -> mouth (the stationary objects' poses)

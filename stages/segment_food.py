@@ -25,6 +25,7 @@ STAGE = {
     "outputs": ["food_frames"],
     "params": {},
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "food_items",
     "shared": ["camera_frame", "world_frame"],
 }

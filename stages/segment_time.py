@@ -71,6 +71,7 @@ STAGE = {
         "schema_window": 0.5,                # s before contact, for the initial-transform direction pose
     },
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "trials",
     "shared": ["expected_hz", "window_hz", "world_frame", "camera_frame", "mouth_frame"],   # the distance filter's
     # window is the poses' smoothing window (signal.window_samples)

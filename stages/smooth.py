@@ -30,6 +30,7 @@ STAGE = {
     "params": {
     },
     "fan_out_by": "trial_id",
+    "partitioned": True,   # its tables grow with the trials: parts written by the workers
     "fan_out_from": "trials",
     "shared": ["expected_hz", "window_hz", "continuity_threshold"],   # window = int(expected_hz / window_hz)
     "versions": ["scipy"],

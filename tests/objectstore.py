@@ -90,15 +90,37 @@ def _substituted(data: bytes, old: str, new: str) -> bytes:
 
 
 def differences(local_data, read_other, local_raw: str, other_raw: str) -> list[str]:
-    """The artifacts of local_data that differ in the other root (read_other(rel) -> bytes or None)."""
+    """The artifacts of local_data that differ in the other root (read_other(rel) -> bytes or None). A partitioned
+    table's parts are named by their content hash, so a table naming the raw root (trials) has other part names
+    on the other root: its parts are compared in index order (each after the root's substitution), and its index
+    with the part names and hashes taken out."""
+    import json
     bad = []
     names = artifact_names(local_data)
     assert len(names) >= 20, names   # every table and exclusion table of the extraction stages
+    assert any(n.endswith("/_parts.json") for n in names), names   # the fanned-out tables are partitioned
     for rel in names:
+        if "/part-" in rel:
+            continue   # compared through their index
         mine = open(os.path.join(local_data, rel), "rb").read()
         theirs = read_other(rel)
         if theirs is None:
             bad.append(f"{rel}: missing")
+        elif rel.endswith("/_parts.json"):
+            if mine == theirs:
+                continue
+            folder = rel.rpartition("/")[0]
+            a, b = json.loads(mine), json.loads(theirs)
+            strip = [{k: v for k, v in p.items() if k not in ("file", "sha256")} for p in a["parts"]]
+            if strip != [{k: v for k, v in p.items() if k not in ("file", "sha256")} for p in b["parts"]] or \
+                    a["key"] != b["key"]:
+                bad.append(f"{rel}: differs")
+                continue
+            for pa_, pb in zip(a["parts"], b["parts"]):
+                part_a = open(os.path.join(local_data, folder, pa_["file"]), "rb").read()
+                part_b = read_other(f"{folder}/{pb['file']}")
+                if part_b is None or _substituted(part_b, other_raw, local_raw) != part_a:
+                    bad.append(f"{folder}/{pb['file']}: differs")
         elif mine != theirs and not (rel.endswith(".parquet") and _substituted(theirs, other_raw, local_raw) == mine):
             bad.append(f"{rel}: differs")
     return bad

@@ -380,7 +380,8 @@ def test_same_size_artifact_edit_with_mtime_restored_is_rebuilt(synth_raw, tmp_p
     copy_trials(synth_raw, tmp_path / "raw", n=2)
     cfg = _cfg(tmp_path / "raw", tmp_path)
     Runner(cfg, log=lambda *a: None).run(["ingest"])
-    p = store.table_path(cfg.data, "poses")
+    from pipeline import datasets
+    p = next(iter(datasets.PartitionedTable(store.parts_dir(cfg.data, "poses")).part_paths()))   # one of its parts
     original = p.read_bytes()
     st = p.stat()
     edited = bytearray(original)

@@ -120,13 +120,17 @@ def test_catalog_loads_from_s3(s3, raw, local_run):
     import fsspec
     from pipeline import catalog
     fs = fsspec.filesystem("s3")
-    fs.put(str(local_run / "trials.parquet"), "acqlib-test/cat/data/trials.parquet")
+    upload(fs, local_run / "trials", "acqlib-test/cat/data/trials")   # a partitioned table: index and parts
     fs.put(str(local_run / "exclusions"), "acqlib-test/cat/data/exclusions", recursive=True)
     fs.invalidate_cache()
     import pandas as pd
     got = catalog.load("trials", "s3://acqlib-test/cat/data")
-    pd.testing.assert_frame_equal(got, catalog.load("trials", local_run))
+    whole = catalog.load("trials", local_run)
+    pd.testing.assert_frame_equal(got, whole)
     assert "trials" in catalog.list("s3://acqlib-test/cat/data")
+    one = whole["trial_id"].iloc[-1]   # one partition, read from the part that holds it
+    pd.testing.assert_frame_equal(catalog.load("trials", "s3://acqlib-test/cat/data", partition=one),
+                                  whole[whole["trial_id"] == one].reset_index(drop=True))
     with pytest.raises(catalog.CatalogError, match="s3://acqlib-test/cat/data"):
         catalog.load("poses", "s3://acqlib-test/cat/data")
     with pytest.raises(catalog.CatalogError, match="does not exist"):

@@ -10,8 +10,25 @@ import time
 
 import pytest
 
-from conftest import artifact_hashes, copy_trials, tree_state
+from conftest import copy_trials, tree_state as _files_state
+from pipeline import datasets, store
 from pipeline.runner import RunConfig, Runner, UsageError
+
+
+def tree_state(root):
+    """conftest.tree_state, with each partitioned table also as "{name}.parquet": (the newest mtime of its index and
+    parts, the sha256 of its joined table's Parquet encoding), so a table compares the same whatever its parts."""
+    out = _files_state(root)
+    for index in sorted(root.glob(f"*/{store.PARTS_INDEX}")):
+        table = datasets.PartitionedTable(index.parent)
+        mtime = max(p.stat().st_mtime_ns for p in [index, *table.part_paths()])
+        out[f"{index.parent.name}.parquet"] = (mtime, store.sha256(store.parquet_bytes(table.arrow().combine_chunks())))
+    return out
+
+
+def artifact_hashes(root):
+    """Every table's content (a partitioned table's joined): the parts depend on how the keys were chunked."""
+    return {k: v[1] for k, v in tree_state(root).items() if k.endswith(".parquet") and "/part-" not in k}
 
 TARGET = "schema_points"  # the extraction chain: enough graph to see staleness propagate, quick on 4 trials
 
@@ -80,7 +97,8 @@ def _artifacts(root):
 def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path, use_cache):
     make(tmp_path, raw4).run([TARGET])
     before = _artifacts(tmp_path / "data")
-    (tmp_path / "data" / "wrenches.parquet").unlink()
+    import shutil
+    shutil.rmtree(tmp_path / "data" / "wrenches")   # a partitioned table: its folder
     status = dict(make(tmp_path, raw4).status([TARGET]))
     assert "output wrenches missing" in status["ingest"]
     manifest = make(tmp_path, raw4, use_cache=use_cache).run([TARGET])
@@ -88,7 +106,8 @@ def test_deleting_one_artifact_rebuilds_it_alone(raw4, tmp_path, use_cache):
     assert (manifest["restored"], manifest["executed"]) == ((["ingest"], []) if use_cache else ([], ["ingest"]))
     after = _artifacts(tmp_path / "data")
     assert after["wrenches.parquet"][1] == before["wrenches.parquet"][1]
-    unchanged = {k: v for k, v in before.items() if k not in ("wrenches.parquet", "acqlib.lock.json")}
+    unchanged = {k: v for k, v in before.items() if k not in ("wrenches.parquet", "acqlib.lock.json")
+                 and not k.startswith("wrenches/")}
     assert {k: after[k] for k in unchanged} == unchanged
 
 

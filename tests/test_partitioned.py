@@ -1,0 +1,111 @@
+"""Partitioned tables (issue 27): a fanned-out stage's outputs are written as parts by the worker tasks that made them
+and committed by an index (pipeline/datasets.PartitionedTable), so the driver never holds every key's rows. The
+catalog loads them as one DataFrame, or one partition; the parts are byte-identical at 1 and 2 workers; a part the
+index does not name counts for nothing; an edited part makes its stage stale."""
+from __future__ import annotations
+
+import json
+import os
+
+import pandas as pd
+import pytest
+
+from conftest import copy_trials
+from pipeline import catalog, datasets, store
+from pipeline.runner import RunConfig, Runner
+
+N_TRIALS = 8
+TARGET = "schema_points"
+
+
+@pytest.fixture(scope="module")
+def raw(synth_raw, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pt") / "raw"
+    copy_trials(synth_raw, out, N_TRIALS)
+    return out
+
+
+def _run(raw, data, workers=1, **kw):
+    cfg = RunConfig(data=data, reports=data / "reports", manifests=data / "manifests", raw=raw, workers=workers,
+                    use_cache=False, **kw)
+    return Runner(cfg, log=lambda *a: None).run([TARGET])
+
+
+@pytest.fixture(scope="module")
+def runs(raw, tmp_path_factory):
+    """The same recordings run at 1 and at 2 worker processes; chunks of 1 key, so that every table has parts."""
+    root = tmp_path_factory.mktemp("ptruns")
+    for w in (1, 2):
+        _run(raw, root / f"w{w}", workers=w, chunk_size=1)
+    return root
+
+
+def _artifacts(data) -> dict[str, bytes]:
+    out = {}
+    for folder, dirs, names in os.walk(data):
+        dirs[:] = [d for d in dirs if not d.startswith(".") and d not in ("manifests", "reports")]
+        for n in names:
+            if not n.startswith(".") and n != store.LOCK_NAME:
+                p = os.path.join(folder, n)
+                out[os.path.relpath(p, data)] = open(p, "rb").read()
+    return out
+
+
+def test_fanned_out_tables_are_partitioned_and_byte_identical_at_1_and_2_workers(runs):
+    one, two = _artifacts(runs / "w1"), _artifacts(runs / "w2")
+    assert sorted(one) == sorted(two)
+    assert [k for k in one if one[k] != two[k]] == []
+    for name in ("poses", "images", "smoothed_poses", "schema_points"):
+        index = json.loads(one[f"{name}/{store.PARTS_INDEX}"])
+        assert index["key"] == "trial_id" and len(index["parts"]) > 1, name
+        assert not (runs / "w1" / f"{name}.parquet").exists()   # no single-file copy of it
+        for p in index["parts"]:   # each part is what the index says it is
+            assert store.sha256(one[f"{name}/{p['file']}"]) == p["sha256"]
+
+
+def test_catalog_loads_a_partitioned_table_whole_and_by_partition(runs, monkeypatch):
+    data = runs / "w1"
+    poses = catalog.load("poses", data)
+    assert isinstance(catalog.Catalog(data).dataset("poses"), datasets.PartitionedTable)
+    keys = sorted(poses["trial_id"].unique())
+    assert len(keys) == N_TRIALS and list(poses["trial_id"]) == sorted(poses["trial_id"])   # key order kept
+    assert "poses" in catalog.list(data)
+    read = []
+    real = store.read_arrow
+    monkeypatch.setattr(store, "read_arrow", lambda path, columns=None: read.append(path) or real(path, columns))
+    one = catalog.load("poses", data, partition=keys[3])
+    pd.testing.assert_frame_equal(one, poses[poses["trial_id"] == keys[3]].reset_index(drop=True))
+    assert len(read) == 1   # only the part that holds the key
+    cols = catalog.load("poses", data, columns=["trial_id"])
+    assert list(cols.columns) == ["trial_id"] and len(cols) == len(poses)
+    with pytest.raises(catalog.CatalogError, match="not a partitioned table"):
+        catalog.load("exclusions", data, partition=keys[0])
+
+
+def test_partitioned_tables_load_as_the_single_files_did(runs, raw, tmp_path):
+    """Joining the parts gives the DataFrame the one-file table gave (same rows, order and dtypes): one chunk of
+    every key makes one part per table, the same rows as the whole table."""
+    _run(raw, tmp_path / "one", workers=1, chunk_size=10_000, min_tasks=1)
+    for name in ("trials", "poses", "wrenches", "images", "surfaces", "food_frames", "segments", "schema_points"):
+        whole = datasets.PartitionedTable(tmp_path / "one" / name)
+        assert len(whole.index()["parts"]) == 1
+        pd.testing.assert_frame_equal(catalog.load(name, runs / "w1"), whole.load())
+
+
+def test_a_part_the_index_does_not_name_counts_for_nothing(runs, raw, tmp_path):
+    """What an interrupted run leaves (parts written, index not yet) is not read, and the next commit removes it;
+    an edited part makes the stage stale and the rerun restores it."""
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(runs / "w1", data)
+    before = catalog.load("smoothed_poses", data)
+    stray = data / "smoothed_poses" / "part-00000-0000000000000000.parquet"
+    stray.write_bytes(store.parquet_bytes(before.head(3)))
+    pd.testing.assert_frame_equal(catalog.load("smoothed_poses", data), before)
+    index = json.loads((data / "smoothed_poses" / store.PARTS_INDEX).read_bytes())
+    victim = data / "smoothed_poses" / index["parts"][1]["file"]
+    victim.write_bytes(store.parquet_bytes(before.head(2)))   # an edit of a committed part
+    record = _run(raw, data, workers=1, chunk_size=1)
+    assert record["executed"] == ["smooth"]   # stale ("output modified"); its rerun writes the same table again
+    assert not stray.exists()
+    assert _artifacts(data) == _artifacts(runs / "w1")
