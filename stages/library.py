@@ -8,8 +8,9 @@ Outputs
   scalar first [w, x, y, z]), baselines first.
 
 Profiles: "robot" (the default, what a robot should load) applies the authors' adjustments before their robot runs
-(in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, the fixed
-pre_offset (0, 0, -0.03) of their first robot library), so every field is a finite number; the paper's medoid grasp torques (0.004-0.019 N*m) would trip on F/T
+(in-food rotations <= 3 deg zeroed, grasp torque 1.0, other torques 4.0, extraction force 50 N, pre_offset
+(0, 0, -0.03): their first robot library, ada_feeding's full_acquisition_library.yaml.orig; their modified library's
+0.3 rad/s twists and offsets are the settings robot_angular_speed, robot_pre_offset_z and robot_pre_offset_back), so every field is a finite number; the paper's medoid grasp torques (0.004-0.019 N*m) would trip on F/T
 sensor noise. "paper" exports the medoids unchanged and leaves the thresholds the schema does not define as .nan (no
 threshold). The adjustments touch the medoids only: the baselines already are robot actions. Every number in the YAML
 is written with YAML_DIGITS significant digits.
@@ -43,13 +44,22 @@ STAGE = {
         # The robot file's baseline approach force for VS and TV; the paper's text says 15 N.
         "baseline_vertical_pre_force": 20.0,
         "baseline_tilted_pre_force": 15.0,     # TA, the same in the robot file and the paper
-        # Robot-profile adjustment: the pre_offset of the authors' first robot library for every medoid (m, food
-        # frame; the robot's food frame is the mask's centre at its mean depth); None keeps the demonstrated ones.
-        "robot_pre_offset": [0.0, 0.0, -0.03],
+        # Robot-profile adjustment: every medoid's pre_offset as in the authors' robot library, z below the food
+        # frame's origin (the robot's frame sits at the mask's mean depth, a demonstration's on the plate) and,
+        # horizontally, `robot_pre_offset_back` toward the side the approach starts from. Their first library
+        # (ada_feeding_action_select/config/full_acquisition_library.yaml.orig), which the paper's robot ran: z -0.03,
+        # back 0; their modified one (the same file without .orig): z -0.02, back 0.01 (with
+        # shared.robot_angular_speed=0.3). None keeps the demonstrated offsets.
+        "robot_pre_offset_z": -0.03,
+        "robot_pre_offset_back": 0.0,
     },
     "shared": ROBOT_SHARED + ["export_profile", "utensil"],
     "versions": ["scipy", "pyyaml"],
 }
+
+
+def _twists(speed: float) -> str:
+    return f"twists run at {speed:g} rad/s (the same motion)" if speed > 0 else "twists as demonstrated"
 
 
 def baseline_rows(p) -> pd.DataFrame:
@@ -102,10 +112,13 @@ def yaml_text(actions: pd.DataFrame, medoids: pd.DataFrame, p) -> str:
         header.append("# Medoids unchanged; .nan = threshold the schema does not define (pre_torque, ext_force, "
                       "ext_torque): no threshold")
     else:
-        off = "kept" if p["robot_pre_offset"] is None else f"fixed to {list(map(float, p['robot_pre_offset']))}"
+        z = p["robot_pre_offset_z"]
+        off = "kept" if z is None else (f"z {float(z):g} m, {float(p['robot_pre_offset_back']):g} m toward the "
+                                        "approach's start")
         header.append(
             f"# Robot adjustments on the medoids: in-food rotations <= {float(p['robot_min_rotation_deg']):g} deg "
-            f"zeroed, grasp_torque {float(p['robot_grasp_torque']):g}, pre/ext_torque {float(p['robot_torque']):g}, "
+            f"zeroed, {_twists(float(p['robot_angular_speed']))}, grasp_torque "
+            f"{float(p['robot_grasp_torque']):g}, pre/ext_torque {float(p['robot_torque']):g}, "
             f"ext_force {float(p['robot_ext_force']):g} N, pre_offset {off}")
     lines = header + ["actions:"]
     for _, r in actions.iterrows():

@@ -48,7 +48,16 @@ def paper(medoids):
 
 @pytest.fixture(scope="module")
 def robot(medoids):
-    return run_stage(library, {"medoids": medoids}, {"export_profile": "robot", "robot_pre_offset": [0.0, 0.0, -0.03]})
+    return run_stage(library, {"medoids": medoids}, {"export_profile": "robot"})
+
+
+# The authors' later robot library: twists at 0.3 rad/s, offsets 2 cm down and 1 cm toward the approach's start.
+MODIFIED = {"robot_angular_speed": 0.3, "robot_pre_offset_z": -0.02, "robot_pre_offset_back": 0.01}
+
+
+@pytest.fixture(scope="module")
+def robot_modified(medoids):
+    return run_stage(library, {"medoids": medoids}, {"export_profile": "robot"} | MODIFIED)
 
 
 def load_yaml(out):
@@ -145,32 +154,101 @@ def test_yaml_comments(paper, robot):
     assert "# profile: paper" in p_txt and "# profile: robot" in r_txt
     assert "# source: 11 k-medoids medoids (method alternate, k=11)" in p_txt
     assert "VS/TV pre_force: 20 N" in p_txt
-    assert "in-food rotations <= 3 deg zeroed" in r_txt and "pre_offset fixed to [0.0, 0.0, -0.03]" in r_txt
+    assert "in-food rotations <= 3 deg zeroed" in r_txt and "twists as demonstrated" in r_txt
+    assert "pre_offset z -0.03 m, 0 m toward the approach's start" in r_txt
     assert "W, X, Y, Z" in p_txt
 
 
-def test_robot_profile_adjusts_medoids_only(paper, robot, medoids):
-    p, r = paper["actions"], robot["actions"]
+def test_robot_profile_adjusts_medoids_only(paper, robot, robot_modified, medoids):
+    # the first robot library's profile: thresholds, small rotations zeroed, the fixed offset, the motion kept
+    first = robot["actions"].iloc[3:]
+    np.testing.assert_array_equal(first[TARGET_OFFSET].to_numpy(), np.tile([0.0, 0.0, -0.03], (11, 1)))
+    timed = GRASP_LINEAR + EXTRACTION_LINEAR + EXTRACTION_ANGULAR + ["Grasp_Duration", "Extraction_Duration"]
+    np.testing.assert_array_equal(first[timed].to_numpy(float), medoids[timed].to_numpy(float))
+    # the modified library's: the same, with the offsets and the 0.3 rad/s twists below
+    p, r = paper["actions"], robot_modified["actions"]
     pd.testing.assert_frame_equal(p.iloc[:3][SCHEMA_COLUMNS], r.iloc[:3][SCHEMA_COLUMNS])  # baselines untouched
     med = r.iloc[3:]
     assert (med["Grasp_Torque_Threshold"] == 1.0).all()
     assert (r["Pre_Grasp_Torque_Threshold"] == 4.0).all() and (r["Extraction_Torque_Threshold"] == 4.0).all()
     assert (r["Extraction_Force_Threshold"] == 50.0).all()
     assert (r.iloc[:3]["Grasp_Torque_Threshold"] == 4.0).all()
-    np.testing.assert_array_equal(med[TARGET_OFFSET].to_numpy(), np.tile([0.0, 0.0, -0.03], (11, 1)))
+    # pre_offset: 2 cm below the food frame, 1 cm horizontally toward the approach's start
+    off = med[TARGET_OFFSET].to_numpy(float)
+    start = med[INITIAL_TRANSLATION[:2]].to_numpy(float)
+    np.testing.assert_allclose(off[:, 2], -0.02)
+    np.testing.assert_allclose(off[:, :2], 0.01 * start / np.linalg.norm(start, axis=1, keepdims=True))
     w = medoids[GRASP_ANGULAR].to_numpy(float)
     deg = np.degrees(np.abs(w) * medoids["Grasp_Duration"].to_numpy(float)[:, None])
     small = deg <= 3.0
     assert small.any() and (~small).any()  # the paper data exercises both sides
-    np.testing.assert_array_equal(med[GRASP_ANGULAR].to_numpy(float), np.where(small, 0.0, w))
+    zeroed = np.where(small, 0.0, w)
+    # every rotating twist runs at 0.3 rad/s over the same motion (velocity x duration unchanged)
+    for lin, ang, dur, w0 in ((GRASP_LINEAR, GRASP_ANGULAR, "Grasp_Duration", zeroed),
+                              (EXTRACTION_LINEAR, EXTRACTION_ANGULAR, "Extraction_Duration",
+                               medoids[EXTRACTION_ANGULAR].to_numpy(float))):
+        d0, d1 = medoids[dur].to_numpy(float), med[dur].to_numpy(float)
+        speed = np.linalg.norm(med[ang].to_numpy(float), axis=1)
+        turns = np.linalg.norm(w0, axis=1) > 0
+        np.testing.assert_allclose(speed[turns], 0.3)
+        np.testing.assert_allclose(med[ang].to_numpy(float) * d1[:, None], w0 * d0[:, None], atol=1e-12)
+        np.testing.assert_allclose(med[lin].to_numpy(float) * d1[:, None],
+                                   medoids[lin].to_numpy(float) * d0[:, None], atol=1e-12)
     # Everything else about the motion is the medoid's.
-    keep = [c for c in SCHEMA_COLUMNS if c not in GRASP_ANGULAR + TARGET_OFFSET + ["Grasp_Torque_Threshold"]]
+    moved = GRASP_ANGULAR + GRASP_LINEAR + EXTRACTION_ANGULAR + EXTRACTION_LINEAR + TARGET_OFFSET
+    keep = [c for c in SCHEMA_COLUMNS if c not in moved + ["Grasp_Torque_Threshold", "Grasp_Duration",
+                                                           "Extraction_Duration"]]
     np.testing.assert_array_equal(med[keep].to_numpy(float), medoids[keep].to_numpy(float))
-    acts = load_yaml(robot)
+    acts = load_yaml(robot_modified)
     assert all(a["grasp_torque"] == 1.0 and a["ext_force"] == 50.0 and a["pre_torque"] == 4.0 for a in acts[3:])
-    # Without a fixed offset the medoids keep their own target offsets.
-    kept = run_stage(library, {"medoids": medoids}, {"export_profile": "robot", "robot_pre_offset": None})["actions"]
+    # Without the robot's offset the medoids keep their own target offsets.
+    kept = run_stage(library, {"medoids": medoids}, {"export_profile": "robot", "robot_pre_offset_z": None})["actions"]
     np.testing.assert_array_equal(kept.iloc[3:][TARGET_OFFSET].to_numpy(float), medoids[TARGET_OFFSET].to_numpy(float))
+
+
+# Medoids of the authors' robot libraries (personalrobotics/ada_feeding, ada_feeding_action_select/config/), identified
+# by pre_pos: (pre_pos, pre_offset, ext_linear, ext_angular, ext_duration), as the files give them. The first library
+# (full_acquisition_library.yaml.orig, which the paper's robot ran):
+ADA_FIRST_MEDOIDS = [
+    ([0.04736757613920517, 0.06214566762976613, 0.09712448722679744], [0.0, 0.0, -0.03],
+     [0.016968510869459982, -0.025293421026779155, 0.17759520198398798],
+     [-1.4817376904583732, -1.0331735009906369, 0.5955795989364793], 0.2799816131591797),
+    ([-0.002959228034460005, 0.04584299368442489, 0.0700856193569379], [0.0, 0.0, -0.03],
+     [0.059105317568144466, 0.03430855443460551, 0.16439846573235475],
+     [-2.2115749311569037, -1.102065933623468, 0.09200795248035332], 0.3600335121154785),
+    ([0.004001633017756162, 0.06312380680746105, 0.09670041120942788], [0.0, 0.0, -0.03],
+     [-0.00279398103849407, -0.0009295186946551969, 0.2436915569289975],
+     [-1.4885864653567276, 0.10789792956565336, 0.20254261991547], 0.2499504089355469),
+]
+# ... and the modified one (full_acquisition_library.yaml, "modified by modify_ac_library.py"):
+ADA_MODIFIED_MEDOIDS = [
+    ([0.04736757613920517, 0.06214566762976613, 0.09712448722679744], [0.006061929708926245, 0.007953175982212223, -0.02],
+     [0.0026763823861303358, -0.0039894406198535655, 0.02801145451759559],
+     [-0.2337091737817557, -0.16295875231130133, 0.09393863494533573], 1.7751092186081665),
+    ([-0.002959228034460005, 0.04584299368442489, 0.0700856193569379],
+     [-0.0006441729968228633, 0.009979230488878601, -0.02],
+     [0.007171042658066108, 0.00416253761099389, 0.01994589419688225],
+     [-0.26832269625403954, -0.13370982759552483, 0.011163004942105861], 2.967475733089353),
+    ([0.004001633017756162, 0.06312380680746105, 0.09670041120942788],
+     [0.0006326640684665858, 0.009979966742252768, -0.02],
+     [-0.000556506241026603, -0.00018514189881736962, 0.04853858005764152],
+     [-0.29649723704827075, 0.021491152004918076, 0.040342518615513294], 1.2548946474373373),
+]
+
+
+@pytest.mark.parametrize("which", ["first", "modified"])
+def test_robot_profile_gives_the_authors_robot_library(robot, robot_modified, which):
+    """The robot profile of the paper's medoids reproduces the authors' own robot files: by default their first
+    library (offset (0, 0, -0.03), the demonstrated twists), with MODIFIED their later one (offsets 2 cm down and
+    1 cm toward the start, extraction twists retimed to 0.3 rad/s), to the files' own digits (1e-6)."""
+    acts = load_yaml(robot if which == "first" else robot_modified)
+    for pre_pos, pre_offset, ext_linear, ext_angular, ext_duration in (
+            ADA_FIRST_MEDOIDS if which == "first" else ADA_MODIFIED_MEDOIDS):
+        [a] = [a for a in acts if np.allclose(a["pre_pos"], pre_pos, atol=1e-6)]
+        np.testing.assert_allclose(a["pre_offset"], pre_offset, atol=1e-6)
+        np.testing.assert_allclose(a["ext_linear"], ext_linear, atol=1e-6)
+        np.testing.assert_allclose(a["ext_angular"], ext_angular, atol=1e-6)
+        assert a["ext_duration"] == pytest.approx(ext_duration, abs=1e-5)
 
 
 def test_csv_matches_paper_format(paper):

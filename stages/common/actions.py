@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from stages.common.schema import (
     EXTRACTION_ANGULAR, EXTRACTION_LINEAR, GRASP_ANGULAR, GRASP_LINEAR, INITIAL_ROTATION, INITIAL_TRANSLATION,
-    SCHEMA_COLUMNS, TARGET_OFFSET,
+    SCHEMA_COLUMNS, TARGET_OFFSET, TWISTS, retimed,
 )
 from stages.common.sim.settings import ROBOT_FIELDS
 
@@ -78,10 +78,20 @@ def apply_profile(actions: pd.DataFrame, p) -> pd.DataFrame:
     w = a.loc[med, GRASP_ANGULAR].to_numpy(float)
     total_deg = np.degrees(np.abs(w) * a.loc[med, "Grasp_Duration"].to_numpy(float)[:, None])
     a.loc[med, GRASP_ANGULAR] = np.where(total_deg <= float(p["robot_min_rotation_deg"]), 0.0, w)
-    # the authors' fixed pre_offset for every medoid (a demonstration's offset describes its own food frame; the
-    # robot's frame sits at the mask's mean depth); None keeps the demonstrated offsets
-    if p.get("robot_pre_offset") is not None:
-        a.loc[med, TARGET_OFFSET] = np.asarray(p["robot_pre_offset"], dtype=float)[None, :].repeat(med.sum(), 0)
+    # every rotating twist at the robot's angular speed, the same motion (the authors' robot library)
+    for lin, ang, dur in TWISTS:
+        L, W, D = retimed(a.loc[med, lin].to_numpy(float), a.loc[med, ang].to_numpy(float),
+                          a.loc[med, dur].to_numpy(float), float(p["robot_angular_speed"]))
+        a.loc[med, lin], a.loc[med, ang], a.loc[med, dur] = L, W, D
+    # the robot library's pre_offset for every medoid (a demonstration's offset is relative to its own frame on the
+    # plate; the robot's frame sits at the mask's mean depth): z below the frame, and horizontally `back` toward the
+    # side the approach starts from (along pre_pos's horizontal direction); None keeps the demonstrated offsets
+    if p.get("robot_pre_offset_z") is not None:
+        d = a.loc[med, INITIAL_TRANSLATION[:2]].to_numpy(float)
+        n = np.linalg.norm(d, axis=1, keepdims=True)
+        unit = np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+        a.loc[med, TARGET_OFFSET[:2]] = unit * float(p["robot_pre_offset_back"])
+        a.loc[med, TARGET_OFFSET[2]] = float(p["robot_pre_offset_z"])
     return a
 
 

@@ -87,6 +87,23 @@ def apply_twist(T_start: np.ndarray, T_world_approach: np.ndarray, linear, angul
     return T_start[None] @ delta
 
 
+# The two twists of an action: (linear velocity columns, angular velocity columns, duration column).
+TWISTS = ((GRASP_LINEAR, GRASP_ANGULAR, "Grasp_Duration"), (EXTRACTION_LINEAR, EXTRACTION_ANGULAR, "Extraction_Duration"))
+
+
+def retimed(linear, angular, duration, speed: float):
+    """The same twists at angular speed `speed` (rad/s): linear (N, 3) and angular (N, 3) velocities times s and the
+    durations (N,) divided by s, s = speed / |angular|, so each covers the same path (apply_twist is linear in
+    time). A twist without rotation or duration, or speed <= 0, is returned unchanged."""
+    lin, ang = np.atleast_2d(np.asarray(linear, float)), np.atleast_2d(np.asarray(angular, float))
+    dur = np.atleast_1d(np.asarray(duration, float))
+    w = np.nan_to_num(np.linalg.norm(ang, axis=1))
+    # already at that speed (an exported robot library run again): unchanged to the bit
+    ok = (w > 0) & np.isfinite(dur) & (dur > 0) & (speed > 0) & ~np.isclose(w, speed, rtol=1e-9, atol=0.0)
+    s = np.where(ok, speed / np.where(ok, w, 1.0), 1.0)
+    return lin * s[:, None], ang * s[:, None], dur / s
+
+
 def forward_path(row, T_world_food: np.ndarray, steps: int = 20) -> dict:
     """Execute one schema point (a mapping with the schema column names) from a food frame (world <- food).
 

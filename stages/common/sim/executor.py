@@ -70,6 +70,11 @@ def effective_action(action: dict, profile: str, robot: SimParams | None = None)
         for c in schema.GRASP_ANGULAR:   # in-food (grasp) rotations of 3 degrees or less set to 0
             if abs(float(a[c]) * float(a["Grasp_Duration"])) <= min_rotation:
                 a[c] = 0.0
+        for lin, ang, dur in schema.TWISTS:   # run at the robot's angular speed, the same motion (idempotent)
+            L, W, D = schema.retimed([a[c] for c in lin], [a[c] for c in ang], a[dur], robot.robot_angular_speed)
+            a.update(zip(lin, L[0].tolist()))
+            a.update(zip(ang, W[0].tolist()))
+            a[dur] = float(D[0])
     elif profile != "as_is":
         raise ValueError(f"unknown threshold_profile {profile!r}")
     return a

@@ -30,9 +30,9 @@ FAILURE_CLASSES = ["spill", "insufficient food", "failed attempt", "collision", 
 def paper_ids(actions: pd.DataFrame, tol: float = 1e-9) -> dict:
     """action name -> the paper's Cluster ID, for the actions that are the paper's medoids."""
     med = pd.read_csv(reference.path("kmedoids_centers_k_11.csv"), index_col=0)
-    # the features the robot profile leaves alone (it sets torque thresholds and zeroes small grasp rotations), so a
-    # library exported with library.profile=robot is matched too
-    altered = set(ROBOT_COLUMNS) | set(schema.GRASP_ANGULAR)
+    # the features the robot profile leaves alone (it sets torque thresholds, zeroes small grasp rotations and
+    # retimes the twists), so a library exported with library.profile=robot is matched too
+    altered = set(ROBOT_COLUMNS) | {c for lin, ang, dur in schema.TWISTS for c in (*lin, *ang, dur)}
     feats = [c for c in med.columns if c != "Cluster ID" and c not in altered]
     if not set(feats) <= set(actions.columns):
         return {}

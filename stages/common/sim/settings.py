@@ -10,7 +10,8 @@ from dataclasses import dataclass, field, fields
 
 PREFIX = "sim_"
 # The robot-profile fields keep the names the library's export shares (stages/common/actions.py ROBOT_SHARED).
-ROBOT_FIELDS = ("robot_min_rotation_deg", "robot_grasp_torque", "robot_torque", "robot_ext_force")
+ROBOT_FIELDS = ("robot_min_rotation_deg", "robot_grasp_torque", "robot_torque", "robot_ext_force",
+                "robot_angular_speed")
 # The schema columns the robot profile sets (the grasp rotations below the minimum are zeroed too).
 ROBOT_COLUMNS = ("Grasp_Torque_Threshold", "Pre_Grasp_Torque_Threshold", "Extraction_Torque_Threshold",
                  "Extraction_Force_Threshold")
@@ -123,6 +124,13 @@ class SimParams:
     robot_grasp_torque: float = _doc(1.0, "grasp torque threshold of every medoid (N*m)")
     robot_torque: float = _doc(4.0, "approach and extraction torque thresholds of every medoid (N*m)")
     robot_ext_force: float = _doc(50.0, "extraction force threshold of every medoid (N)")
+    # The authors' first robot library (ada_feeding_action_select/config/full_acquisition_library.yaml.orig), the
+    # one the paper's robot ran, keeps the demonstrated twists; their later, modified library (the same file without
+    # .orig, "modified by modify_ac_library.py") runs every medoid's grasp and extraction at 0.3 rad/s, durations
+    # scaled to keep the motion: the paper's 0.17-0.79 s extractions at 0.6-2.5 rad/s then take 0.6-3 s.
+    robot_angular_speed: float = _doc(0.0, "rad/s at which every medoid twist that rotates is run, its velocities "
+                                           "and duration scaled to the same motion (0 = as demonstrated, the first "
+                                           "robot library; 0.3 = the authors' modified one)")
 
     @property
     def physics_step(self) -> float:
