@@ -8,8 +8,8 @@ and at half of it, through the runner, compared per food.
 
 Per food and pair of steps: the share of rollouts whose outcome (success) changes, and the median change of the forces
 that decide them, each against what it is compared with: the largest filtered axial force on one tine against the
-food's break-in force per tine (pierce_force / 4: what pierces), the largest filtered lateral tine force on a leaf
-against its wedge_force (what catches it; sheets only), and the peak F/T force, relative to itself, over the rollouts
+food's break-in force per tine (pierce_force / 4: what pierces), the distance the tines dragged across a leaf at its
+wedge force against its wedge_travel (what catches it; sheets only), and the peak F/T force, relative to itself, over the rollouts
 where it reaches 1 N (what the thresholds compare). The criterion of issue 29: halving the step changes at most 5% of
 a food's outcomes and its deciding forces by at most 10%. The wall time of each grid is printed too (2 workers), and
 the tables are saved under --out.
@@ -27,7 +27,8 @@ import pandas as pd
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollouts import run_grid  # noqa: E402
 
-FORCES = {"peak_tine_axial": "axial (pierce)", "peak_tine_lateral": "lateral (wedge)", "peak_force": "F/T peak"}
+# what decides an outcome: the axial force that pierces, the drag across a leaf (at its wedge force) that catches it
+FORCES = {"peak_tine_axial": "axial (pierce)", "peak_drag_m": "leaf drag (wedge travel)", "peak_force": "F/T peak"}
 KEY = ["food", "action", "trial"]
 
 
@@ -37,7 +38,7 @@ def _scales(food: str) -> dict:
     m = foods.load_foods().get(food, {})
     src = m["layers"][0] if m.get("form") == "layers" else m
     return {"peak_tine_axial": float(src.get("pierce_force", np.nan)) / 4.0,
-            "peak_tine_lateral": float(m["wedge_force"]) if m.get("sheet") else None, "peak_force": "self"}
+            "peak_drag_m": float(m["wedge_travel"]) if m.get("sheet") else None, "peak_force": "self"}
 
 
 def compare(a: pd.DataFrame, b: pd.DataFrame, floor: float = 1.0) -> pd.DataFrame:

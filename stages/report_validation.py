@@ -205,10 +205,10 @@ def _limits(fm: pd.DataFrame, actions: pd.DataFrame, params: dict) -> str:
         if m.get("sheet"):
             items.append(f"{food}: the leaf is caught when tines sliding across it (at least sim_wedge_speed at the "
                          f"contact) press on it sideways with its wedge force "
-                         f"({float(m.get('wedge_force', 0.0)):.2f} N); a straight press does not catch it. An approach "
-                         "tilted like TA's slides its tines over the leaf on the way down and catches it too, which "
-                         "the paper's robot did not; the leaf's curl, which lets real tines slip over it, is not "
-                         "modelled.")
+                         f"({float(m.get('wedge_force', 0.0)):.2f} N) for {1000 * float(m.get('wedge_travel', 0.0)):.0f}"
+                         " mm of travel, which gathers it into a fold; a straight press, or the slide of a tilted "
+                         "press ending on the plate, does not catch it. The leaf's curl, which lets real tines slip "
+                         "over it, is not modelled.")
     items.append("Not modelled: a food deforming beyond its contact compliance (a pressed leaf or grain sinks into "
                  "the plate's soft contact instead), a leaf's curl and wrinkles, juice and adhesion, a piece cut "
                  "apart anywhere but at its part bond, and the arm's dynamics beyond sim_arm_stiffness.")

@@ -37,7 +37,8 @@ PERTURBATION_COLUMNS = ["piece_dx", "piece_dy", "piece_yaw", "size_scale", "fric
                         "frame_dyaw"]
 TRACE_FIELDS = ["t", "fx", "fy", "fz", "tx", "ty", "tz"]
 COLUMNS = (["action", "kind", "food", "trial", "seed", "success", "failure", "mass_acquired_g", "item_mass_g",
-            "peak_force", "peak_torque", "peak_plate_force", "peak_tine_axial", "peak_tine_lateral", "threshold_phase",
+            "peak_force", "peak_torque", "peak_plate_force", "peak_tine_axial", "peak_tine_lateral", "peak_drag_m",
+            "threshold_phase",
             "cut_approach", "cut_grasp",
             "cut_extraction", "grasp_done", "sim_duration", "pierced", "broken"] + PERTURBATION_COLUMNS
            + ["contact_trace"])

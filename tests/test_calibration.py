@@ -69,17 +69,17 @@ def test_outcome_calibration_is_an_option_never_the_default():
 
 
 def test_fit_moves_a_food_into_the_observed_range_reproducibly(paper_actions):
-    """Jello, whose hand-set grip holds it on VS's pull, observed never to come up: the fit weakens the grip, and
-    the same inputs and seed give the same parameters."""
+    """Jello, whose grip (from a gel's modulus and wet friction) lets it slide off VS's pull, observed always to
+    come up: the fit strengthens the grip, and the same inputs and seed give the same parameters."""
     acts = paper_actions[paper_actions["action"] == "VS"].reset_index(drop=True)
-    obs = pd.DataFrame([{"food": "jello", "actions": "VS", "aggregate": "best", "n": 2, "success_low": 0.0,
-                         "success_high": 0.0, "source": "test"}])
+    obs = pd.DataFrame([{"food": "jello", "actions": "VS", "aggregate": "best", "n": 2, "success_low": 1.0,
+                         "success_high": 1.0, "source": "test"}])
     tables = {"actions": acts, "observed_outcomes": obs}
     a = run_stage(calibrate, tables, {"grid": 3, "sim_hold_time": 1.0})["calibration"]
     b = run_stage(calibrate, tables, {"grid": 3, "sim_hold_time": 1.0}, each=True)["calibration"]
     r = a.iloc[0]
-    assert r["rate_prior"] > 0 and r["residual_fitted"] == 0.0 and r["rate_fitted"] == 0.0
-    assert r["hold"] < 1.0 or r["pierce"] > 1.0
+    assert r["rate_prior"] < 1.0 and r["residual_fitted"] == 0.0 and r["rate_fitted"] == 1.0
+    assert r["hold"] > 1.0 or r["pierce"] < 1.0
     assert r["evaluations"] >= 2 and json.loads(r["grid_json"])   # the residual at every point tried is kept
     pd.testing.assert_frame_equal(a, b)   # the whole artifact, byte for byte the same table
 

@@ -147,14 +147,13 @@ def _outcomes_of(cid, action, food, model, trials=3, prm=None):
 
 
 def test_jello_slides_off_a_straight_pull_and_stays_when_the_extraction_rotates(cid, vs):
-    """A gel whose grip along the tines is below its weight creeps off straight tines (the viscous slip_damping
-    slows it to mm/s) and stays when the extraction turns the fork, taking the load across the tines. The shipped
-    jello's grip through its whole 15 mm (hold_per_cm 0.02 N/cm on 4 tines: 0.12 N against 0.14 N) leaves an
-    excess too small to slide it off within the hold: here half of it (README: what the simulation does not
-    reproduce)."""
+    """A gel whose grip along the tines is below its weight slides off straight tines (the viscous slip_damping
+    slows it to cm/s) and stays when the extraction turns the fork, taking the load across the tines. The shipped
+    jello: its grip through its whole 15 mm (hold_per_cm 0.008 N/cm on 4 tines, from a gel's modulus and wet
+    friction: 0.05 N) is a third of its 0.14 N weight (foods.toml)."""
     straight = vs | {E + "Linear_Z": 0.04}   # lifted at 4 cm/s for the 1 s extraction
     rotated = straight | {E + "Angular_X": 2.5}   # turning the fork meanwhile: the load goes across the tines
-    gel = _food("jello", hold_per_cm=0.01)
+    gel = _food("jello")
     s = _outcomes_of(cid, straight, "jello", gel)
     r = _outcomes_of(cid, rotated, "jello", gel)
     assert all(x["pierced"] for x in s + r)            # both skewer it
@@ -177,6 +176,18 @@ def test_spinach_is_acquired_only_by_wedging_with_lateral_force(cid, vs):
     assert not any(x["success"] for x in down) and not any(x["pierced"] for x in down)
     # with the robot's bent tines (29 degrees off VS's vertical handle) the drag catches the leaf 1 of 3 times
     assert sum(x["success"] for x in wedge) >= 1
+
+
+def test_a_leaf_is_caught_only_after_the_tines_have_dragged_across_it_its_wedge_travel(cid, vs):
+    """The same drag at its wedge force catches the leaf when it runs farther than the leaf's wedge_travel, and not
+    when the leaf needs more travel than the drag gives (a moment's friction at the end of a press is no fold)."""
+    at = dict.fromkeys(schema.TARGET_OFFSET, 0.0)
+    prm = executor.SimParams(aim="human")
+    drag = vs | at | {G + "Linear_X": 0.03, "Grasp_Duration": 1.0}   # 3 cm across the leaf
+    short = _outcomes_of(cid, drag, "spinach", _food("spinach", pierce_force=100.0, wedge_travel=0.005), prm=prm)
+    far = _outcomes_of(cid, drag, "spinach", _food("spinach", pierce_force=100.0, wedge_travel=0.2), prm=prm)
+    assert sum(x["success"] for x in short) >= 1
+    assert not any(x["success"] or x["pierced"] for x in far)
 
 
 def test_a_round_firm_piece_is_pierced_from_above(cid, vs):

@@ -126,6 +126,8 @@ class _Trial:
         self.alpha = prm.time_step / (prm.ft_filter + prm.time_step) if prm.ft_filter > 0 else 1.0
         self.axial: dict[int, dict] = {}     # filtered axial tip force of each tine (link -> N), per body
         self.lateral: dict[int, float] = {}
+        self.drag_speed: dict[int, float] = {}   # sheet -> tine's sliding speed across it this step (m/s)
+        self.dragged: dict[int, float] = {}      # sheet -> m the tines have dragged across it at its wedge force
         self.drive = None
         self.last_target = None              # the drive's target at the end of the last control step (substeps)
         self.arm_yield = np.zeros(3)         # the arm's deflection at the tip (m, world), arm_stiffness > 0
@@ -221,7 +223,11 @@ class _Trial:
             self.peak_lateral = max(self.peak_lateral, self.lateral[b])
             body = self.by_id[b]
             if body.sheet:
+                # a leaf folds onto the tines once they have dragged across it, at its wedge force, far enough to
+                # gather the fold (wedge_travel): a moment's friction of a press that ends on the plate does not
                 if self.lateral[b] >= body.wedge_force:
+                    self.dragged[b] = self.dragged.get(b, 0.0) + self.drag_speed.get(b, 0.0) * self.prm.time_step
+                if self.lateral[b] >= body.wedge_force and self.dragged.get(b, 0.0) >= body.wedge_travel:
                     self.caught.add(b)
                     self._attach(b, pf_t, qf)
             elif max(filt.values(), default=0.0) >= body.pierce_force / 4.0:
@@ -242,6 +248,7 @@ class _Trial:
         not gripped, each tine contact's (link, axial force, lateral force, depth)."""
         per_body: dict[int, list] = {}
         plate_force = 0.0
+        self.drag_speed.clear()
         for c in p.getContactPoints(bodyA=self.fork, physicsClientId=self.cid):
             b, link, n, fn = c[2], c[3], np.array(c[7]), c[9]
             if self.t_contact is None and b in self.by_id:
@@ -258,21 +265,24 @@ class _Trial:
                 head_on = abs(float(n @ axis)) >= self._cos_cone
                 ax = abs(float((fn * n + lat) @ axis)) if tip and head_on else 0.0
                 fric = float(np.linalg.norm(lat - (lat @ n) * n))
-                if self.by_id[b].sheet and not self._sliding(b, np.array(c[5]), pf, n):
-                    fric = 0.0   # a leaf is wedged by tines dragged across it, not by friction of a press
+                if self.by_id[b].sheet:
+                    v = self._slip_speed(b, np.array(c[5]), pf, n)
+                    if v < self.prm.wedge_speed:
+                        fric = 0.0   # a leaf is wedged by tines dragged across it, not by friction of a press
+                    self.drag_speed[b] = max(self.drag_speed.get(b, 0.0), v if fric > 0 else 0.0)
                 per_body.setdefault(b, []).append((link, ax, fric, max(0.0, -float(c[8])) if ax > 0 else 0.0))
         self.peak_plate = max(self.peak_plate, plate_force)
         return per_body
 
-    def _sliding(self, b, point, pf, n) -> bool:
-        """Whether the tine slides across the body at a contact point (relative tangential speed >= wedge_speed):
-        the lateral force that wedges a leaf is the friction of tines dragged across it; pressing it into the plate
-        makes friction too (the solver's static friction), which must not catch it."""
+    def _slip_speed(self, b, point, pf, n) -> float:
+        """The tine's tangential speed across the body at a contact point (m/s): the lateral force that wedges a leaf
+        is the friction of tines dragged across it (at wedge_speed or faster); pressing it into the plate makes
+        friction too (the solver's static friction), which must not catch it."""
         (vf, wf), (vb, wb) = (p.getBaseVelocity(x, physicsClientId=self.cid) for x in (self.fork, b))
         pb = np.array(p.getBasePositionAndOrientation(b, physicsClientId=self.cid)[0])
         v = (np.array(vf) + np.cross(wf, point - pf)) - (np.array(vb) + np.cross(wb, point - pb))
         vt = v - (v @ n) * n
-        return float(vt @ vt) >= self.prm.wedge_speed ** 2
+        return math.sqrt(float(vt @ vt))
 
     def _filter_tines(self, b, cs) -> dict:
         """Each tine breaks in on its own share of the axial force, against pierce_force / 4. The share follows
@@ -721,7 +731,8 @@ class _Rollout:
         out = {"success": bool(success), "failure": failure, "mass_acquired_g": 1000.0 * mass,
                "item_mass_g": 1000.0 * food.item_mass, "peak_force": tr.peak_force, "peak_torque": tr.peak_torque,
                "peak_plate_force": tr.peak_plate, "peak_tine_axial": tr.peak_axial,
-               "peak_tine_lateral": tr.peak_lateral, "threshold_phase": "+".join(phases) if phases else "none",
+               "peak_tine_lateral": tr.peak_lateral, "peak_drag_m": max(tr.dragged.values(), default=0.0),
+               "threshold_phase": "+".join(phases) if phases else "none",
                "cut_approach": bool(cut.get("approach")), "cut_grasp": bool(cut.get("grasp")),
                "cut_extraction": bool(cut.get("extraction")),
                "grasp_done": float(self.done.get("grasp", np.nan)),

@@ -68,6 +68,7 @@ class Body:
     lateral_per_cm: float
     sheet: bool = False
     wedge_force: float = 0.0
+    wedge_travel: float = 0.0   # m of tine dragged across the sheet (at wedge_force) that gathers it into a fold
     sheet_fold: float = 0.0
     slip_damping: float = 0.0   # N*s/m per cm of tine: viscous resistance to slipping along the tines (gels)
 
@@ -205,7 +206,7 @@ def build_food(cid: int, name: str, m: dict, pose: tuple, scale: float, friction
     half = _half(m["shape"], m["size"]) * scale
     mass = m["mass"] * scale ** 3
     sheet = dict(sheet=bool(m.get("sheet", False)), wedge_force=float(m.get("wedge_force", 0.0)),
-                 sheet_fold=float(m.get("sheet_fold", 0.0)))
+                 wedge_travel=float(m.get("wedge_travel", 0.0)), sheet_fold=float(m.get("sheet_fold", 0.0)))
     zc = world.PLATE_TOP + half[2]
     parts = int(m.get("parts", 1))
     if parts == 2:   # two halves along the major axis, held together by the material's cohesion
