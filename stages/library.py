@@ -51,6 +51,7 @@ STAGE = {
         # back 0; their modified one (the same file without .orig): z -0.02, back 0.01 (with
         # shared.robot_angular_speed=0.3). None keeps the demonstrated offsets.
         "robot_pre_offset_z": -0.03,
+        # m of the medoids' pre_offset horizontally toward the side the approach starts from (0.01 in the later file)
         "robot_pre_offset_back": 0.0,
     },
     "shared": ROBOT_SHARED + ["export_profile", "utensil"],
