@@ -71,9 +71,15 @@ def tree_hash(root: Path, cache=None, files: list[str] | None = None) -> str:
     h = hashlib.sha256()
     if files is None:
         files = sorted(str(p.relative_to(root)) for p in walk(root))
-    for rel in files:
+    if fs.is_remote(root):
+        for rel in files:
+            h.update(rel.encode())
+            h.update((cache.identity(root / rel) or "missing").encode())
+        return h.hexdigest()
+    base = os.fspath(root)
+    for rel in files:   # strings, not Paths: this loop runs once for every file of the dataset
         h.update(rel.encode())
-        h.update((cache.identity(root / rel) or "missing").encode())
+        h.update((cache.local(os.path.join(base, rel)) or "missing").encode())
     return h.hexdigest()
 
 

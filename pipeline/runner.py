@@ -168,8 +168,14 @@ class Runner(Staleness, Execution):
                 return self._run(targets)
 
     def _reload_lock(self):
-        self.lock = store.load_lock(self.cfg.data)
-        self._lock_text = json.dumps(self.lock, sort_keys=True)
+        # the lock file as read at start-up is kept when it has not changed since (its stat stamp, as for any
+        # file): parsing a large dataset's lock twice costs a no-op run half a second
+        lock_path = fs.path(self.cfg.data) / store.LOCK_NAME
+        now = store.stamp(lock_path) if not fs.is_remote(lock_path) else None
+        if now is None or now != getattr(self, "_lock_stamp", None):
+            self.lock = store.load_lock(self.cfg.data)
+            self._lock_text = json.dumps(self.lock, sort_keys=True)
+            self._lock_stamp = now
         self.cache = store.HashCache(self.lock)
         self.catalog = run_catalog(self.cfg)  # anew: the sources remember their hashes for one run
         self._context = None   # the run's context, computed anew once the run holds the root (run_context)

@@ -169,28 +169,35 @@ def read_arrow(path: Path, columns: list[str] | None = None) -> pa.Table:
 class Lock(dict):
     """The lock file's content, with the snapshot it was read as (`base`): save_lock merges against it."""
 
-    def __init__(self, *args, **kw):
+    def __init__(self, *args, base: dict | None = None, **kw):
         super().__init__(*args, **kw)
-        self.base = json.loads(json.dumps(self))
+        self.base = base if base is not None else json.loads(json.dumps(self))
 
 
-def _read_lock(p: Path) -> dict:
+def _read_lock(p: Path, copies: int = 1) -> list[dict]:
+    """The lock file's content, parsed `copies` times (independent copies: parsing twice is cheaper than a deep
+    copy of a large lock)."""
+    empty = [{"stages": {}, "files": {}} for _ in range(copies)]
     try:
-        lock = json.loads(fs.fresh(p).read_bytes())   # read anew (never a cached listing): another run may commit
+        text = fs.fresh(p).read_bytes()   # read anew (never a cached listing): another run may commit
+        locks = [json.loads(text) for _ in range(copies)]
     except (FileNotFoundError, NotADirectoryError):
-        return {"stages": {}, "files": {}}
+        return empty
     except (json.JSONDecodeError, UnicodeDecodeError):  # a lock is always written atomically, but never trust it
-        return {"stages": {}, "files": {}}
+        return empty
+    lock = locks[0]
     if not isinstance(lock, dict) or not isinstance(lock.get("stages", {}), dict) \
             or not isinstance(lock.get("files", {}), dict):
-        return {"stages": {}, "files": {}}
-    lock.setdefault("stages", {})
-    lock.setdefault("files", {})
-    return lock
+        return empty
+    for x in locks:
+        x.setdefault("stages", {})
+        x.setdefault("files", {})
+    return locks
 
 
 def load_lock(root: Path) -> Lock:
-    return Lock(_read_lock(fs.path(root) / LOCK_NAME))
+    lock, base = _read_lock(fs.path(root) / LOCK_NAME, copies=2)
+    return Lock(lock, base=base)
 
 
 def save_lock(root: Path, lock: dict) -> None:
@@ -200,7 +207,7 @@ def save_lock(root: Path, lock: dict) -> None:
     before another run finished.)"""
     p = fs.path(root) / LOCK_NAME
     base = getattr(lock, "base", None)
-    disk = _read_lock(p) if base is not None else {"stages": {}, "files": {}}
+    disk = _read_lock(p)[0] if base is not None else {"stages": {}, "files": {}}
     merged = {k: v for k, v in disk.items()}
     for section in ("stages", "files"):
         mine, old = lock.get(section, {}), (base or {}).get(section, {})
@@ -210,7 +217,8 @@ def save_lock(root: Path, lock: dict) -> None:
     for k, v in lock.items():
         if k not in ("stages", "files"):
             merged[k] = v
-    write_atomic(p, json.dumps(merged, indent=1, sort_keys=True).encode())
+    # compact: a lock holding a large dataset's file hashes is tens of MB, and indenting it costs seconds
+    write_atomic(p, json.dumps(merged, sort_keys=True, separators=(",", ":")).encode())
     if base is not None:  # what is on disk now is the new base; keep what others wrote in memory too
         for section in ("stages", "files"):
             lock.setdefault(section, {}).update({k: v for k, v in merged[section].items()
@@ -243,6 +251,13 @@ def _object_stamp(found: dict | None) -> dict | None:
                                                                                   found.get("created"))})}
 
 
+def _key(path) -> str:
+    """A local file's key in the hash cache: its absolute path, made without a system call (resolve() stats every
+    component, 8 calls a file on a 50,000-file dataset). Only a key: what is exact is the stat stamp it is checked
+    against, so two spellings of one file cost a rehash, never a wrong hash."""
+    return os.path.abspath(path)
+
+
 class HashCache:
     """Content hashes of files, remembered by (size, mtime, ctime, inode, device) as git's index does: an edit that
     keeps the size and restores the mtime still changes the ctime (which no user call can set back), and a file
@@ -255,21 +270,26 @@ class HashCache:
     def __call__(self, path: Path) -> str | None:
         if fs.is_url(path) or fs.is_remote(path):
             return self._object(fs.path(path))
-        path = Path(path)
+        return self.local(os.fspath(path))
+
+    def local(self, path: str) -> str | None:
+        """__call__ for a local file named by a string: no pathlib on the way (the raw hash of a large dataset
+        asks for every one of its files, 50,000 at 16 times the paper's size)."""
         try:
-            st = path.stat()
+            st = os.stat(path)
         except OSError:
             return None
         if not stat.S_ISREG(st.st_mode):
             return f"not-a-regular-file:{stat.S_IFMT(st.st_mode):o}"
-        key = str(path.resolve())
-        stamp = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "inode": st.st_ino,
-                 "device": st.st_dev}
+        key = _key(path)
         hit = self.entries.get(key)
-        if hit and all(hit.get(k) == v for k, v in stamp.items()):
+        if hit and hit.get("size") == st.st_size and hit.get("mtime_ns") == st.st_mtime_ns \
+                and hit.get("ctime_ns") == st.st_ctime_ns and hit.get("inode") == st.st_ino \
+                and hit.get("device") == st.st_dev:
             return hit["sha256"]
-        digest = file_hash(path)
-        self.entries[key] = {**stamp, "sha256": digest}
+        digest = file_hash(Path(path))
+        self.entries[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns,
+                             "inode": st.st_ino, "device": st.st_dev, "sha256": digest}
         return digest
 
     def _object(self, path) -> str | None:
@@ -307,7 +327,8 @@ class HashCache:
         is not read back to hash it. (Runs on one root are serialised by run_lock, so nobody writes in between.)"""
         found = stamp(path)
         if found is not None:
-            self.entries[str(fs.resolve(path))] = {**found, "sha256": digest}
+            self.entries[_key(path) if not (fs.is_url(path) or fs.is_remote(path)) else str(fs.resolve(path))] = {
+                **found, "sha256": digest}
 
 
 @contextlib.contextmanager

@@ -202,9 +202,20 @@ EXPECTED = "subject{N}_{food}/ folders of the published layout, or *.mcap record
 
 
 def any_found(raw_dir) -> bool:
-    """Whether any trial of either layout is on disk (a listing only: no file is opened)."""
-    layout = scan(raw_dir)
-    return bool(layout["csv"] or layout["mcap"])
+    """Whether any trial of either layout is on disk (a listing only: no file is opened). Stops at the first one
+    (scan's rules: an MCAP file at the top or in a subject{N}_{food} folder, a trial folder or trial file there)."""
+    ls = lister(fs.path(raw_dir))
+    top = ls()
+    if any(e.name.endswith(MCAP_SUFFIX) and not _is_dir(e) for e in top):
+        return True
+    for sub in top:
+        if not _is_dir(sub) or not SUBJECT_LIKE.match(sub.name) or parse_subject(sub.name) is None:
+            continue
+        for e in ls(sub.name):
+            if (TRIAL_DIR.match(e.name) and _is_dir(e)) or TRIAL_FILE.match(e.name) \
+                    or (e.name.endswith(MCAP_SUFFIX) and not _is_dir(e)):
+                return True
+    return False
 
 
 def dataset_problems(raw_dir) -> list[str]:
