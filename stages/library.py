@@ -47,7 +47,7 @@ STAGE = {
         # Robot-profile adjustment: every medoid's pre_offset as in the authors' robot library, z below the food
         # frame's origin (the robot's frame sits at the mask's mean depth, a demonstration's on the plate) and,
         # horizontally, `robot_pre_offset_back` toward the side the approach starts from. Their first library
-        # (ada_feeding_action_select/config/full_acquisition_library.yaml.orig), which the paper's robot ran: z -0.03,
+        # (ada_feeding_action_select/config/full_acquisition_library.yaml.orig, the paper's medoids unchanged): z -0.03,
         # back 0; their modified one (the same file without .orig): z -0.02, back 0.01 (with
         # shared.robot_angular_speed=0.3). None keeps the demonstrated offsets.
         "robot_pre_offset_z": -0.03,

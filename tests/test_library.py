@@ -208,7 +208,7 @@ def test_robot_profile_adjusts_medoids_only(paper, robot, robot_modified, medoid
 
 # Medoids of the authors' robot libraries (personalrobotics/ada_feeding, ada_feeding_action_select/config/), identified
 # by pre_pos: (pre_pos, pre_offset, ext_linear, ext_angular, ext_duration), as the files give them. The first library
-# (full_acquisition_library.yaml.orig, which the paper's robot ran):
+# (full_acquisition_library.yaml.orig, the paper's medoids unchanged):
 ADA_FIRST_MEDOIDS = [
     ([0.04736757613920517, 0.06214566762976613, 0.09712448722679744], [0.0, 0.0, -0.03],
      [0.016968510869459982, -0.025293421026779155, 0.17759520198398798],

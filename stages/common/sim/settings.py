@@ -124,8 +124,8 @@ class SimParams:
     robot_grasp_torque: float = _doc(1.0, "grasp torque threshold of every medoid (N*m)")
     robot_torque: float = _doc(4.0, "approach and extraction torque thresholds of every medoid (N*m)")
     robot_ext_force: float = _doc(50.0, "extraction force threshold of every medoid (N)")
-    # The authors' first robot library (ada_feeding_action_select/config/full_acquisition_library.yaml.orig), the
-    # one the paper's robot ran, keeps the demonstrated twists; their later, modified library (the same file without
+    # The authors' first robot library (ada_feeding_action_select/config/full_acquisition_library.yaml.orig, the
+    # paper's medoids unchanged) keeps the demonstrated twists; their later, modified library (the same file without
     # .orig, "modified by modify_ac_library.py") runs every medoid's grasp and extraction at 0.3 rad/s, durations
     # scaled to keep the motion: the paper's 0.17-0.79 s extractions at 0.6-2.5 rad/s then take 0.6-3 s.
     robot_angular_speed: float = _doc(0.0, "rad/s at which every medoid twist that rotates is run, its velocities "
