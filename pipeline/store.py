@@ -238,6 +238,10 @@ def stamp(path: Path) -> dict | None:
         return None
     if not stat.S_ISREG(st.st_mode):
         return None
+    return _stat_stamp(st)
+
+
+def _stat_stamp(st: os.stat_result) -> dict:
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns, "inode": st.st_ino,
             "device": st.st_dev}
 
@@ -281,15 +285,12 @@ class HashCache:
             return None
         if not stat.S_ISREG(st.st_mode):
             return f"not-a-regular-file:{stat.S_IFMT(st.st_mode):o}"
-        key = _key(path)
+        key, now = _key(path), _stat_stamp(st)
         hit = self.entries.get(key)
-        if hit and hit.get("size") == st.st_size and hit.get("mtime_ns") == st.st_mtime_ns \
-                and hit.get("ctime_ns") == st.st_ctime_ns and hit.get("inode") == st.st_ino \
-                and hit.get("device") == st.st_dev:
+        if hit and all(hit.get(k) == v for k, v in now.items()):
             return hit["sha256"]
         digest = file_hash(Path(path))
-        self.entries[key] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "ctime_ns": st.st_ctime_ns,
-                             "inode": st.st_ino, "device": st.st_dev, "sha256": digest}
+        self.entries[key] = {**now, "sha256": digest}
         return digest
 
     def _object(self, path) -> str | None:
