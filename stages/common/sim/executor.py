@@ -227,9 +227,9 @@ class _Trial:
                 # gather the fold (wedge_travel): a moment's friction of a press that ends on the plate does not
                 if self.lateral[b] >= body.wedge_force:
                     self.dragged[b] = self.dragged.get(b, 0.0) + self.drag_speed.get(b, 0.0) * self.prm.time_step
-                if self.lateral[b] >= body.wedge_force and self.dragged.get(b, 0.0) >= body.wedge_travel:
-                    self.caught.add(b)
-                    self._attach(b, pf_t, qf)
+                    if self.dragged[b] >= body.wedge_travel:
+                        self.caught.add(b)
+                        self._attach(b, pf_t, qf)
             elif max(filt.values(), default=0.0) >= body.pierce_force / 4.0:
                 self._attach(b, pf_t, qf)
         if self.grips:   # the tine sample points in the world, once per step for every grip
