@@ -37,6 +37,7 @@ class Catalog:
         self.files = datasets.Files({"": self.data, **({"reports/": fs.path(reports)} if reports else {})})
         self.written: dict = {}   # the tables saved through this catalog (datasets.Table: loaded without a re-read)
         self._partitioned: dict = {}   # {name: whether the table is partitioned}, as first found or last written
+        self._partitioned_tables: dict = {}   # {name: its datasets.PartitionedTable}
 
     def dataset(self, name: str):
         """The dataset called `name`: a source; "exclusions", every stage's exclusion rows in graph order; else the
@@ -55,8 +56,11 @@ class Catalog:
         if partitioned is None:
             partitioned = (store.parts_dir(self.data, name) / store.PARTS_INDEX).exists()
         self._partitioned[name] = partitioned
-        if partitioned:
-            return datasets.PartitionedTable(store.parts_dir(self.data, name))
+        if partitioned:   # one object a name: its index is parsed once while the file keeps its stat stamp
+            table = self._partitioned_tables.get(name)
+            if table is None:
+                table = self._partitioned_tables[name] = datasets.PartitionedTable(store.parts_dir(self.data, name))
+            return table
         return datasets.Table(store.table_path(self.data, name), self.written)
 
     def stage_order(self) -> list[str]:

@@ -76,10 +76,11 @@ def tree_hash(root: Path, cache=None, files: list[str] | None = None) -> str:
             h.update(rel.encode())
             h.update((cache.identity(root / rel) or "missing").encode())
         return h.hexdigest()
-    base = os.fspath(root)
+    base = os.path.abspath(root)   # the cache key of base/rel is then base + "/" + rel (no call per file)
     for rel in files:   # strings, not Paths: this loop runs once for every file of the dataset
         h.update(rel.encode())
-        h.update((cache.local(os.path.join(base, rel)) or "missing").encode())
+        path = f"{base}/{rel}"
+        h.update((cache.local(path, path) or "missing").encode())
     return h.hexdigest()
 
 
@@ -243,8 +244,15 @@ class PartitionedTable(Dataset):
         digest = cache(self.path)
         if digest is None:
             return None
-        for path, sha in self.part_paths().items():
-            if cache(path) != sha:
+        if fs.is_remote(self.folder):
+            for path, sha in self.part_paths().items():
+                if cache(path) != sha:
+                    return f"modified:{digest}"
+            return digest
+        folder = os.path.abspath(self.folder)   # strings: a large table has hundreds of parts, checked every run
+        for p in self.index()["parts"]:
+            path = f"{folder}/{p['file']}"
+            if cache.local(path, path) != p["sha256"]:
                 return f"modified:{digest}"
         return digest
 

@@ -174,7 +174,6 @@ class Runner(Staleness, Execution):
         now = store.stamp(lock_path) if not fs.is_remote(lock_path) else None
         if now is None or now != getattr(self, "_lock_stamp", None):
             self.lock = store.load_lock(self.cfg.data)
-            self._lock_text = json.dumps(self.lock, sort_keys=True)
             self._lock_stamp = now
         self.cache = store.HashCache(self.lock)
         self.catalog = run_catalog(self.cfg)  # anew: the sources remember their hashes for one run
@@ -212,7 +211,7 @@ class Runner(Staleness, Execution):
             completed = True
         finally:
             executor.close()
-            if json.dumps(self.lock, sort_keys=True) != self._lock_text:  # a no-op run leaves the lock file alone
+            if self.lock.changed():  # a no-op run leaves the lock file alone
                 store.save_lock(cfg.data, self.lock)
             try:
                 summary = self.exclusion_summary()

@@ -166,38 +166,93 @@ def read_arrow(path: Path, columns: list[str] | None = None) -> pa.Table:
     return pq.read_table(path, columns=[c for c in columns if c in have], **opts)
 
 
+class _Entries(dict):
+    """The lock's "files" section (cached file hashes): a dict that notes when an entry is set, so a run can tell
+    whether it changed any without comparing tens of MB of it (the only writer is HashCache, through []=)."""
+
+    dirty = False
+
+    def __setitem__(self, key, value):
+        self.dirty = True
+        super().__setitem__(key, value)
+
+
+def _small(lock: dict) -> str:
+    """Everything of a lock but its cached file hashes, canonically encoded (a few KB: compared as text)."""
+    return json.dumps({k: v for k, v in lock.items() if k != "files"}, sort_keys=True)
+
+
 class Lock(dict):
-    """The lock file's content, with the snapshot it was read as (`base`): save_lock merges against it."""
+    """The lock file's content, with the snapshot it was read as (`base`): save_lock merges against it. The
+    snapshot is parsed from the file's bytes only when a save needs it (a no-op run parses the lock once).
+    changed(): whether anything differs from what was read (or last saved)."""
 
-    def __init__(self, *args, base: dict | None = None, **kw):
+    def __init__(self, *args, base: dict | None = None, text: bytes | None = None, **kw):
         super().__init__(*args, **kw)
-        self.base = base if base is not None else json.loads(json.dumps(self))
+        self["files"] = _Entries(self.get("files", {}))
+        self._text = text
+        self._base = base if base is not None or text is not None else json.loads(json.dumps(self))
+        self._snapshot = _small(self)
+
+    @property
+    def base(self) -> dict:
+        if self._base is None:
+            self._base = _read_text(self._text)
+        return self._base
+
+    @base.setter
+    def base(self, value: dict) -> None:
+        self._base, self._text = value, None
+
+    def changed(self) -> bool:
+        files = self.get("files")
+        return not isinstance(files, _Entries) or files.dirty or _small(self) != self._snapshot
+
+    def _saved(self) -> None:
+        """What is in memory is now what the file holds (save_lock merged and wrote it)."""
+        files = self.get("files")
+        if isinstance(files, _Entries):   # the same dict: the run's HashCache writes into it
+            files.dirty = False
+        self._snapshot = _small(self)
 
 
-def _read_lock(p: Path, copies: int = 1) -> list[dict]:
-    """The lock file's content, parsed `copies` times (independent copies: parsing twice is cheaper than a deep
-    copy of a large lock)."""
-    empty = [{"stages": {}, "files": {}} for _ in range(copies)]
+def _empty() -> dict:
+    return {"stages": {}, "files": {}}
+
+
+def _read_text(text: bytes | None) -> dict:
+    """A lock file's bytes parsed, checked and completed; the empty lock for None or anything malformed (a lock is
+    always written atomically, but never trust it)."""
+    if text is None:
+        return _empty()
     try:
-        text = fs.fresh(p).read_bytes()   # read anew (never a cached listing): another run may commit
-        locks = [json.loads(text) for _ in range(copies)]
-    except (FileNotFoundError, NotADirectoryError):
-        return empty
-    except (json.JSONDecodeError, UnicodeDecodeError):  # a lock is always written atomically, but never trust it
-        return empty
-    lock = locks[0]
+        lock = json.loads(text)
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return _empty()
     if not isinstance(lock, dict) or not isinstance(lock.get("stages", {}), dict) \
             or not isinstance(lock.get("files", {}), dict):
-        return empty
-    for x in locks:
-        x.setdefault("stages", {})
-        x.setdefault("files", {})
-    return locks
+        return _empty()
+    lock.setdefault("stages", {})
+    lock.setdefault("files", {})
+    return lock
+
+
+def _lock_bytes(p: Path) -> bytes | None:
+    try:
+        return fs.fresh(p).read_bytes()   # read anew (never a cached listing): another run may commit
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+
+
+def _read_lock(p: Path) -> dict:
+    """The lock file's content (the empty lock when there is none or it is malformed)."""
+    return _read_text(_lock_bytes(p))
 
 
 def load_lock(root: Path) -> Lock:
-    lock, base = _read_lock(fs.path(root) / LOCK_NAME, copies=2)
-    return Lock(lock, base=base)
+    text = _lock_bytes(fs.path(root) / LOCK_NAME)
+    # the snapshot is the same bytes parsed again, when (if ever) a save needs it
+    return Lock(_read_text(text), text=text) if text is not None else Lock(_empty(), base=_empty())
 
 
 def save_lock(root: Path, lock: dict) -> None:
@@ -207,7 +262,7 @@ def save_lock(root: Path, lock: dict) -> None:
     before another run finished.)"""
     p = fs.path(root) / LOCK_NAME
     base = getattr(lock, "base", None)
-    disk = _read_lock(p)[0] if base is not None else {"stages": {}, "files": {}}
+    disk = _read_lock(p) if base is not None else {"stages": {}, "files": {}}
     merged = {k: v for k, v in disk.items()}
     for section in ("stages", "files"):
         mine, old = lock.get(section, {}), (base or {}).get(section, {})
@@ -218,12 +273,17 @@ def save_lock(root: Path, lock: dict) -> None:
         if k not in ("stages", "files"):
             merged[k] = v
     # compact: a lock holding a large dataset's file hashes is tens of MB, and indenting it costs seconds
-    write_atomic(p, json.dumps(merged, sort_keys=True, separators=(",", ":")).encode())
+    text = json.dumps(merged, sort_keys=True, separators=(",", ":")).encode()
+    write_atomic(p, text)
     if base is not None:  # what is on disk now is the new base; keep what others wrote in memory too
         for section in ("stages", "files"):
             lock.setdefault(section, {}).update({k: v for k, v in merged[section].items()
                                                  if k not in lock[section]})
-        lock.base = json.loads(json.dumps(merged))
+        if isinstance(lock, Lock):
+            lock._base, lock._text = None, text   # parsed when the next save needs it
+            lock._saved()
+        else:
+            lock.base = json.loads(text)
 
 
 def stamp(path: Path) -> dict | None:
@@ -276,21 +336,27 @@ class HashCache:
             return self._object(fs.path(path))
         return self.local(os.fspath(path))
 
-    def local(self, path: str) -> str | None:
+    def local(self, path: str, key: str | None = None) -> str | None:
         """__call__ for a local file named by a string: no pathlib on the way (the raw hash of a large dataset
-        asks for every one of its files, 50,000 at 16 times the paper's size)."""
+        asks for every one of its files, 50,000 at 16 times the paper's size). key: its cache key when the caller
+        has made it already (an absolute path: `_key(path)`, or the same spelled another way, which costs only a
+        rehash)."""
         try:
             st = os.stat(path)
         except OSError:
             return None
         if not stat.S_ISREG(st.st_mode):
             return f"not-a-regular-file:{stat.S_IFMT(st.st_mode):o}"
-        key, now = _key(path), _stat_stamp(st)
+        if key is None:
+            key = _key(path)
         hit = self.entries.get(key)
-        if hit and all(hit.get(k) == v for k, v in now.items()):
+        # the stamp's five fields compared one by one (no dict made for the 70,000 files of a large no-op run)
+        if hit is not None and hit.get("mtime_ns") == st.st_mtime_ns and hit.get("ctime_ns") == st.st_ctime_ns \
+                and hit.get("size") == st.st_size and hit.get("inode") == st.st_ino \
+                and hit.get("device") == st.st_dev:
             return hit["sha256"]
         digest = file_hash(Path(path))
-        self.entries[key] = {**now, "sha256": digest}
+        self.entries[key] = {**_stat_stamp(st), "sha256": digest}
         return digest
 
     def _object(self, path) -> str | None:

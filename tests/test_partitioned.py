@@ -109,3 +109,48 @@ def test_a_part_the_index_does_not_name_counts_for_nothing(runs, raw, tmp_path):
     assert record["executed"] == ["smooth"]   # stale ("output modified"); its rerun writes the same table again
     assert not stray.exists()
     assert _artifacts(data) == _artifacts(runs / "w1")
+
+
+def test_a_deleted_or_edited_part_is_found_by_a_no_op_check(runs, raw, tmp_path):
+    """The no-op check of a partitioned table stats every part the index names (string paths, the stamp compared
+    field by field): a deleted part, or one edited in place with its size and mtime restored, makes the stage
+    stale, also when the catalog's table object (and its parsed index) is the one an earlier check used."""
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(runs / "w1", data)
+    cfg = RunConfig(data=data, reports=data / "reports", manifests=data / "manifests", raw=raw, use_cache=False,
+                    chunk_size=1)
+    runner = Runner(cfg, log=lambda *a: None)
+    assert dict(runner.status([TARGET]))["smooth"] == []
+    table = runner.catalog.table("smoothed_poses")
+    assert runner.catalog.table("smoothed_poses") is table   # one object a name: the index parsed once
+    index = table.index()
+    victim = data / "smoothed_poses" / index["parts"][-1]["file"]
+    original = victim.read_bytes()
+    victim.unlink()
+    assert dict(runner.status([TARGET]))["smooth"] == ["output smoothed_poses modified"]
+    victim.write_bytes(original)   # back, as another file: a rehash finds the same bytes
+    assert dict(runner.status([TARGET]))["smooth"] == []
+    st = victim.stat()
+    edited = bytearray(original)
+    edited[len(edited) // 2] ^= 0x01   # same size, one bit, mtime restored: the ctime still moves
+    victim.write_bytes(bytes(edited))
+    os.utime(victim, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert dict(Runner(cfg, log=lambda *a: None).status([TARGET]))["smooth"] == ["output smoothed_poses modified"]
+    assert dict(runner.status([TARGET]))["smooth"] == ["output smoothed_poses modified"]
+    record = _run(raw, data, workers=1, chunk_size=1)
+    assert record["executed"] == ["smooth"] and victim.read_bytes() == original
+
+
+def test_an_edited_index_is_read_again(runs, raw, tmp_path):
+    """The catalog keeps a partitioned table's parsed index only while the index file keeps its stat stamp."""
+    import shutil
+    data = tmp_path / "data"
+    shutil.copytree(runs / "w1", data)
+    cat = catalog.Catalog(data)
+    table = cat.table("smoothed_poses")
+    index = table.index()
+    path = data / "smoothed_poses" / store.PARTS_INDEX
+    fewer = {**index, "parts": index["parts"][:1]}
+    store.write_atomic(path, store.index_bytes(fewer["parts"], fewer["key"]))
+    assert cat.table("smoothed_poses").index()["parts"] == index["parts"][:1]

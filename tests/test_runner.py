@@ -69,6 +69,29 @@ def test_second_run_executes_nothing_and_touches_no_file(raw4, tmp_path):
     assert rec["outputs"]["trials"]["rows"] == 4 and rec["wall_time_s"] > 0 and "code" in rec
 
 
+def test_a_file_rehashed_by_a_no_op_run_is_remembered(raw4, tmp_path, monkeypatch):
+    """A no-op run that had to rehash a file (its stat changed, its content did not) saves the lock file with the
+    new stamp, so the next run does not hash it again; a run that rehashed nothing leaves the lock file alone."""
+    import shutil
+    raw = tmp_path / "raw"
+    shutil.copytree(raw4, raw)
+    make(tmp_path, raw).run([TARGET])
+    lock_path = tmp_path / "data" / store.LOCK_NAME
+    f = sorted(raw.rglob("*_wrenches_poses.csv"))[0]
+    st = f.stat()
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns + 10 ** 9))
+    before = lock_path.stat().st_mtime_ns
+    assert make(tmp_path, raw).run([TARGET])["executed"] == []
+    assert lock_path.stat().st_mtime_ns != before
+    assert json.loads(lock_path.read_bytes())["files"][os.path.abspath(f)]["mtime_ns"] == st.st_mtime_ns + 10 ** 9
+    hashed = []
+    real = store.file_hash
+    monkeypatch.setattr(store, "file_hash", lambda p: hashed.append(p) or real(p))
+    saved = lock_path.stat().st_mtime_ns
+    assert make(tmp_path, raw).run([TARGET])["executed"] == []
+    assert hashed == [] and lock_path.stat().st_mtime_ns == saved
+
+
 def test_parameter_change_reruns_that_stage_and_its_descendants_only(raw4, tmp_path):
     runner = make(tmp_path, raw4)
     runner.run([TARGET])
