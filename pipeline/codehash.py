@@ -21,7 +21,18 @@ def code_hash(stage: Stage, readers=()) -> str:
     modules declare in DATA_FILES (paths relative to the module, e.g. ("foods.toml",)), the modules in `readers`
     (those its input datasets read through: see datasets.Dataset.code_modules), and the versions of the
     libraries that decide its numbers. A file nobody declares is not covered: editing it reruns nothing."""
-    names = _project_modules(sys.modules[stage.module]) | set(readers)
+    return _modules_hash(_project_modules(sys.modules[stage.module]) | set(readers), stage.versions)
+
+
+def object_hash(obj) -> str:
+    """The code hash of a function (or module) of the stage package, as code_hash takes a stage's: its module, the
+    project modules that one uses (transitively), their data files and the versions of numpy, pandas and pyarrow
+    (e.g. the exclusion summary hook's, so its remembered result stands only for the same code)."""
+    module = obj.__name__ if isinstance(obj, types.ModuleType) else obj.__module__
+    return _modules_hash(_project_modules(sys.modules[module]), ())
+
+
+def _modules_hash(names: set[str], versions) -> str:
     h = hashlib.sha256()
     data_files = set()
     for name in sorted(names):
@@ -35,7 +46,7 @@ def code_hash(stage: Stage, readers=()) -> str:
         h.update(path.read_bytes())
     # Upgrading a library that decides the numbers reruns the stage: every stage writes its tables through
     # numpy/pandas/pyarrow, and declares the rest (e.g. opencv for the image stages) in STAGE["versions"].
-    for dist in sorted({*ALWAYS_VERSIONED, *stage.versions}):
+    for dist in sorted({*ALWAYS_VERSIONED, *versions}):
         h.update(f"{dist}=={provenance.dist_version(dist)}".encode())
     return h.hexdigest()
 

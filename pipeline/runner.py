@@ -15,7 +15,7 @@ import json
 
 import pandas as pd
 
-from pipeline import cache as run_cache, fanout, fs, graph, manifest, store
+from pipeline import cache as run_cache, codehash, fanout, fs, graph, manifest, store
 from pipeline.config import RunConfig, run_catalog, run_info, writes_pages
 from pipeline.execute import Executor
 from pipeline.execution import Execution, keyed_exclusions
@@ -138,22 +138,47 @@ class Runner(Staleness, Execution):
         for source in self.catalog.imports.values():
             source.check()
 
+    SUMMARY_FORMAT = 1   # of the summary remembered in the lock file (a change to what the engine gives the hook)
+
     def exclusion_summary(self) -> dict | None:
         """The stage package's account of the run's exclusions (its "exclusion_summary" hook, given every stage's
-        rows and a loader of artifacts), e.g. every input accepted or excluded; None without the hook."""
+        rows and a loader of artifacts), e.g. every input accepted or excluded; None without the hook.
+
+        Remembered in the lock file (under "summary") with what it was made from: the hook's code hash, the hash of
+        every exclusion table it was given and of every artifact it loaded. When all of these are the same, the
+        remembered summary is the one the hook would give (a no-op run at 16 times the paper's size reads no Parquet
+        part for it); any other content, code or table reruns the hook."""
         try:
             summarise = graph.hook("exclusion_summary")
         except Exception:  # noqa: BLE001 - a stage package without the hook: no summary
             return None
         main = exclusion_key()
-        parts = [t.load([*([main] if main else []), "key", "key_kind", "rule"]) for s in self.stages
-                 if (t := self.catalog.exclusions(s.name)).exists()]
+        columns = [*([main] if main else []), "key", "key_kind", "rule"]
+        tables = [(s.name, t) for s in self.stages if (t := self.catalog.exclusions(s.name)).exists()]
+        made_from = {"format": self.SUMMARY_FORMAT, "code": codehash.object_hash(summarise), "columns": columns,
+                     "exclusions": [[name, t.hash(self.cache)] for name, t in tables]}
+        recorded = self.lock.get("summary")
+        if isinstance(recorded, dict) and canonical(recorded.get("made_from")) == canonical(made_from) \
+                and isinstance(recorded.get("loaded"), dict) and isinstance(recorded.get("value"), str) \
+                and all(self.catalog.dataset(name).hash(self.cache) == digest
+                        for name, digest in recorded["loaded"].items()):
+            return json.loads(recorded["value"])
+        parts = [t.load(columns) for _, t in tables]
         rows = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=exclusion_columns())
+        loaded = {}
 
         def load(name, columns=None):
             ds = self.catalog.dataset(name)
+            loaded[name] = ds.hash(self.cache)   # before it is read: a later edit makes the record stale
             return ds.load(columns) if ds.exists() else None
-        return summarise(rows, load)
+        summary = summarise(rows, load)
+        try:
+            value = json.dumps(summary)
+        except (TypeError, ValueError):   # not JSON: not remembered (the manifest writes it with str())
+            self.lock.pop("summary", None)
+        else:
+            self.lock["summary"] = {"made_from": made_from, "loaded": loaded, "value": value}
+        return summary
 
     def run(self, targets: list[str] | None = None) -> dict:
         cfg = self.cfg
@@ -211,12 +236,12 @@ class Runner(Staleness, Execution):
             completed = True
         finally:
             executor.close()
-            if self.lock.changed():  # a no-op run leaves the lock file alone
-                store.save_lock(cfg.data, self.lock)
-            try:
+            try:   # before the lock is saved: it remembers the summary (exclusion_summary)
                 summary = self.exclusion_summary()
             except Exception:  # noqa: BLE001 - a summary must never hide the run's own outcome
                 summary = None
+            if self.lock.changed():  # a no-op run leaves the lock file alone
+                store.save_lock(cfg.data, self.lock)
             manifest.finish(record, set(self.by_name), failure is not None, completed, summary)
             if self._cache_grew:
                 try:

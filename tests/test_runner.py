@@ -69,6 +69,53 @@ def test_second_run_executes_nothing_and_touches_no_file(raw4, tmp_path):
     assert rec["outputs"]["trials"]["rows"] == 4 and rec["wall_time_s"] > 0 and "code" in rec
 
 
+def test_a_no_op_run_reads_no_table_and_remembers_the_exclusion_summary_exactly(raw4, tmp_path, monkeypatch):
+    """The exclusion summary is remembered in the lock file with what it was made from (the hook's code hash, every
+    exclusion table's hash and every artifact it loaded): a no-op run reads no Parquet file for it, and any change
+    to one of those makes the summary be made again."""
+    import pandas as pd
+    from pipeline import codehash
+    first = make(tmp_path, raw4).run([TARGET])
+    summary = first["exclusion_summary"]
+    assert summary["trials"] == 4
+    reads = []
+    real = store.read_arrow
+    monkeypatch.setattr(store, "read_arrow", lambda path, *a, **kw: reads.append(path) or real(path, *a, **kw))
+    second = make(tmp_path, raw4).run([TARGET])
+    assert second["executed"] == [] and second["exclusion_summary"] == summary and reads == []
+    monkeypatch.setattr(store, "read_arrow", real)
+
+    runner = make(tmp_path, raw4)
+
+    def plant():   # a remembered value the hook would never give: seen again only if the record is trusted
+        runner.lock["summary"]["value"] = json.dumps({"remembered": True})
+    plant()
+    assert runner.exclusion_summary() == {"remembered": True}
+    with monkeypatch.context() as m:   # other code for the hook
+        m.setattr(codehash, "object_hash", lambda obj: "other code")
+        assert runner.exclusion_summary() == summary
+    plant()
+    # an exclusion table with one more row (another rule for an accepted trial)
+    path = store.exclusions_path(tmp_path / "data", "smooth")
+    rows = store.read_table(path)
+    accepted = runner.catalog.dataset("accepted").load(["trial_id"])["trial_id"].astype(str)
+    extra = {c: "" for c in rows.columns}
+    extra.update(trial_id=accepted.iloc[0], key=accepted.iloc[0], key_kind="trial_id", rule="a_test_rule",
+                 stage="smooth")
+    store.write_atomic(path, store.parquet_bytes(pd.concat([rows, pd.DataFrame([extra])[list(rows.columns)]],
+                                                           ignore_index=True)))
+    assert runner.exclusion_summary()["by_rule"].get("a_test_rule") == 1
+    plant()
+    # an artifact the hook loaded (trials), edited in place: one more trial
+    trials = runner.catalog.dataset("trials")
+    part = trials.folder / trials.index()["parts"][0]["file"]
+    df = store.read_table(part)
+    more = df.iloc[:1].copy()
+    more["trial_id"] = "subject99_bagel/1"
+    store.write_atomic(part, store.parquet_bytes(pd.concat([df, more], ignore_index=True)))
+    assert runner.exclusion_summary()["trials"] == 5
+
+
 def test_a_file_rehashed_by_a_no_op_run_is_remembered(raw4, tmp_path, monkeypatch):
     """A no-op run that had to rehash a file (its stat changed, its content did not) saves the lock file with the
     new stamp, so the next run does not hash it again; a run that rehashed nothing leaves the lock file alone."""
