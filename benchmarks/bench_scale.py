@@ -5,6 +5,9 @@ time, the peak RSS of the driver and of each worker process, the bytes the proce
 and a PNG plot of the curve to --out.
 
     python3 benchmarks/bench_scale.py [--out /tmp/acqlib-bench/scale] [--scales 1,4,16] [--no-s3]
+    python3 benchmarks/bench_scale.py --noop 16 [--repeat 5]   # only the no-op rerun on an existing data root
+    python3 benchmarks/bench_scale.py --s3-only                # only the 1x set local and on S3, with the CPU
+                                                               # time of each process and the S3 requests made
 
 The 1x set is synthesised once (`acqlib synth --size paper --scene clean`, not timed). The 4x and 16x sets are the
 1x trials again under other participant numbers (subject{N + 9k}_{food}: another trial to discovery, ingest and every
@@ -56,10 +59,11 @@ def make_sets(out: Path, scales: list[int]) -> dict[int, Path]:
 class Sampler:
     """Peak RSS and last rchar of a process and its descendants, sampled every `every` s while it runs."""
 
-    def __init__(self, pid: int, every: float = 0.1):
-        self.root, self.every = pid, every
+    def __init__(self, pid: int, every: float = 0.1, extra=()):
+        self.root, self.every, self.extra = pid, every, list(extra)
         self.rss: dict[int, int] = {}
         self.rchar: dict[int, int] = {}
+        self.cpu: dict[int, float] = {}   # user + system seconds, as last sampled
         self.names: dict[int, str] = {}
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._loop, daemon=True)
@@ -72,11 +76,18 @@ class Sampler:
                 procs = [top, *top.children(recursive=True)]
             except psutil.NoSuchProcess:
                 procs = []
+            for pid in self.extra:
+                try:
+                    procs.append(psutil.Process(pid))
+                except psutil.NoSuchProcess:
+                    pass
             for p in procs:
                 try:
                     with p.oneshot():
                         self.rss[p.pid] = max(self.rss.get(p.pid, 0), p.memory_info().rss)
                         self.rchar[p.pid] = p.io_counters().read_chars
+                        t = p.cpu_times()
+                        self.cpu[p.pid] = t.user + t.system
                         self.names.setdefault(p.pid, " ".join(p.cmdline()[:3]))
                 except (psutil.NoSuchProcess, psutil.AccessDenied):
                     pass
@@ -87,7 +98,10 @@ class Sampler:
         self._t.join()
 
 
-def run(cmd: list[str], env: dict) -> dict:
+def run(cmd: list[str], env: dict, server: int | None = None) -> dict:
+    """One run: wall time, peak RSS of the driver and its workers, bytes read, and the CPU seconds of the driver,
+    of the workers together and (server: its pid) of the S3 server during the run."""
+    before = _cpu(server)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sampler = Sampler(proc.pid)
@@ -99,7 +113,38 @@ def run(cmd: list[str], env: dict) -> dict:
     workers = [pid for pid in sampler.rss if pid != proc.pid]   # the worker processes (and multiprocessing's helper)
     return {"wall_s": wall, "driver_rss": sampler.rss.get(proc.pid, 0),
             "worker_rss": sorted((sampler.rss[p] for p in workers), reverse=True),
-            "bytes_read": sum(sampler.rchar.values()), "tail": out.strip().splitlines()[-1:]}
+            "bytes_read": sum(sampler.rchar.values()), "tail": out.strip().splitlines()[-1:],
+            "driver_cpu_s": sampler.cpu.get(proc.pid, 0.0), "workers_cpu_s": sum(sampler.cpu.get(p, 0.0) for p in workers),
+            **({"server_cpu_s": _cpu(server) - before} if server else {})}
+
+
+def _cpu(pid: int | None) -> float:
+    if not pid:
+        return 0.0
+    t = psutil.Process(pid).cpu_times()
+    return t.user + t.system
+
+
+def requests(log: Path, start: int) -> dict:
+    """The S3 requests the server logged from byte `start` of its log on: {method: count}, and by kind of key."""
+    by_method: dict[str, int] = {}
+    by_kind: dict[str, int] = {}
+    with open(log, "rb") as f:
+        f.seek(start)
+        for line in f.read().decode(errors="replace").splitlines():
+            m = re.search(r'"([A-Z]+) (\S+) HTTP/', line)
+            if not m:
+                continue
+            method, target = m.groups()
+            by_method[method] = by_method.get(method, 0) + 1
+            key = target.split("?")[0]
+            kind = ("list" if "list-type" in target or key.rstrip("/").count("/") <= 1 else
+                    "raw" if "/raw/" in key else "lock" if "lock" in key else "manifest" if "/manifests/" in key
+                    else "part" if "/part-" in key else "index" if key.endswith("_parts.json") else
+                    "cache" if "/.acqlib-cache/" in key else "other")
+            by_kind[f"{method} {kind}"] = by_kind.get(f"{method} {kind}", 0) + 1
+    return {"by_method": dict(sorted(by_method.items())), "by_kind": dict(sorted(by_kind.items())),
+            "total": sum(by_method.values())}
 
 
 def acqlib(raw: str, data: str, extra=()) -> list[str]:
@@ -108,13 +153,35 @@ def acqlib(raw: str, data: str, extra=()) -> list[str]:
             "--reports", f"{data}/reports", "--manifests", f"{data}/manifests", "--workers", "2", *extra]
 
 
-def measure(label: str, trials: int, raw: str, data: str, env: dict, fresh) -> dict:
+def measure(label: str, trials: int, raw: str, data: str, env: dict, fresh, server=None, log=None) -> dict:
     fresh()
-    first = run(acqlib(raw, data), env)
+    start = log.stat().st_size if log else 0
+    first = run(acqlib(raw, data), env, server)
+    if log:
+        first["requests"] = requests(log, start)
     noop = min(run(acqlib(raw, data), env)["wall_s"] for _ in range(2))
     row = {"what": label, "trials": trials, **first, "noop_s": noop}
     print(json.dumps({k: v for k, v in row.items() if k != "tail"}), flush=True)
     return row
+
+
+def noop_only(out: Path, scale: int, repeat: int, env: dict) -> int:
+    """The no-op rerun alone on the data root a full run left (out/x{scale}/data), `repeat` times after one
+    warm-up: each wall time, the min and the median."""
+    import statistics
+    raw, data = out / f"x{scale}" / "raw", out / f"x{scale}" / "data"
+    if not (data / "acqlib.lock.json").exists():
+        raise SystemExit(f"{data} has no lock file: run the full benchmark for {scale}x first")
+    run(acqlib(str(raw), str(data)), env)   # warm-up (bytecode, page cache); must be a no-op too
+    times = []
+    for _ in range(repeat):
+        r = run(acqlib(str(raw), str(data)), env)
+        if "nothing to do" not in " ".join(r["tail"]):
+            raise SystemExit(f"not a no-op: {r['tail']}")
+        times.append(r["wall_s"])
+    print(json.dumps({"scale": scale, "trials": 524 * scale, "runs_s": [round(t, 3) for t in times],
+                      "min_s": round(min(times), 3), "median_s": round(statistics.median(times), 3)}))
+    return 0
 
 
 def main() -> int:
@@ -123,12 +190,19 @@ def main() -> int:
     ap.add_argument("--scales", default="1,4,16")
     ap.add_argument("--no-s3", action="store_true", help="skip the 1x run on the local S3 server")
     ap.add_argument("--prepare", action="store_true", help="only make the data sets (and time nothing)")
+    ap.add_argument("--noop", type=int, metavar="SCALE", help="only time the no-op rerun on that scale's data root")
+    ap.add_argument("--repeat", type=int, default=5, help="with --noop: how many timed runs")
+    ap.add_argument("--s3-only", action="store_true", help="only the 1x set, local and on S3 (no table or plot)")
     args = ap.parse_args()
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}   # bytecode cached, as users run
+    if args.noop:
+        return noop_only(args.out, args.noop, args.repeat, env)
+    if args.s3_only:
+        args.scales = "1"
     scales = [int(s) for s in args.scales.split(",")]
     sets = make_sets(args.out, scales)
     if args.prepare:
         return 0
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}   # bytecode cached, as users run
     rows = []
     for k in scales:
         data = args.out / f"x{k}" / "data"
@@ -136,14 +210,23 @@ def main() -> int:
                             lambda d=data: shutil.rmtree(d, ignore_errors=True)))
     if not args.no_s3:
         from objectstore import moto_server, upload
-        with moto_server() as s3env:
+        log = args.out / "moto.log"
+        with moto_server(log=log) as s3env:
+            server = s3env.pop("MOTO_PID")
             os.environ.update(s3env)
             import fsspec
             fs = fsspec.filesystem("s3")
             fs.mkdir("bench")
             upload(fs, sets[1], "bench/raw")
             rows.append(measure("S3 (moto, localhost) 1x", 524, "s3://bench/raw", "s3://bench/data", {**env, **s3env},
-                                lambda: fs.rm("bench/data", recursive=True) if fs.exists("bench/data") else None))
+                                lambda: fs.rm("bench/data", recursive=True) if fs.exists("bench/data") else None,
+                                server=server, log=log))
+    if args.s3_only:
+        for r in rows:
+            print(json.dumps({k: r.get(k) for k in ("what", "wall_s", "driver_cpu_s", "workers_cpu_s",
+                                                     "server_cpu_s", "requests", "noop_s")}))
+        (args.out / "s3.json").write_text(json.dumps(rows, indent=1))
+        return 0
     gib = 1024 ** 3
     lines = ["| run | trials | wall s | driver peak RSS GiB | worker peak RSS GiB (each) | bytes read GiB | no-op s |",
              "| --- | --- | --- | --- | --- | --- | --- |"]

@@ -30,13 +30,16 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def moto_server(timeout: float = 30.0):
+def moto_server(timeout: float = 30.0, log=None):
     """moto's standalone S3 server as its own process on a free localhost port; yields the environment that points
-    s3fs (and boto) at it. Stopped (terminate, then kill) on the way out."""
+    s3fs (and boto) at it (and, under MOTO_PID, the server's pid: not an environment variable to pass on). log: a
+    file for the server's request log (one line a request), else it is discarded. Stopped (terminate, then kill)
+    on the way out."""
     port = free_port()
     env = {**os.environ, **DUMMY}
+    sink = open(log, "ab") if log else subprocess.DEVNULL
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+                            stdout=sink, stderr=sink, env=env)
     try:
         deadline = time.monotonic() + timeout
         while True:
@@ -47,9 +50,11 @@ def moto_server(timeout: float = 30.0):
                 if proc.poll() is not None or time.monotonic() > deadline:
                     raise RuntimeError(f"moto server did not start on port {port}")
                 time.sleep(0.1)
-        yield {**DUMMY, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}"}
+        yield {**DUMMY, "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", **({"MOTO_PID": proc.pid} if log else {})}
     finally:
         stop(proc)
+        if log:
+            sink.close()
 
 
 def stop(proc, timeout: float = 10.0) -> None:
