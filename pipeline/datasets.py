@@ -191,8 +191,9 @@ class PartitionedTable(Dataset):
         import pyarrow.compute as pc
         parts = self.index()["parts"] if keys is None else self.parts_for(keys)
         # zero-row parts exist only when the table has no row at all (one part, for the schema)
-        tables = [store.read_arrow(self.folder / p["file"], columns) for p in parts] or \
-            [store.read_arrow(self.folder / self.index()["parts"][0]["file"], columns).slice(0, 0)]
+        # a part holds one fan-out task's keys: read whole from a store in one request (store.read_arrow)
+        tables = [store.read_arrow(self.folder / p["file"], columns, small=True) for p in parts] or \
+            [store.read_arrow(self.folder / self.index()["parts"][0]["file"], columns, small=True).slice(0, 0)]
         if keys is not None and self.key:
             keep = pa.array(list(keys))
             tables = [t.filter(pc.is_in(t[self.key], value_set=keep.cast(t.column(self.key).type)))

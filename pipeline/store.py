@@ -154,11 +154,25 @@ def read_table(path: Path, columns: list[str] | None = None) -> pd.DataFrame:
     return table.to_pandas() if not columns else table.to_pandas().reindex(columns=columns)
 
 
-def read_arrow(path: Path, columns: list[str] | None = None) -> pa.Table:
-    """The Arrow table of a Parquet file, or those of `columns` it has."""
+WHOLE_GET_BYTES = 32 << 20   # an object up to this size is fetched in one request to read it
+
+
+def read_arrow(path: Path, columns: list[str] | None = None, small: bool = False) -> pa.Table:
+    """The Arrow table of a Parquet file, or those of `columns` it has. An object in a store up to WHOLE_GET_BYTES
+    is fetched whole in one GET and read from memory: pyarrow's ranged reads through fsspec cost a HEAD and a GET
+    per footer and column chunk, and the schema's read another round (on moto at 1x, about 5 requests a part
+    read); a larger one is read by ranges, only the column chunks asked for. small: the caller knows the object is
+    small (a part of a partitioned table: one task's keys), so not even its size is asked for (no HEAD)."""
     opts = {}
     if fs.is_url(path) or fs.is_remote(path):
+        found = None if small else fs.info(path)   # from the listing cache when the folder was listed, else a HEAD
         filesystem, path = fs.parts(path)
+        if small or (found is not None and found.get("size") is not None and found["size"] <= WHOLE_GET_BYTES):
+            data = pa.py_buffer(filesystem.cat_file(path))
+            if not columns:
+                return pq.read_table(pa.BufferReader(data))
+            have = set(pq.read_schema(pa.BufferReader(data)).names)
+            return pq.read_table(pa.BufferReader(data), columns=[c for c in columns if c in have])
         opts = {"filesystem": filesystem}
     if not columns:
         return pq.read_table(path, **opts)

@@ -72,7 +72,8 @@ def test_catalog_loads_a_partitioned_table_whole_and_by_partition(runs, monkeypa
     assert "poses" in catalog.list(data)
     read = []
     real = store.read_arrow
-    monkeypatch.setattr(store, "read_arrow", lambda path, columns=None: read.append(path) or real(path, columns))
+    monkeypatch.setattr(store, "read_arrow",
+                        lambda path, columns=None, **kw: read.append(path) or real(path, columns, **kw))
     one = catalog.load("poses", data, partition=keys[3])
     pd.testing.assert_frame_equal(one, poses[poses["trial_id"] == keys[3]].reset_index(drop=True))
     assert len(read) == 1   # only the part that holds the key
