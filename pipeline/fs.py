@@ -99,6 +99,12 @@ def md5_etag(found: dict | None) -> str | None:
     return v if len(v) == 32 and "-" not in v else None
 
 
+def cat(filesystem, path: str) -> bytes:
+    """An object's bytes in one GET. s3fs would first ask for the size (a HEAD) to split a large object into
+    concurrent range reads; max_concurrency=1 makes it one plain GET of the whole object."""
+    return filesystem.cat_file(path, **({"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}))
+
+
 def write_whole(p, data: bytes) -> None:
     """Put an object in one write (object stores: the object appears complete or not at all)."""
     p = path(p)

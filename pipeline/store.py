@@ -67,7 +67,13 @@ def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
     data = parquet_bytes(table)
     digest = sha256(data)
     name = part_name(i, digest)
-    write_if_changed(fs.path(folder) / name, data)
+    path = fs.path(folder) / name
+    if fs.is_remote(path):
+        # Named by its content hash, so put without asking first (on S3 a HEAD, and for an absent object a listing
+        # to tell it from a folder): the same bytes put again make the same object, with the same ETag.
+        write_atomic(path, data)
+    else:
+        write_if_changed(path, data)
     keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None
     return {"file": name, "sha256": digest, "rows": len(df), "keys": keys}
 
@@ -168,7 +174,7 @@ def read_arrow(path: Path, columns: list[str] | None = None, small: bool = False
         found = None if small else fs.info(path)   # from the listing cache when the folder was listed, else a HEAD
         filesystem, path = fs.parts(path)
         if small or (found is not None and found.get("size") is not None and found["size"] <= WHOLE_GET_BYTES):
-            data = pa.py_buffer(filesystem.cat_file(path))
+            data = pa.py_buffer(fs.cat(filesystem, path))
             if not columns:
                 return pq.read_table(pa.BufferReader(data))
             have = set(pq.read_schema(pa.BufferReader(data)).names)
