@@ -165,13 +165,13 @@ def test_fast_and_careful_csv_paths_read_the_same_tables(synth_raw, tmp_path, mo
     fast_paths = ("_clean_csv", "_small_clean_csv")  # pandas' reader; the few-row files' split and to_numeric
     for name in fast_paths:
         monkeypatch.setattr(csv_layout, name, spy(getattr(csv_layout, name)))
-    csv_layout._camera_of.cache_clear()
+    csv_layout._CAMERAS.clear()
     fast = [raw.read(s) for s in sources]
     # the fast paths read every file: two trials' two CSVs and the shared intrinsics (parsed once)
     assert len(fast_files) == 5 and all(f is not None for f in fast_files)
     for name in fast_paths:
         monkeypatch.setattr(csv_layout, name, lambda *a, **k: None)
-    csv_layout._camera_of.cache_clear()
+    csv_layout._CAMERAS.clear()
     careful = [raw.read(s) for s in sources]
     for f, c in zip(fast, careful):
         assert list(f) == list(c)

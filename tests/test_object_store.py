@@ -207,3 +207,48 @@ def test_cluster_with_no_shared_disk(s3, raw, local_run, tmp_path):
             stop(p)
         for log in logs:
             log.close()
+
+
+def test_raw_reader_on_a_store_asks_only_for_the_bytes_it_reads(raw, tmp_path, monkeypatch):
+    """On a store, a trial is read from what discovery's one listing said (sizes, checksums, the image folder's
+    entries): each file read costs one whole-object fetch, no metadata request, and the raw tables are the local
+    reader's, also for a trial missing its static transforms, one whose data file is empty and one whose first
+    image is damaged."""
+    import fsspec
+    import pandas as pd
+    from stages.common import raw as reader
+    local = tmp_path / "raw"
+    shutil.copytree(raw, local)
+    trials = sorted(p for p in local.glob("subject*/*_wrenches_poses.csv"))
+    trials[0].with_name(trials[0].name.replace("wrenches_poses", "static_transforms")).unlink()
+    trials[1].write_bytes(b"")
+    first = sorted((trials[2].parent / trials[2].name.split("_")[0]).glob("*_rgb.jpg"))[0]
+    first.write_bytes(first.read_bytes()[:200])
+    mem = fsspec.filesystem("memory")
+    upload(mem, local, "/acqlib-reader/raw")
+    try:
+        found = reader.discover("memory://acqlib-reader/raw")
+        fetched = []
+        cat = type(mem).cat_file
+        monkeypatch.setattr(type(mem), "cat_file", lambda self, p, *a, **k: fetched.append(p) or cat(self, p, *a, **k))
+        for name in ("info", "ls", "exists", "isdir", "isfile", "find", "open", "_open"):
+            monkeypatch.setattr(type(mem), name, lambda *a, **k: pytest.fail(f"the reader asked the store ({a[1:]})"))
+        got = [reader.read(s) for s in found]
+        monkeypatch.undo()
+        want = [reader.read(s) for s in reader.discover(local)]
+        assert len(got) == len(want) == N_TRIALS
+        # each trial's two CSVs, first RGB and first depth image once; the intrinsics once a trial here (memory://
+        # keeps no checksum; on S3 its ETag identifies it and it is fetched once a process)
+        others = [p for p in fetched if not p.endswith("/camera_intrinsics.csv")]
+        assert len(others) == len(set(others)) <= 4 * N_TRIALS and len(fetched) - len(others) == N_TRIALS
+        for g, w in zip(got, want):
+            for name in reader.RAW_TABLES:
+                a, b = g[name].copy(), w[name].copy()
+                for col in ("file", "path", "ref"):
+                    for df in (a, b):
+                        if col in df.columns:
+                            df[col] = df[col].astype(str).str.replace(str(local), "memory://acqlib-reader/raw")
+                pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True), check_dtype=True)
+        assert any(len(w["raw_problems"]) for w in want)
+    finally:
+        mem.rm("/acqlib-reader", recursive=True)

@@ -48,6 +48,7 @@ trial_id is "subject{participant}_{food_raw}/{trial}" for both layouts.
 """
 from __future__ import annotations
 
+import io
 import os
 import re
 import stat
@@ -113,13 +114,75 @@ def _entries(folder: Path) -> list[os.DirEntry]:
 
 
 class _Entry:
-    """An entry of an object-store listing, as os.DirEntry looks (name, path, is_dir())."""
+    """An entry of an object-store listing, as os.DirEntry looks (name, path, is_dir()); known = (is_dir, size,
+    the store's checksum), what a reader may ask of it (Listed)."""
 
-    def __init__(self, name: str, path: str, is_dir: bool):
+    def __init__(self, name: str, path: str, is_dir: bool, meta: dict):
         self.name, self.path, self._dir = name, path, is_dir
+        self.known = (is_dir, meta.get("size"), fs.checksum(meta))
 
     def is_dir(self) -> bool:
         return self._dir
+
+
+class Listed:
+    """A file or folder under a raw root on an object store, used by the readers as they use a pathlib.Path, and
+    answered from discovery's one recursive listing of the root (the part of it a trial needs travels in its
+    source, `listing` = {relative path: (is_dir, size, checksum)}): exists, is_file, is_dir, stat().st_size, the
+    store's checksum and a folder's entries cost no request; the bytes are fetched whole with one GET when first
+    read (no HEAD) and kept for the next read of the same object. What the listing says is what the raw input's
+    hash was made from (the same listing), so a reader sees the state the run's staleness check saw."""
+
+    def __init__(self, root, rel: str, listing: dict):
+        self.root, self.rel, self.listing = root, rel, listing
+        self.name = rel.rpartition("/")[2]
+        self.fs, self.path = root.fs, f"{root.path.rstrip('/')}/{rel}"
+        self._data = None
+
+    def __str__(self) -> str:
+        return f"{self.root}/{self.rel}"
+
+    def __lt__(self, other) -> bool:
+        return str(self) < str(other)
+
+    def __truediv__(self, name: str) -> "Listed":
+        return Listed(self.root, f"{self.rel}/{name}" if self.rel else name, self.listing)
+
+    def exists(self) -> bool:
+        return self.rel in self.listing
+
+    def is_file(self) -> bool:
+        return self.rel in self.listing and not self.listing[self.rel][0]
+
+    def is_dir(self) -> bool:
+        return self.rel in self.listing and bool(self.listing[self.rel][0])
+
+    def stat(self):
+        if self.rel not in self.listing:
+            raise FileNotFoundError(str(self))
+        return os.stat_result((0, 0, 0, 0, 0, 0, self.listing[self.rel][1] or 0, 0, 0, 0))
+
+    def checksum(self) -> str | None:
+        return self.listing[self.rel][2] if self.rel in self.listing else None
+
+    def iterdir(self) -> list["Listed"]:
+        inside = self.rel + "/"
+        return [self / k[len(inside):] for k in self.listing if k.startswith(inside) and "/" not in k[len(inside):]]
+
+    def read_bytes(self) -> bytes:
+        if self._data is None:
+            if not self.is_file():
+                raise FileNotFoundError(str(self))
+            self._data = fs.cat(self.fs, self.path)
+        return self._data
+
+    def open(self, mode: str = "r", encoding: str | None = None):
+        data = io.BytesIO(self.read_bytes())
+        return data if "b" in mode else io.TextIOWrapper(data, encoding=encoding)   # universal newlines, as open()
+
+    def read_text(self, encoding: str | None = None) -> str:
+        with self.open(encoding=encoding) as f:
+            return f.read()
 
 
 def lister(raw_dir):
@@ -131,8 +194,8 @@ def lister(raw_dir):
     tree = fs.listing(raw_dir)
 
     def entries(rel=""):
-        return [_Entry(n, str(raw_dir / rel / n if rel else raw_dir / n), d)
-                for n, d, _ in tree.get(rel, []) if not n.startswith(".")]
+        return [_Entry(n, str(raw_dir / rel / n if rel else raw_dir / n), d, m)
+                for n, d, m in tree.get(rel, []) if not n.startswith(".")]
     return entries
 
 
@@ -150,6 +213,8 @@ def scan(raw_dir) -> dict:
     ls = lister(raw_dir)
     csv, mcap, unrecognised, files = [], [], [], []
     top = ls()
+    remote = fs.is_remote(raw_dir)
+    top_known = {e.name: e.known for e in top} if remote else {}
     for e in top:
         if e.name == INTRINSICS:
             files.append(e.name)
@@ -165,7 +230,8 @@ def scan(raw_dir) -> dict:
             unrecognised.append((sub.name, "folder named like a subject but not subject{N}_{food} (N an integer)"))
             continue
         trials: dict[str, None] = {}
-        for e in ls(sub.name):
+        inside = ls(sub.name)
+        for e in inside:
             rel = f"{sub.name}/{e.name}"
             if TRIAL_DIR.match(e.name) and _is_dir(e):
                 trials[e.name] = None
@@ -179,12 +245,20 @@ def scan(raw_dir) -> dict:
         for trial in sorted(trials, key=lambda s: (int(s), s)):
             participant, food = ident
             rel = f"{sub.name}/{trial}"
-            wp = f"{rel}_wrenches_poses.csv"
+            wp, st = f"{rel}_wrenches_poses.csv", f"{rel}_static_transforms.csv"
+            images = [i for i in ls(rel) if IMAGE_FILE.match(i.name)]
             csv.append({"trial_id": f"subject{participant}_{food}/{int(trial)}", "participant": participant,
                         "food_raw": food, "trial": int(trial), "source": "csv", "path": rel,
                         "root": str(raw_dir), "file": str(raw_dir / wp)})
-            files += [wp, f"{rel}_static_transforms.csv"]
-            files += [f"{rel}/{i.name}" for i in ls(rel) if IMAGE_FILE.match(i.name)]
+            if remote:   # what the reader may ask of the store, answered from this listing (Listed)
+                known = {f"{sub.name}/{e.name}": e.known for e in inside
+                         if e.name in (trial, f"{trial}_wrenches_poses.csv", f"{trial}_static_transforms.csv")}
+                known.update({f"{rel}/{i.name}": i.known for i in images})
+                if INTRINSICS in top_known:
+                    known[INTRINSICS] = top_known[INTRINSICS]
+                csv[-1]["listing"] = known
+            files += [wp, st]
+            files += [f"{rel}/{i.name}" for i in images]
     files += mcap
     return {"csv": csv, "mcap": mcap, "unrecognised": unrecognised, "files": sorted(set(files))}
 

@@ -5,7 +5,6 @@ RAW/camera_intrinsics.csv, RAW/subject{N}_{food}/{trial}_wrenches_poses.csv, {tr
 """
 from __future__ import annotations
 
-import functools
 import io
 import struct
 from pathlib import Path
@@ -15,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline import fs
-from stages.common.raw import IMAGE_FILE, TRIAL_FILE, is_regular, not_regular_kind, scan  # noqa: F401
+from stages.common.raw import IMAGE_FILE, TRIAL_FILE, Listed, is_regular, not_regular_kind, scan  # noqa: F401
 from stages.common import frames
 
 WRENCH_POSE_HEADER = "Time (sec)"
@@ -55,6 +54,11 @@ def discover(raw_dir: Path) -> list[dict]:
     return scan(raw_dir)["csv"]
 
 
+def _csv_input(path):
+    """What pandas reads a CSV from: the local path, or a listed object's bytes (fetched once, see Listed)."""
+    return io.BytesIO(path.read_bytes()) if isinstance(path, Listed) else fs.pandas(path)
+
+
 class _Problems(list):
     def add(self, file, rule, value="", fatal=True):
         self.append({"file": str(file), "rule": rule, "value": str(value)[:200], "fatal": bool(fatal)})
@@ -73,7 +77,7 @@ def _read_text_csv(path: Path, header: str, ncols: int, problems: _Problems) -> 
         problems.add(path, "empty_file")
         return None
     try:
-        df = pd.read_csv(fs.pandas(path), dtype=str, keep_default_na=False, header=None, skipinitialspace=True)
+        df = pd.read_csv(_csv_input(path), dtype=str, keep_default_na=False, header=None, skipinitialspace=True)
     except Exception as exc:  # pandas raises several types for unparsable text
         problems.add(path, "unparsable_csv", exc)
         return None
@@ -128,7 +132,7 @@ def _clean_csv(path: Path, header: str, ncols: int, text_cols=()) -> pd.DataFram
             na_values = {j: [""] for j in range(ncols) if j not in text_cols}
         else:
             dtype, na_values = float, [""]
-        df = pd.read_csv(fs.pandas(path), header=None, skiprows=1, skipinitialspace=True, keep_default_na=False,
+        df = pd.read_csv(_csv_input(path), header=None, skiprows=1, skipinitialspace=True, keep_default_na=False,
                          na_values=na_values, dtype=dtype)
     except Exception:  # any problem at all: the careful path names it
         return None
@@ -208,24 +212,29 @@ def _static(path: Path, problems: _Problems) -> pd.DataFrame:
     })
 
 
+_CAMERAS: dict[tuple, tuple[pd.DataFrame, tuple]] = {}
+
+
 def _camera(path: Path, problems: _Problems) -> pd.DataFrame:
-    """The intrinsics, parsed once per process for each content of the file (one file serves every trial)."""
+    """The intrinsics, parsed once per process for each content of the file (one file serves every trial). The
+    content is known by its bytes, or on a store by the checksum and size its listing gave (S3's ETag: other bytes
+    have another one, see pipeline.fs.checksum), so it is not fetched again for every trial."""
     try:
         if not is_regular(path):
             raise OSError("not a regular file")
-        content = path.read_bytes()
+        tag = path.checksum() if isinstance(path, Listed) else None
+        content = ("checksum", tag, path.stat().st_size) if tag else path.read_bytes()
     except OSError:
         return _read_camera(path, problems)  # reports the missing or irregular file
-    frame, found = _camera_of(str(path), content)
+    key = (str(path), content)   # the same content at the same path gives the same table and problems
+    if key not in _CAMERAS:
+        found = _Problems()
+        if len(_CAMERAS) >= 8:
+            _CAMERAS.clear()
+        _CAMERAS[key] = _read_camera(path, found), tuple(found)
+    frame, found = _CAMERAS[key]
     problems.extend(dict(p) for p in found)
     return frame.copy()
-
-
-@functools.lru_cache(maxsize=8)
-def _camera_of(path: str, content: bytes) -> tuple[pd.DataFrame, tuple]:
-    # content is the cache key only: the same bytes at the same path give the same table and problems.
-    problems = _Problems()
-    return _read_camera(fs.path(path), problems), tuple(problems)
 
 
 def _read_camera(path: Path, problems: _Problems) -> pd.DataFrame:
@@ -343,12 +352,8 @@ def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -
 def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     root = fs.path(source["root"])
     sub, trial = source["path"].rsplit("/", 1)
-    if fs.is_remote(root):   # list the trial's folders once: every later exists/stat/size is then served from that
-        for folder in (root, root / sub, root / sub / str(trial)):
-            try:
-                fs.fresh(folder).fs.ls(folder.path, detail=True)
-            except (FileNotFoundError, OSError):
-                pass
+    if "listing" in source:   # on a store: what discovery's listing said of the trial's files (no request)
+        root = Listed(root, "", source["listing"])
     problems = _Problems()
     poses, wrenches = _wrenches_poses(root / sub / f"{trial}_wrenches_poses.csv", problems)
     if poses is None:
