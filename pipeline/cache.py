@@ -41,6 +41,7 @@ class RunCache:
     def __init__(self, data_root: Path, max_bytes: int = DEFAULT_MAX_BYTES):
         self.root = fs.path(data_root) / CACHE_DIR
         self.max_bytes = int(max_bytes)
+        self._listed: dict[str, set[str]] = {}   # stage key -> its task results on an object store (_stored_tasks)
 
     # --- stage runs
 
@@ -67,9 +68,10 @@ class RunCache:
         """Keep a stage run: entry (JSON), paths = {name: (file, its sha256)}. A file whose bytes no longer hash to
         what was recorded (edited meanwhile) makes the run uncacheable: nothing is kept."""
         objects = {}
+        stored = self._stored_objects() if fs.is_remote(self.root) else None
         for name, (path, digest) in paths.items():
             target = self._object(digest)
-            if not target.is_file():
+            if (digest not in stored) if stored is not None else not target.is_file():
                 try:
                     data = fs.path(path).read_bytes()
                 except OSError:
@@ -77,9 +79,20 @@ class RunCache:
                 if store.sha256(data) != digest:
                     return False
                 store.write_atomic(target, data)
+                if stored is not None:
+                    stored.add(digest)
             objects[name] = digest
         store.write_atomic(self._entry(k), json.dumps({**entry, "objects": objects}, sort_keys=True).encode())
         return True
+
+    def _stored_objects(self) -> set[str]:
+        """The objects kept on an object store, from one recursive listing (asking for each absent object costs a
+        HEAD and a listing on S3)."""
+        folder = fs.fresh(self.root / "objects")
+        try:
+            return {name.rpartition("/")[2] for name in folder.fs.find(folder.path)}
+        except (FileNotFoundError, OSError):
+            return set()
 
     def read(self, digest: str) -> bytes | None:
         """An object's bytes, checked against its name (None if missing or damaged)."""
@@ -97,16 +110,36 @@ class RunCache:
     def task_get(self, stage_key: str, tkey: str):
         path = self._tasks(stage_key) / f"{tkey}.pkl"
         try:
+            if fs.is_remote(path):
+                if path.name not in self._stored_tasks(stage_key):
+                    return None
+                return pickle.loads(fs.cat(path.fs, path.path))   # one GET
             return pickle.loads(path.read_bytes())
         except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
             return None
 
+    def _stored_tasks(self, stage_key: str) -> set[str]:
+        """The task results of a stage run on an object store, from one listing of its folder made when first asked
+        (asking for each absent task costs a HEAD and a listing on S3). A task kept after that listing counts
+        too (task_put adds it); one deleted since is read as absent. Nothing but a needless rerun can follow."""
+        found = self._listed.get(stage_key)
+        if found is None:
+            folder = fs.fresh(self._tasks(stage_key))
+            try:
+                found = {name.rpartition("/")[2] for name in folder.fs.ls(folder.path, detail=False)}
+            except (FileNotFoundError, OSError):
+                found = set()
+            self._listed[stage_key] = found
+        return found
+
     def task_put(self, stage_key: str, tkey: str, result) -> None:
         store.write_atomic(self._tasks(stage_key) / f"{tkey}.pkl", pickle.dumps(result, protocol=5))
+        self._listed.get(stage_key, set()).add(f"{tkey}.pkl")
 
     def tasks_done(self, stage_key: str) -> None:
         """Drop a stage run's task results once the whole run is kept."""
         _rmtree(self._tasks(stage_key))
+        self._listed.pop(stage_key, None)
 
     # --- size
 
