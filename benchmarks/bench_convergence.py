@@ -5,6 +5,8 @@ and at half of it, through the runner, compared per food.
     python benchmarks/bench_convergence.py --steps 240,480,960   # each step against the next, one table each
     python benchmarks/bench_convergence.py --trials 2 --foods spinach,rice --set sim_arm_stiffness=0
     python benchmarks/bench_convergence.py --vary sim_solver_iterations=50,25   # another setting than the step
+    python benchmarks/bench_convergence.py --variant sim_time_step=1/480,sim_substeps=2 \
+        --variant sim_time_step=1/240,sim_substeps=4          # settings that change together (the control step)
 
 Per food and pair of steps: the share of rollouts whose outcome (success) changes, and the median change of the forces
 that decide them, each against what it is compared with: the largest filtered axial force on one tine against the
@@ -37,8 +39,9 @@ def _scales(food: str) -> dict:
     from stages.common.sim import foods
     m = foods.load_foods().get(food, {})
     src = m["layers"][0] if m.get("form") == "layers" else m
-    return {"peak_tine_axial": float(src.get("pierce_force", np.nan)) / 4.0,
-            "peak_drag_m": float(m["wedge_travel"]) if m.get("sheet") else None, "peak_force": "self"}
+    sheet = bool(m.get("sheet"))   # a sheet is caught by the drag across it, never pierced (executor._mechanisms)
+    return {"peak_tine_axial": None if sheet else float(src.get("pierce_force", np.nan)) / 4.0,
+            "peak_drag_m": float(m["wedge_travel"]) if sheet else None, "peak_force": "self"}
 
 
 def compare(a: pd.DataFrame, b: pd.DataFrame, floor: float = 1.0) -> pd.DataFrame:
@@ -72,7 +75,9 @@ def _settings(items: list[str]) -> dict:
     for it in items:
         k, v = it.split("=", 1)
         try:
-            out[k] = json.loads(v.lower() if v.lower() in ("true", "false") else v)
+            num, _, den = v.partition("/")
+            out[k] = json.loads(num) / json.loads(den) if den else json.loads(
+                v.lower() if v.lower() in ("true", "false") else v)
         except ValueError:
             out[k] = v
     return out
@@ -87,10 +92,14 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="sim_NAME=V", help="another shared setting")
     ap.add_argument("--vary", default="", metavar="sim_NAME=V1,V2,...",
                     help="compare values of this setting instead of steps (each against the next)")
+    ap.add_argument("--variant", action="append", default=[], metavar="sim_NAME=V,sim_NAME=V",
+                    help="one variant given as several settings (repeat: each against the next; a/b is a fraction)")
     ap.add_argument("--out", default="/tmp/acqlib-bench-convergence")
     a = ap.parse_args(argv)
     extra = _settings(a.set)
-    if a.vary:
+    if a.variant:
+        variants = [(v, _settings(v.split(","))) for v in a.variant]
+    elif a.vary:
         name, values = a.vary.split("=", 1)
         variants = [(f"{name}={v}", {name: json.loads(v)}) for v in values.split(",")]
     else:

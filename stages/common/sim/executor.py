@@ -106,8 +106,9 @@ def sample_perturbation(rng: np.random.Generator, prm: SimParams, particles: boo
 
 
 class _Trial:
-    def __init__(self, cid, food, ut, prm, static):
+    def __init__(self, cid, food, ut, prm, static, substeps: int):
         self.cid, self.food, self.ut, self.prm = cid, food, ut, prm
+        self.substeps = max(1, int(substeps))   # physics steps per control step for this food (substeps_for)
         self.fork = ut["body"]
         self.static = set(static.values())
         self.by_id = {b.id: b for b in food.bodies}
@@ -155,7 +156,7 @@ class _Trial:
         """The drive's target: the commanded pose, its tip moved by the arm's yield (arm_stiffness > 0). With
         substeps the target is reached in shares within the next control step (physics)."""
         pos, q = self._target()
-        if max(1, int(self.prm.substeps)) > 1 and self.last_target is not None:
+        if self.substeps > 1 and self.last_target is not None:
             return
         p.changeConstraint(self.drive, jointChildPivot=pos.tolist(), jointChildFrameOrientation=q,
                            maxForce=self.prm.drive_force, physicsClientId=self.cid)
@@ -174,7 +175,7 @@ class _Trial:
     def physics(self) -> np.ndarray:
         """One control step of physics: `substeps` steps, the drive's target moved a share each from where it was
         (a robot's controller interpolates too); returns the drive's mean wrench over them (the sensor averages)."""
-        cid, n = self.cid, max(1, int(self.prm.substeps))
+        cid, n = self.cid, self.substeps
         if n == 1:
             p.stepSimulation(physicsClientId=cid)
             return np.array(p.getConstraintState(self.drive, physicsClientId=cid))
@@ -550,7 +551,7 @@ def build_scene(cid: int, food_name: str, model: dict, seed: int, prm: SimParams
     Returns (static bodies, Food, T_world_food: the annotated food frame, perturbation). Entry point for anything
     that needs the scene of a rollout without running it (e.g. rendering a camera image before acting); particle
     foods need their settled pile (settled_pile)."""
-    world.reset(cid, prm.physics_step, prm.solver_iterations)
+    world.reset(cid, prm.physics_step_for(model), prm.solver_iterations)
     static = world.build_static(cid, visual=visual, plate_stiffness=prm.plate_stiffness)
     particles = model["form"] == "particles"
     if particles and settled is None:
@@ -599,7 +600,7 @@ class _Rollout:
                             frames.rotation_of(T_start).as_quat().tolist(), visual=render_frames)
         contacts.apply(p, cid, ut["body"], self.food.contact["utensil"], contacts.UTENSIL,
                        links=[-1, *ut["tines"]])
-        tr = self.tr = _Trial(cid, self.food, ut, prm, self.static)
+        tr = self.tr = _Trial(cid, self.food, ut, prm, self.static, prm.substeps_for(model))
         tr.drive = p.createConstraint(tr.fork, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
                                       T_start[:3, 3].tolist(), physicsClientId=cid)
         tr.command(T_start)
@@ -763,15 +764,16 @@ def settled_pile(food_name: str, model: dict, prm: SimParams) -> np.ndarray | No
     Cached per process: the same food, model and step always give the same pile, whichever task asks first."""
     if model["form"] != "particles":
         return None
-    key = repr((food_name, sorted(model.items()), prm.physics_step, prm.plate_stiffness, prm.particle_settle_time,
+    step = prm.physics_step_for(model)
+    key = repr((food_name, sorted(model.items()), step, prm.plate_stiffness, prm.particle_settle_time,
                 prm.solver_iterations))
     if key not in _PILES:
         cid = world.connect()
         try:
-            world.reset(cid, prm.physics_step, prm.solver_iterations)
+            world.reset(cid, step, prm.solver_iterations)
             static = world.build_static(cid, plate_stiffness=prm.plate_stiffness)
             _PILES[key] = foods_mod.settle_particles(
-                cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]), prm.physics_step,
+                cid, model, int(stable_seed(food_name, "pile").generate_state(1)[0]), step,
                 prm.particle_settle_time, static=static, plate_stiffness=prm.plate_stiffness)
         finally:
             p.disconnect(cid)

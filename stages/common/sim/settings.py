@@ -29,7 +29,7 @@ class SimParams:
     # (benchmarks/bench_convergence.py; README "Time step").
     time_step: float = _doc(1.0 / 480.0, "s per control step (command, F/T reading, mechanisms)")
     substeps: int = _doc(2, "physics steps per control step (the physics step is time_step / substeps; the drive's "
-                            "target moves a share each)")
+                            "target moves a share each), times a food's substep_factor (foods.toml)")
     approach_speed: float = _doc(0.1, "m/s along the approach line (the schema has no approach speed)")
     start_distance: float = _doc(0.05, "m from the food frame's origin where the approach starts: every start with "
                                        "the robot's aim (ada_feeding's move_above_dist_m), a start given as a "
@@ -135,6 +135,16 @@ class SimParams:
     @property
     def physics_step(self) -> float:
         return self.time_step / max(1, int(self.substeps))
+
+    def substeps_for(self, model: dict) -> int:
+        """The physics steps per control step for one food: `substeps` times the food's `substep_factor`
+        (foods.toml; 1 if absent), at least 1. A food whose contacts converge at a coarser step than the lightest
+        foods' declares a factor below 1, chosen by the convergence benchmark; varying `substeps` (halving the
+        step) still halves every food's step."""
+        return max(1, int(round(max(1, int(self.substeps)) * float(model.get("substep_factor", 1.0)))))
+
+    def physics_step_for(self, model: dict) -> float:
+        return self.time_step / self.substeps_for(model)
 
     def robot_profile(self) -> dict:
         """The schema thresholds the robot profile sets."""
