@@ -108,7 +108,7 @@ def sample_perturbation(rng: np.random.Generator, prm: SimParams, particles: boo
 class _Trial:
     def __init__(self, cid, food, ut, prm, static, substeps: int):
         self.cid, self.food, self.ut, self.prm = cid, food, ut, prm
-        self.substeps = max(1, int(substeps))   # physics steps per control step for this food (substeps_for)
+        self.substeps = substeps   # physics steps per control step for this food (SimParams.substeps_for: >= 1)
         self.fork = ut["body"]
         self.static = set(static.values())
         self.by_id = {b.id: b for b in food.bodies}
