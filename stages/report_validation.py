@@ -2,36 +2,29 @@
 
 It opens with the paper's nine findings (validation_findings): the paper's value, the simulated one with its Wilson
 interval, whether it is reproduced, and which part the food models were calibrated on. Then the heat map of success per action x food, best-action bars with Wilson 95% intervals (library vs baselines, like the
-paper's Fig. 3 left), coverage as k shrinks, the tables, and rendered frames (PyBullet TINY renderer) of one
-rollout per food: its best library action, trial 0, re-simulated with the rollouts' seed.
+paper's Fig. 3 left), coverage as k shrinks, the tables, and the rendered frames of one rollout per food that
+rollout_frames made (its best library action, trial 0, re-simulated with the rollouts' seed).
 """
 from __future__ import annotations
 
 import html
 import json
 
-import cv2
 import numpy as np
 import pandas as pd
 
 from stages.common import report, schema
 from stages.common.report import plt
-from stages.common.sim import executor, world
 from stages.common.sim.settings import SIM_SHARED
 
 STAGE = {
     "name": "report_validation",
     "inputs": ["validation_findings", "coverage", "coverage_foods", "coverage_actions", "coverage_by_k", "rollouts",
-               "actions", "food_models"],
+               "actions", "food_models", "rollout_frames"],
     "outputs": [],
     "files": ["reports/validation.html"],
-    "params": {
-        "frames": True,        # true: render frames of one rollout per food (its best library action, re-simulated)
-        "frame_width": 160,    # px, width of each rendered frame
-        "frame_height": 120,   # px, height of each rendered frame
-    },
-    # the frames re-simulate a rollout with the rollouts' own settings; the criteria are drawn and named as coverage
-    # counted them
+    "params": {},
+    # the limits section names the simulator's settings; the criteria are drawn and named as coverage counted them
     "shared": SIM_SHARED + ["benchmark", "acceptable"],
 }
 
@@ -86,32 +79,12 @@ def _by_k(bk: pd.DataFrame, benchmark: float) -> bytes:
     return report.figure_png(fig)
 
 
-def _frames(tables, params) -> str:
-    cf = tables["coverage_foods"]
-    acts = tables["actions"].set_index("action", drop=False)
-    models = tables["food_models"].set_index("food")
-    r = tables["rollouts"]
-    prm = executor.params_from(params)
+def _frames(frames: pd.DataFrame) -> str:
     out = []
-    for row in cf[cf["food"] != "(all)"].itertuples():
-        a = row.library_action or row.best_action
-        if not a or a not in acts.index or row.food not in models.index:
-            continue
-        trial = r[(r["food"] == row.food) & (r["action"] == a)].sort_values("trial")
-        if not len(trial):
-            continue
-        t0 = trial.iloc[0]
-        res = executor.run_food(row.food, json.loads(models.loc[row.food, "params_json"]), [acts.loc[a].to_dict()],
-                                int(t0["trial"]) + 1, 0, prm, render_trial=(a, int(t0["trial"])),
-                                seed_override=int(t0["seed"]), frame_size=(params["frame_width"], params["frame_height"]))
-        if not res:
-            continue
-        imgs = [img for _, img in res[0]["frames"]]
-        labels = " | ".join(lbl for lbl, _ in res[0]["frames"])
-        ok, png = cv2.imencode(".png", cv2.cvtColor(np.hstack(imgs), cv2.COLOR_RGB2BGR))
-        out.append(f"<p><b>{html.escape(row.food)}</b>, action {html.escape(a)}, trial {int(t0['trial'])}: "
-                   f"{'success' if res[0]['success'] else html.escape(res[0]['failure'])} ({html.escape(labels)})<br>"
-                   f"{report.img_tag(png.tobytes(), row.food)}</p>")
+    for f in frames.to_dict("records"):
+        outcome = "success" if f["success"] else html.escape(f["failure"])
+        out.append(f"<p><b>{html.escape(f['food'])}</b>, action {html.escape(f['action'])}, trial {int(f['trial'])}: "
+                   f"{outcome} ({html.escape(f['labels'])})<br>{report.img_tag(f['png'], f['food'])}</p>")
     return "\n".join(out)
 
 
@@ -301,7 +274,8 @@ def run(tables, params):
          + _scroll(report.table_html(bk.drop(columns=["actions"], errors="ignore")))),
         ("Failures (SCONE classes)", _scroll(report.table_html(fail))),
     ]
-    if params.get("frames", True):
-        sections.append(("Rendered rollouts (start | contact | grasp | extraction | after hold)", _frames(tables, params)))
+    if len(tables["rollout_frames"]):
+        sections.append(("Rendered rollouts (start | contact | grasp | extraction | after hold)",
+                         _frames(tables["rollout_frames"])))
     sections.append(("Coverage table", _scroll(report.table_html(cov))))
     return {"files": {"reports/validation.html": report.page("Validation in simulation", sections, params)}}

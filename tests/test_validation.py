@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from conftest import run_stage
-from stages import coverage, food_models, report_validation, rollouts
+from stages import coverage, food_models, report_validation, rollout_frames, rollouts
 from stages.common import criteria
 from pipeline.stage import StageError
 from stages.common.sim import executor, foods
@@ -135,10 +135,17 @@ def test_small_grid_end_to_end(acts):
                                   ro.sort_values(["food", "action", "trial"]).reset_index(drop=True))
     cov = run_stage(coverage, {"rollouts": ro, "actions": sub}, _params(coverage))
     assert cov["coverage"]["n"].eq(2).all()
-    rep = run_stage(report_validation, {**cov, "rollouts": ro, "actions": sub, "food_models": fm},
-                    _params(report_validation, sim_hold_time=1.0))
+    shown = run_stage(rollout_frames, {**cov, "rollouts": ro, "actions": sub, "food_models": fm},
+                      _params(rollout_frames, sim_hold_time=1.0))["rollout_frames"]
+    # one rollout a food: its best library action's trial 0, re-simulated to the outcome the rollouts stage counted
+    assert sorted(shown["food"]) == ["banana", "carrot"]
+    counted = ro.set_index(["food", "action", "trial"])["success"]
+    assert all(counted[(f["food"], f["action"], f["trial"])] == f["success"] for f in shown.to_dict("records"))
+    rep = run_stage(report_validation, {**cov, "rollouts": ro, "actions": sub, "food_models": fm,
+                                        "rollout_frames": shown}, _params(report_validation, sim_hold_time=1.0))
     page = rep["files"]["reports/validation.html"]
     assert page.startswith(b"<!doctype html>") and page.count(b"data:image/png") >= 4
+    assert page.count(b"<b>banana</b>, action") == 1
     # the in-food paragraph: how far the library's grasp moves the fork down, and the plate the fork meets
     a1 = sub.set_index("action").loc["A1"]
     down = -1000.0 * float(a1["Grasp_In_Food_Twist_Linear_Z"]) * float(a1["Grasp_Duration"])
@@ -253,7 +260,7 @@ def test_simulator_settings_are_declared_once_and_reach_every_sim_stage(acts):
     from stages import online_pool, template_rollouts
     from stages.common.sim import settings
     names = {f.name for f in fields(executor.SimParams)}
-    for module in (rollouts, template_rollouts, online_pool, report_validation):
+    for module in (rollouts, template_rollouts, online_pool, report_validation, rollout_frames):
         st = Stage.from_module(module.__name__)
         assert set(settings.SIM_SHARED) <= set(st.shared), module.__name__
         assert not names & set(st.params) and "seed" not in st.params, module.__name__

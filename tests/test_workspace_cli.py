@@ -267,7 +267,7 @@ def test_no_op_run_dry_run_status_and_verbose(built):
     status = acqlib("status", cwd=built)
     lines = status.stdout.strip().splitlines()
     assert all("stale" in ln for ln in lines) and not any("up to date" in ln for ln in lines[:-1])
-    assert re.match(r"\d+ of 26 stage\(s\) stale", lines[-1])
+    assert re.match(r"\d+ of 27 stage\(s\) stale", lines[-1])
     before = sorted((p, p.stat().st_mtime_ns) for p in built.rglob("*") if p.is_file())
     dry = acqlib("run", "library", "--dry-run", "--set", "cluster.k=2", cwd=built)
     assert dry.returncode == 0, dry.stderr
