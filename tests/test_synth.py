@@ -76,6 +76,21 @@ def test_deterministic_bytes(tmp_path):
     assert (a / "ground_truth" / "schema_points.csv").read_bytes() != (c / "ground_truth" / "schema_points.csv").read_bytes()
 
 
+
+def test_parallel_synthesis_writes_the_same_bytes(tmp_path):
+    """Trials built on several threads (chunks finishing in any order) give the bytes of one after another, ground
+    truth included, and progress counts every trial once."""
+    serial, threaded = tmp_path / "serial", tmp_path / "threaded"
+    synthesize(serial, seed=5, limit=12, workers=1)
+    seen = []
+    synthesize(threaded, seed=5, limit=12, workers=3, progress=lambda done, total, tid: seen.append((done, total, tid)))
+    assert [d for d, _, _ in seen] == list(range(1, 13)) and {t for _, t, _ in seen} == {12}
+    assert len({tid for _, _, tid in seen}) == 12
+    files = sorted(p.relative_to(serial) for p in serial.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(threaded) for p in threaded.rglob("*") if p.is_file()) and len(files) > 40
+    for f in files:
+        assert (serial / f).read_bytes() == (threaded / f).read_bytes(), f
+
 def test_layout_conformance(data):
     out, _, gt = data
     rows = _rows(out / "camera_intrinsics.csv")

@@ -37,6 +37,7 @@ Written next to the data, out_dir/ground_truth/ (times in s since the trial star
 """
 from __future__ import annotations
 
+import os
 import time as _time
 import zlib
 from pathlib import Path
@@ -366,12 +367,9 @@ def scene_config(scene_name="realistic", pose_hz: float | None = None) -> scene.
     return cfg
 
 
-def generate_trials(size: str = "default", seed: int = 0, reference_csv: Path | None = None,
-                    limit: int | None = None, scene_name="realistic",
-                    pose_hz: float | None = None) -> tuple[Camera, Iterator[SynthTrial]]:
-    """The camera and a lazy iterator over the trials of a size; the same (size, seed, scene, rate) gives the same
-    trials (each trial is seeded by its own key, so `limit` only truncates the list)."""
-    cfg = scene_config(scene_name, pose_hz)
+def _trial_keys(size: str, seed: int, reference_csv: Path | None, limit: int | None, cfg):
+    """(rig, prototypes by food, [(participant, food, trial, long dropout, start ms)]) of a size: what build_trial
+    needs besides the seed and the scene, one key a trial."""
     ref = load_reference(reference_csv)
     rig = _Rig()
     master = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
@@ -380,14 +378,38 @@ def generate_trials(size: str = "default", seed: int = 0, reference_csv: Path | 
     long_set = set(master.permutation(len(plan))[:n_long].tolist())
     # Trials follow one another through the study: 25-40 s apart, whole milliseconds.
     starts = BASE_TIME_MS + np.cumsum(master.integers(25_000, 40_000, len(plan)))
-
     protos = {f: _prototypes(ref, f) for f in sorted(ref["food_norm"].unique())}
+    keys = [(p, f, k, i in long_set, int(starts[i])) for i, (p, f, k) in enumerate(plan[:limit])]
+    return rig, protos, keys
 
-    def it():
-        for i, (p, f, k) in enumerate(plan[:limit]):
-            yield build_trial(rig, protos, p, f, k, seed, i in long_set, int(starts[i]), cfg)
 
-    return rig.cam, it()
+def generate_trials(size: str = "default", seed: int = 0, reference_csv: Path | None = None,
+                    limit: int | None = None, scene_name="realistic",
+                    pose_hz: float | None = None) -> tuple[Camera, Iterator[SynthTrial]]:
+    """The camera and a lazy iterator over the trials of a size; the same (size, seed, scene, rate) gives the same
+    trials (each trial is seeded by its own key, so `limit` only truncates the list)."""
+    cfg = scene_config(scene_name, pose_hz)
+    rig, protos, keys = _trial_keys(size, seed, reference_csv, limit, cfg)
+    return rig.cam, (build_trial(rig, protos, p, f, k, seed, long, t0, cfg) for p, f, k, long, t0 in keys)
+
+
+def _write_trials(out_dir: Path, fmt: str, rig, protos, keys, seed: int, cfg) -> list[dict]:
+    """Build and write the trials of `keys` (each its own files); their ground truth, in key order."""
+    if fmt == "mcap":
+        from stages.common.synth import mcap_writer
+    else:
+        from stages.common.synth import csv_writer
+    kept = []
+    for p, f, k, long, t0 in keys:
+        tr = build_trial(rig, protos, p, f, k, seed, long, t0, cfg)
+        if fmt == "csv":
+            csv_writer.write_trial(out_dir, tr)
+        else:
+            path = out_dir / f"subject{tr.participant}_{tr.food}" / f"{tr.trial}.mcap"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            mcap_writer.write_trial(path, tr, rig.cam)
+        kept.append({k: v for k, v in tr.truth.items() if k != "noise_free"})
+    return kept
 
 
 GT_FILES = ("schema_points.csv", "segments.csv", "foods.csv", "trials.csv", "schema_intent.csv")
@@ -408,37 +430,27 @@ def write_ground_truth(out_dir: Path, trials: list[dict]) -> None:
 
 def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
                progress: Callable[[int, int, str], None] | None = None, reference_csv: Path | None = None,
-               limit: int | None = None, scene: str = "realistic", pose_hz: float | None = None) -> dict:
+               limit: int | None = None, scene: str = "realistic", pose_hz: float | None = None,
+               workers: int | None = None) -> dict:
     """Write a synthetic dataset to out_dir (fmt "csv": the published layout; "mcap": one MCAP per trial) and its
     ground truth to out_dir/ground_truth/. Returns a summary.
 
     scene: "realistic" (default: depth holes on the plate, a hand on the rim, the marker fork and its cable, tape,
     a mat, far background, a napkin, irregular touching chunks, poses at 110 Hz) or "clean" (the earlier scene, 50 Hz
-    poses, byte-identical to what earlier versions wrote); pose_hz overrides the scene's pose rate."""
-    from stages.common.synth import csv_writer
+    poses, byte-identical to what earlier versions wrote); pose_hz overrides the scene's pose rate.
+    workers: threads that build and write trials (default: the machine's cores; 1 = one after another). A trial is
+    seeded by its own key and writes only its own files, so the bytes do not depend on how many there are."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if fmt not in ("csv", "mcap"):
         raise ValueError(f"unknown fmt {fmt!r} (csv | mcap)")
-    if fmt == "mcap":
-        from stages.common.synth import mcap_writer
     tic = _time.perf_counter()
     cfg = scene_config(scene, pose_hz)
-    cam, trials = generate_trials(size, seed, reference_csv, limit, cfg)
+    rig, protos, keys = _trial_keys(size, seed, reference_csv, limit, cfg)
     if fmt == "csv":
-        csv_writer.write_camera(out_dir, cam)
-    kept = []
-    n_total = len(trial_plan(size, load_reference(reference_csv), None)[:limit])
-    for i, tr in enumerate(trials):
-        if fmt == "csv":
-            csv_writer.write_trial(out_dir, tr)
-        else:
-            path = out_dir / f"subject{tr.participant}_{tr.food}" / f"{tr.trial}.mcap"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            mcap_writer.write_trial(path, tr, cam)
-        kept.append({k: v for k, v in tr.truth.items() if k != "noise_free"})
-        if progress:
-            progress(i + 1, n_total, tr.trial_id)
+        from stages.common.synth import csv_writer
+        csv_writer.write_camera(out_dir, rig.cam)
+    kept = _write_all(out_dir, fmt, rig, protos, keys, seed, cfg, workers or os.cpu_count() or 1, progress)
     write_ground_truth(out_dir, kept)
     info = pd.DataFrame([t["trial"] for t in kept])
     return {
@@ -449,3 +461,38 @@ def synthesize(out_dir, size: str = "default", seed: int = 0, fmt: str = "csv",
         "bytes": int(sum(f.stat().st_size for f in out_dir.rglob("*") if f.is_file())),
         "seconds": round(_time.perf_counter() - tic, 2),
     }
+
+
+def _write_all(out_dir, fmt, rig, protos, keys, seed, cfg, workers: int, progress) -> list[dict]:
+    """Every trial built and written, in chunks of consecutive keys: one after another, or on `workers` threads
+    (dask's threaded scheduler: the image drawing and encoding in OpenCV and NumPy release the GIL) when each gets a
+    few chunks; progress(done, total, trial_id) as chunks finish."""
+    n = len(keys)
+    chunk = max(1, min(16, -(-n // (4 * workers))))
+    chunks = [keys[i:i + chunk] for i in range(0, n, chunk)]
+    done = [0]
+
+    def finished(part: list[dict]) -> None:
+        for t in part:
+            done[0] += 1
+            if progress:
+                progress(done[0], n, t["trial"]["trial_id"])
+
+    if workers <= 1 or len(chunks) < 2 * workers:
+        out = []
+        for c in chunks:
+            out.append(_write_trials(out_dir, fmt, rig, protos, c, seed, cfg))
+            finished(out[-1])
+        return [t for part in out for t in part]
+    import dask
+    from dask.callbacks import Callback
+
+    class _Progress(Callback):
+        def _posttask(self, key, result, dsk, state, worker_id):
+            if isinstance(key, str) and key.startswith("_write_trials"):
+                finished(result)
+
+    tasks = [dask.delayed(_write_trials, pure=False)(out_dir, fmt, rig, protos, c, seed, cfg) for c in chunks]
+    with _Progress():
+        parts = dask.compute(*tasks, scheduler="threads", num_workers=workers)
+    return [t for part in parts for t in part]
