@@ -117,10 +117,12 @@ def test_the_pile_frozen_for_the_hold_gives_the_same_rows(acts, monkeypatch):
         moved.append(np.linalg.norm(pos() - before, axis=1))
     monkeypatch.setattr(executor._Trial, "freeze_pile", freeze_recorded)
     monkeypatch.setattr(executor._Rollout, "hold", hold_measured)
-    for food, act in (("mashed_potatoes", "TA"), ("rice", "A8")):
+    # rollouts that lift part of the pile (16 of potato's 36 grains) and leave the rest to shift, simulated, in the
+    # hold (potato A8 at seed 6: 0.39 mm at its 1/480 s step; TA at seed 3, used before, shifts only 0.17 mm there)
+    for food, act, seed in (("mashed_potatoes", "A8", 6), ("rice", "A8", 3)):
         # the full 3 s hold (no early end), so that the simulated pile has time to shift
-        asleep = _rows(food, acts[act], rest_stop=False)
-        simulated = _rows(food, acts[act], sleep_pile=False, rest_stop=False)
+        asleep = _rows(food, acts[act], seed=seed, rest_stop=False)
+        simulated = _rows(food, acts[act], seed=seed, sleep_pile=False, rest_stop=False)
         pd.testing.assert_frame_equal(asleep, simulated)
         # the pile's grains (down at the plate in both runs): how far they moved in the hold
         pile = moved[-2] < 1e-4
