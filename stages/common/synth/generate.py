@@ -487,12 +487,14 @@ def _write_all(out_dir, fmt, rig, protos, keys, seed, cfg, workers: int, progres
     import dask
     from dask.callbacks import Callback
 
+    tasks = [dask.delayed(_write_trials, pure=False)(out_dir, fmt, rig, protos, c, seed, cfg) for c in chunks]
+    ours = {t.key for t in tasks}   # the graph has other keys too (the arguments dask wraps)
+
     class _Progress(Callback):
         def _posttask(self, key, result, dsk, state, worker_id):
-            if isinstance(key, str) and key.startswith("_write_trials"):
+            if key in ours:
                 finished(result)
 
-    tasks = [dask.delayed(_write_trials, pure=False)(out_dir, fmt, rig, protos, c, seed, cfg) for c in chunks]
     with _Progress():
         parts = dask.compute(*tasks, scheduler="threads", num_workers=workers)
     return [t for part in parts for t in part]
