@@ -58,8 +58,10 @@ def run(tables, params):
             if food not in best.index:
                 continue
             a = best.loc[food, "library_action"] or best.loc[food, "best_action"]
+            if not a or a not in acts.index:
+                continue
             trial = r[(r["food"] == food) & (r["action"] == a)].sort_values("trial")
-            if not a or a not in acts.index or not len(trial):
+            if not len(trial):
                 continue
             t0 = trial.iloc[0]
             row = frames_row(food, json.loads(fm["params_json"]), acts.loc[a].to_dict(), int(t0["trial"]),

@@ -76,7 +76,6 @@ def test_deterministic_bytes(tmp_path):
     assert (a / "ground_truth" / "schema_points.csv").read_bytes() != (c / "ground_truth" / "schema_points.csv").read_bytes()
 
 
-
 def test_parallel_synthesis_writes_the_same_bytes(tmp_path):
     """Trials built on several threads (chunks finishing in any order) give the bytes of one after another, ground
     truth included, and progress counts every trial once."""
@@ -90,6 +89,7 @@ def test_parallel_synthesis_writes_the_same_bytes(tmp_path):
     assert files == sorted(p.relative_to(threaded) for p in threaded.rglob("*") if p.is_file()) and len(files) > 40
     for f in files:
         assert (serial / f).read_bytes() == (threaded / f).read_bytes(), f
+
 
 def test_layout_conformance(data):
     out, _, gt = data
