@@ -66,22 +66,32 @@ class RunCache:
 
     def put(self, k: str, entry: dict, paths: dict[str, tuple[Path, str]]) -> bool:
         """Keep a stage run: entry (JSON), paths = {name: (file, its sha256)}. A file whose bytes no longer hash to
-        what was recorded (edited meanwhile) makes the run uncacheable: nothing is kept."""
+        what was recorded (edited meanwhile) makes the run uncacheable: nothing is kept. On an object store a file
+        in the same store is copied by the store itself (one request, no bytes through this process); its hash is
+        checked when it is read back (read, at restore), where a damaged object makes the run a miss."""
         objects = {}
         stored = self._stored_objects() if fs.is_remote(self.root) else None
+        copies = []   # (source, object) pairs the store copies itself
         for name, (path, digest) in paths.items():
             target = self._object(digest)
-            if (digest not in stored) if stored is not None else not target.is_file():
+            objects[name] = digest
+            if not ((digest not in stored) if stored is not None else not target.is_file()):
+                continue
+            source = fs.path(path)
+            if stored is not None and fs.is_remote(source) and source.fs is self.root.fs:
+                copies.append((source, target))
+            else:
                 try:
-                    data = fs.path(path).read_bytes()
+                    data = source.read_bytes()
                 except OSError:
                     return False
                 if store.sha256(data) != digest:
                     return False
                 store.write_atomic(target, data)
-                if stored is not None:
-                    stored.add(digest)
-            objects[name] = digest
+            if stored is not None:
+                stored.add(digest)
+        if copies and not _copy_within(self.root.fs, copies):
+            return False
         store.write_atomic(self._entry(k), json.dumps({**entry, "objects": objects}, sort_keys=True).encode())
         return True
 
@@ -190,6 +200,23 @@ class RunCache:
                 self._object(digest).unlink(missing_ok=True)
         after = self.usage()["bytes"]
         return {"removed_runs": removed, "freed_bytes": before - after, "bytes": after}
+
+
+def _copy_within(filesystem, copies: list) -> bool:
+    """Server-side copies of objects within one store, all in one batched call (s3fs: CopyObject, concurrently).
+    Each source's folder is listed first, so the size the copy asks for comes from that listing, not a HEAD each."""
+    for folder in {src.parent.path for src, _ in copies}:
+        try:
+            filesystem.ls(folder, detail=True, refresh=True)
+        except (FileNotFoundError, OSError):
+            return False
+    try:
+        filesystem.copy([src.path for src, _ in copies], [dst.path for _, dst in copies])
+    except (FileNotFoundError, OSError):
+        return False
+    for _, dst in copies:   # as write_atomic does for what it puts
+        filesystem.invalidate_cache(dst.path)
+    return True
 
 
 def _mtime(p) -> float:

@@ -57,12 +57,12 @@ def local_run(raw, tmp_path_factory):
     return root / "data"
 
 
-def _run(raw, data, workers=1, scheduler=None):
+def _run(raw, data, workers=1, scheduler=None, use_cache=False, overrides=None):
     from pipeline import fs
     from pipeline.runner import RunConfig, Runner
     data = fs.path(str(data))
     cfg = RunConfig(data=data, reports=data / "reports", manifests=data / "manifests", raw=fs.path(str(raw)),
-                    workers=workers, scheduler=scheduler, use_cache=False)
+                    workers=workers, scheduler=scheduler, use_cache=use_cache, overrides=overrides)
     return Runner(cfg, log=lambda *a: None).run([TARGET])
 
 
@@ -94,6 +94,28 @@ def test_memory_roots_match_local_at_1_and_2_workers(raw, local_run):
     mem.rm("/it27", recursive=True)
 
 
+def test_mcap_recordings_on_a_store_match_local(tmp_path):
+    """The MCAP reader goes through the same layer: MCAP recordings on memory:// give every artifact byte for byte
+    as from the local disk (the columns naming a recording aside, which name it by its URL)."""
+    import fsspec
+    from stages.common.synth import generate, mcap_writer
+    cam, trials = generate.generate_trials("small", seed=0)
+    local_raw = tmp_path / "mcap"
+    for _, tr in zip(range(4), trials):
+        mcap_writer.write_trial(local_raw, tr, cam)
+    assert len(list(local_raw.rglob("*.mcap"))) == 4
+    _run(local_raw, tmp_path / "data", workers=1)
+    mem = fsspec.filesystem("memory")
+    upload(mem, local_raw, "/it27mcap/raw")
+    try:
+        record = _run("memory://it27mcap/raw", "memory://it27mcap/data", workers=1)
+        assert record["status"] == "ok"
+        assert differences(tmp_path / "data", _reader("memory://it27mcap/data"), str(local_raw),
+                           "memory://it27mcap/raw") == []
+    finally:
+        mem.rm("/it27mcap", recursive=True)
+
+
 def test_s3_roots_match_local_at_1_and_2_workers(s3, raw, local_run, tmp_path):
     import fsspec
     fs = fsspec.filesystem("s3")
@@ -114,6 +136,25 @@ def test_s3_roots_match_local_at_1_and_2_workers(s3, raw, local_run, tmp_path):
     fs.pipe_file(key, fs.cat_file(key) + b"\n")
     fs.invalidate_cache()
     assert "ingest" in _run("s3://acqlib-test/w/raw", "s3://acqlib-test/w/data1")["executed"]
+
+
+def test_run_cache_on_s3_restores_the_same_bytes(s3, raw, local_run):
+    """Going back to parameters already run on a store restores their outputs from the run cache, where each was
+    copied by the store itself (CopyObject), and every artifact is again byte for byte the local run's."""
+    import fsspec
+    fs = fsspec.filesystem("s3")
+    upload(fs, raw, "acqlib-test/rc/raw")
+    raw_url, data = "s3://acqlib-test/rc/raw", "s3://acqlib-test/rc/data"
+    first = _run(raw_url, data, use_cache=True)
+    assert first["status"] == "ok" and "exclude" in first["executed"]
+    objects = fs.find("acqlib-test/rc/data/.acqlib-cache/objects")
+    assert len(objects) > 10   # the parts of the partitioned tables among them
+    changed = _run(raw_url, data, use_cache=True, overrides={"exclude": {"min_rate_fraction": 0.25}})
+    assert "exclude" in changed["executed"]
+    back = _run(raw_url, data, use_cache=True)
+    assert "exclude" in back["restored"] and "exclude" not in back["executed"]
+    fs.invalidate_cache()
+    assert differences(local_run, _reader(data), str(raw), raw_url) == []
 
 
 def test_catalog_loads_from_s3(s3, raw, local_run):

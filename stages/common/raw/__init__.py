@@ -192,10 +192,11 @@ def lister(raw_dir):
     if not fs.is_remote(raw_dir):
         return lambda rel="": _entries(raw_dir / rel if rel else raw_dir)
     tree = fs.listing(raw_dir)
+    base = str(raw_dir).rstrip("/")   # joined as strings: a UPath join costs ~0.15 ms, 3 s for a 524-trial listing
 
     def entries(rel=""):
-        return [_Entry(n, str(raw_dir / rel / n if rel else raw_dir / n), d, m)
-                for n, d, m in tree.get(rel, []) if not n.startswith(".")]
+        folder = f"{base}/{rel}" if rel else base
+        return [_Entry(n, f"{folder}/{n}", d, m) for n, d, m in tree.get(rel, []) if not n.startswith(".")]
     return entries
 
 
