@@ -153,10 +153,31 @@ class RunCache:
 
     # --- size
 
+    def _files(self) -> dict[str, tuple[int, float]]:
+        """Every file of the cache: {path relative to it (posix): (size, modification time)}. On an object store
+        from one recursive listing (a stat each would be a request each)."""
+        if fs.is_remote(self.root):
+            folder = fs.fresh(self.root)
+            base = folder.path.rstrip("/")
+            try:
+                found = folder.fs.find(base, detail=True)
+            except (FileNotFoundError, OSError):
+                return {}
+            return {name[len(base):].strip("/"): (int(info.get("size") or 0), _stamp_time(info))
+                    for name, info in found.items() if info.get("type") == "file"}
+        if not self.root.is_dir():
+            return {}
+        out = {}
+        for p in self.root.rglob("*"):
+            if p.is_file():
+                st = p.stat()
+                out[p.relative_to(self.root).as_posix()] = (st.st_size, getattr(st, "st_mtime_ns", None) or st.st_mtime)
+        return out
+
     def usage(self) -> dict:
-        files = [p for p in self.root.rglob("*") if p.is_file()] if self.root.is_dir() else []
-        return {"bytes": sum(p.stat().st_size for p in files),
-                "runs": len(list((self.root / "runs").glob("*.json"))) if (self.root / "runs").is_dir() else 0}
+        files = self._files()
+        return {"bytes": sum(size for size, _ in files.values()),
+                "runs": sum(1 for rel in files if rel.startswith("runs/") and rel.endswith(".json"))}
 
     def gc(self, max_bytes: int | None = None, keep: set[str] = frozenset()) -> dict:
         """Evict the least recently used runs until the cache holds at most max_bytes (default: its limit), then delete
@@ -164,42 +185,45 @@ class RunCache:
         with max_bytes 0). keep: object hashes never deleted (the live artifacts need none, but a caller may ask).
         Returns {"removed_runs", "freed_bytes", "bytes"}."""
         limit = self.max_bytes if max_bytes is None else int(max_bytes)
-        before = self.usage()["bytes"]
-        runs_dir = self.root / "runs"
-        entries = sorted(runs_dir.glob("*.json"), key=_mtime) if runs_dir.is_dir() else []
+        files = self._files()
+        before = sum(size for size, _ in files.values())
+        entries = sorted((rel for rel in files if rel.startswith("runs/") and rel.endswith(".json")),
+                         key=lambda rel: (files[rel][1], rel))
         named = {}
-        for p in entries:
+        for rel in entries:
             try:
-                named[p] = set(json.loads(p.read_text()).get("objects", {}).values())
+                named[rel] = set(json.loads((self.root / rel).read_text()).get("objects", {}).values())
             except (OSError, ValueError):
-                named[p] = set()
-        sizes = {}
-        objects_dir = self.root / "objects"
-        if objects_dir.is_dir():
-            for o in objects_dir.glob("*/*"):
-                sizes[o.name] = o.stat().st_size
-        tasks_dir = self.root / "tasks"
-        task_bytes = sum(p.stat().st_size for p in tasks_dir.rglob("*") if p.is_file()) if tasks_dir.is_dir() else 0
-        if limit <= 0 and tasks_dir.is_dir():
-            _rmtree(tasks_dir)
+                named[rel] = set()
+        sizes = {rel.rpartition("/")[2]: size for rel, (size, _) in files.items()
+                 if rel.startswith("objects/") and rel.count("/") == 2}
+        task_bytes = sum(size for rel, (size, _) in files.items() if rel.startswith("tasks/"))
+        if limit <= 0 and any(rel.startswith("tasks/") for rel in files):
+            _rmtree(self.root / "tasks")
             task_bytes = 0
 
         def total(live):
-            used = set().union(*(named[p] for p in live)) if live else set()
+            used = set().union(*(named[r] for r in live)) if live else set()
             return sum(sizes.get(d, 0) for d in used) + task_bytes
 
         live = list(entries)
         removed = 0
         while live and total(live) > limit:
             victim = live.pop(0)
-            victim.unlink(missing_ok=True)
+            (self.root / victim).unlink(missing_ok=True)
             removed += 1
-        used = set().union(*(named[p] for p in live)) if live else set()
+        used = set().union(*(named[r] for r in live)) if live else set()
         for digest in sizes:
             if digest not in used and digest not in keep:
                 self._object(digest).unlink(missing_ok=True)
         after = self.usage()["bytes"]
         return {"removed_runs": removed, "freed_bytes": before - after, "bytes": after}
+
+
+def _stamp_time(info: dict) -> float:
+    """An object's modification time, for least-recently-used order (its LastModified)."""
+    t = info.get("LastModified") or info.get("mtime") or info.get("created") or 0
+    return t.timestamp() if hasattr(t, "timestamp") else float(t or 0)
 
 
 def _copy_within(filesystem, copies: list) -> bool:
@@ -217,11 +241,6 @@ def _copy_within(filesystem, copies: list) -> bool:
     for _, dst in copies:   # as write_atomic does for what it puts
         filesystem.invalidate_cache(dst.path)
     return True
-
-
-def _mtime(p) -> float:
-    st = p.stat()
-    return getattr(st, "st_mtime_ns", None) or st.st_mtime
 
 
 def _rmtree(p) -> None:

@@ -64,17 +64,21 @@ def walk(root: Path):
                 yield Path(folder) / n
 
 
-def tree_hash(root: Path, cache=None, files: list[str] | None = None) -> str:
+def tree_hash(root: Path, cache=None, files: list[str] | None = None, snapshot: bool = False) -> str:
     """Hash of the relative paths and contents of `files` under root (default: every non-hidden file below it,
-    symlinked folders followed). A listed path that is missing or not a regular file hashes as what it is."""
+    symlinked folders followed). A listed path that is missing or not a regular file hashes as what it is.
+    On an object store each object's identity comes from one listing of root (snapshot: the run's, fs.listing)."""
     cache, root = _cache(cache), fs.path(root)
     h = hashlib.sha256()
     if files is None:
         files = sorted(str(p.relative_to(root)) for p in walk(root))
     if fs.is_remote(root):
+        found = {f"{folder}/{n}" if folder else n: (m if not is_dir else {"type": "directory"})
+                 for folder, entries in fs.listing(root, snapshot=snapshot).items() for n, is_dir, m in entries}
+        base = str(root).rstrip("/")
         for rel in files:
             h.update(rel.encode())
-            h.update((cache.identity(root / rel) or "missing").encode())
+            h.update((cache.identity(f"{base}/{rel}", found.get(rel)) or "missing").encode())
         return h.hexdigest()
     base = os.path.abspath(root)   # the cache key of base/rel is then base + "/" + rel (no call per file)
     for rel in files:   # strings, not Paths: this loop runs once for every file of the dataset
@@ -396,7 +400,7 @@ class DirectorySource(Dataset):
     def hash(self, cache=None) -> str:
         """Of exactly the files the readers read (remembered for the run); "missing" without the directory."""
         if self._digest is None:
-            self._digest = (tree_hash(self.root, cache, self.reader().input_files(self.root))
+            self._digest = (tree_hash(self.root, cache, self.reader().input_files(self.root), snapshot=True)
                             if self.root.is_dir() else "missing")
         return self._digest
 

@@ -13,6 +13,7 @@ tells them apart.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -113,10 +114,37 @@ def write_whole(p, data: bytes) -> None:
     p.fs.invalidate_cache(p.path)
 
 
-def listing(root) -> dict[str, list[tuple[str, bool, dict]]]:
+_SNAPSHOTS: list[dict] = []   # while a run holds a snapshot (listings_snapshot): root URL -> its listing
+
+
+@contextmanager
+def listings_snapshot():
+    """Within it, an input root listed with listing(root, snapshot=True) is listed once: a run's discovery,
+    staleness hash, dataset checks and readers see one state of the store (its first listing), and a 524-trial raw
+    prefix costs one listing (about 0.9 s on moto) instead of four. Only for roots the run never writes (the raw
+    recordings); outside it every call lists anew (a notebook sees objects added since)."""
+    _SNAPSHOTS.append({})
+    try:
+        yield
+    finally:
+        _SNAPSHOTS.pop()
+
+
+def listing(root, snapshot: bool = False) -> dict[str, list[tuple[str, bool, dict]]]:
     """Every folder under root and its entries [(name, is_dir, info)], from one recursive listing of the store
-    (object stores list keys, not folders: a folder is a prefix some key has)."""
+    (object stores list keys, not folders: a folder is a prefix some key has). snapshot: an input root, listed
+    once a run (listings_snapshot)."""
     root = path(root)
+    if snapshot and _SNAPSHOTS:
+        snap = _SNAPSHOTS[-1]
+        key = str(root)
+        if key not in snap:
+            snap[key] = _list(root)
+        return snap[key]
+    return _list(root)
+
+
+def _list(root) -> dict[str, list[tuple[str, bool, dict]]]:
     fs = root.fs
     fs.invalidate_cache(root.path)   # a long-lived worker or driver must see objects added since it last listed
     base = root.path.rstrip("/")

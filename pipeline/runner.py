@@ -181,6 +181,10 @@ class Runner(Staleness, Execution):
         return summary
 
     def run(self, targets: list[str] | None = None) -> dict:
+        with fs.listings_snapshot():   # one listing of each object-store root for the whole run
+            return self._locked_run(targets)
+
+    def _locked_run(self, targets: list[str] | None) -> dict:
         cfg = self.cfg
         self.preflight(targets)
         if not fs.is_remote(cfg.data):   # an object store has no folders to make

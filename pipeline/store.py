@@ -394,13 +394,14 @@ class HashCache:
         self.entries[key] = {**stamp_, "sha256": digest}
         return digest
 
-    def identity(self, path) -> str | None:
+    def identity(self, path, found=...) -> str | None:
         """What tells the content of an input apart, without reading it where the store can say: an object's own
         checksum and size (exact: a different content has a different checksum, see fs.checksum); a local file's
         sha256 (remembered by stat). Different stores may name the same bytes differently (a rerun, never a missed
-        change)."""
+        change). found: the object's metadata from a listing already made (None: absent), instead of asking."""
         if fs.is_url(path) or fs.is_remote(path):
-            found = fs.info(path)
+            if found is ...:
+                found = fs.info(path)
             if found is None:
                 return None
             if found.get("type") != "file":

@@ -191,7 +191,7 @@ def lister(raw_dir):
     raw_dir = fs.path(raw_dir)
     if not fs.is_remote(raw_dir):
         return lambda rel="": _entries(raw_dir / rel if rel else raw_dir)
-    tree = fs.listing(raw_dir)
+    tree = fs.listing(raw_dir, snapshot=True)   # the recordings: one listing a run
     base = str(raw_dir).rstrip("/")   # joined as strings: a UPath join costs ~0.15 ms, 3 s for a 524-trial listing
 
     def entries(rel=""):
