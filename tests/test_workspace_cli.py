@@ -159,7 +159,18 @@ def test_an_interrupted_rollouts_stage_resumes_at_its_first_unfinished_task(grid
     while time.time() < deadline and proc.poll() is None and len(list(tasks.glob("*/*.pkl"))) < 5:
         time.sleep(0.05)
     assert proc.poll() is None, "rollouts finished before it could be interrupted"
-    os.killpg(proc.pid, signal.SIGINT)   # Ctrl-C
+    # Ctrl-C, pressed again if the run goes on: once in CI (stop 35) a run never saw the first one and finished all
+    # 56 tasks (not reproduced in 6 local runs; cause not found), which says nothing about resuming
+    for _ in range(3):
+        try:
+            os.killpg(proc.pid, signal.SIGINT)
+        except ProcessLookupError:   # it ended meanwhile
+            break
+        try:
+            proc.wait(timeout=10)
+            break
+        except subprocess.TimeoutExpired:
+            continue
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "`acqlib run rollouts --schema-csv" in err and "resumes" in err
