@@ -181,7 +181,7 @@ class Runner(Staleness, Execution):
         return summary
 
     def run(self, targets: list[str] | None = None) -> dict:
-        with fs.listings_snapshot():   # one listing of each object-store root for the whole run
+        with fs.listings_snapshot():   # the recordings on an object store: listed once for the whole run
             return self._locked_run(targets)
 
     def _locked_run(self, targets: list[str] | None) -> dict:

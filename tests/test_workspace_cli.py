@@ -152,25 +152,16 @@ def test_an_interrupted_rollouts_stage_resumes_at_its_first_unfinished_task(grid
     ws = new_workspace(tmp_path / "ws", SMALL)
     cmd = [sys.executable, "-m", "pipeline.cli", "run", "rollouts", "--schema-csv", str(SCHEMA_CSV), "--workers", "1"]
     env = {k: v for k, v in os.environ.items() if k != "ACQLIB_DATA"}
+    # SIGINT as a terminal delivers it: a suite started in the background by a non-interactive shell (`... &`)
+    # inherits SIGINT ignored, and so would the run, which then never sees the Ctrl-C
     proc = subprocess.Popen(cmd, cwd=ws, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     tasks = ws / "data" / ".acqlib-cache" / "tasks"
     deadline = time.time() + 300
     while time.time() < deadline and proc.poll() is None and len(list(tasks.glob("*/*.pkl"))) < 5:
         time.sleep(0.05)
     assert proc.poll() is None, "rollouts finished before it could be interrupted"
-    # Ctrl-C, pressed again if the run goes on: once in CI (stop 35) a run never saw the first one and finished all
-    # 56 tasks (not reproduced in 6 local runs; cause not found), which says nothing about resuming
-    for _ in range(3):
-        try:
-            os.killpg(proc.pid, signal.SIGINT)
-        except ProcessLookupError:   # it ended meanwhile
-            break
-        try:
-            proc.wait(timeout=10)
-            break
-        except subprocess.TimeoutExpired:
-            continue
+    os.killpg(proc.pid, signal.SIGINT)   # Ctrl-C
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "`acqlib run rollouts --schema-csv" in err and "resumes" in err
