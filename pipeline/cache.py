@@ -75,8 +75,8 @@ class RunCache:
         for name, (path, digest) in paths.items():
             target = self._object(digest)
             objects[name] = digest
-            if not ((digest not in stored) if stored is not None else not target.is_file()):
-                continue
+            if (digest in stored) if stored is not None else target.is_file():
+                continue   # kept already
             source = fs.path(path)
             if stored is not None and fs.is_remote(source) and source.fs is self.root.fs:
                 copies.append((source, target))
@@ -171,7 +171,7 @@ class RunCache:
         for p in self.root.rglob("*"):
             if p.is_file():
                 st = p.stat()
-                out[p.relative_to(self.root).as_posix()] = (st.st_size, getattr(st, "st_mtime_ns", None) or st.st_mtime)
+                out[p.relative_to(self.root).as_posix()] = (st.st_size, st.st_mtime_ns)
         return out
 
     def usage(self) -> dict:
