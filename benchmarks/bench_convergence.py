@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         variants = [(v, _settings(v.split(","))) for v in a.variant]
     elif a.vary:
         name, values = a.vary.split("=", 1)
-        variants = [(f"{name}={v}", {name: json.loads(v)}) for v in values.split(",")]
+        variants = [(f"{name}={v}", _settings([f"{name}={v}"])) for v in values.split(",")]
     else:
         variants = [(f"1/{hz} s", {"sim_time_step": 1.0 / int(hz)}) for hz in a.steps.split(",")]
     foods = a.foods.split(",") if a.foods else None

@@ -398,3 +398,30 @@ def test_the_fork_meets_a_multiple_of_plate_stiffness_at_the_plate(paper_actions
     k_half = _pressed_stiffness(q.tolist(), PRM.plate_stiffness, PRM.physics_step / 2)
     assert 2 * PRM.plate_stiffness < k < 16 * PRM.plate_stiffness, k
     assert abs(k_half - k) < 0.15 * k, (k, k_half)
+
+
+def test_a_fork_driven_edge_first_through_a_slice_cuts_it_and_face_first_ploughs(cid, paper_actions):
+    """TV's straight-down approach with the tines tilted 30 degrees off vertical, two ways. Tilted toward the fork's
+    own X (the side of the fork leading, as in the paper's cutting action 9), the tines pierce the kiwi slice and
+    then slice edgewise through it as the fork goes on down; lifted straight back up they leave by the cut and the
+    slice stays on the plate. Tilted toward the fork's face, the same descent pushes them face first: they plough,
+    the material closes behind them, and the slice comes up. With cutting off, the edgewise descent lifts it too."""
+    from scipy.spatial.transform import Rotation
+    from stages.common.sim import utensils
+    tv = paper_actions.set_index("action").loc["TV"].to_dict() | {"action": "TV"}
+    rot = schema.INITIAL_ROTATION
+    r0 = Rotation.from_euler("XYZ", [tv[c] for c in rot])
+    x, t = r0.apply([1.0, 0.0, 0.0]), r0.apply(utensils.TINE_AXIS)
+
+    def tilted(axis):
+        turn = Rotation.from_rotvec(np.radians(30) * axis / np.linalg.norm(axis))
+        return tv | dict(zip(rot, (turn * r0).as_euler("XYZ")))
+
+    edge, face = tilted(np.cross(t, x)), tilted(x)
+    assert abs(float(Rotation.from_euler("XYZ", [edge[c] for c in rot]).apply(utensils.TINE_AXIS) @ x)) > 0.45
+    cut = _outcomes(cid, edge, "kiwi", trials=3)
+    whole = _outcomes(cid, edge, "kiwi", trials=3, prm=executor.SimParams(cut_slots=False))
+    plough = _outcomes(cid, face, "kiwi", trials=3)
+    assert all(r["pierced"] for r in cut + whole + plough)
+    assert not any(r["success"] for r in cut)
+    assert all(r["success"] for r in whole) and all(r["success"] for r in plough)

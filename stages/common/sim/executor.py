@@ -140,6 +140,12 @@ class _Trial:
         self.trace: list[list[float]] = []   # (t since contact, fx, fy, fz, tx, ty, tz) in the fork frame
         self.R_fork = np.eye(3)
         self._cos_cone = math.cos(prm.pierce_cone)
+        # pierce_rule "pressure": the areas of the tip zone's faces normal to the tine's axis (the end face), its
+        # width and its thickness direction (m^2)
+        w, t = 2 * utensils.TINE_HALF[0], 2 * utensils.TINE_HALF[1]
+        self._tip_faces = (None if prm.pierce_rule == "cone" or ut["kind"] != "fork" else
+                           np.array([w * t, t * prm.tip_zone, w * prm.tip_zone]))
+        self._tip_frame = None
         self.load_ratio: dict[tuple, float] = {}   # grip or bond -> load / limit at the last rest check
 
     # --- driving and sensing -------------------------------------------------------------------------
@@ -215,6 +221,8 @@ class _Trial:
         pf, Rf, qf, pf_t = self._fork_pose()
         self.R_fork = Rf
         axis = Rf @ self.ut["tine_axis"]   # the tines' direction (bent off the handle axis Z)
+        if self._tip_faces is not None:   # the tine's axis, width and thickness directions in the world
+            self._tip_frame = np.array([axis, Rf[:, 0], np.cross(axis, Rf[:, 0])])
         per_body = self._tine_contacts(pf, axis)
         for b in set(per_body) | set(self.lateral):
             filt = self._filter_tines(b, per_body.get(b, []))
@@ -263,8 +271,14 @@ class _Trial:
                 # than pierce_cone off the tine axis, is the side of a tine pressing on the food, which cuts,
                 # not pierces
                 tip = float((np.array(c[5]) - pf) @ axis) >= -self.prm.tip_zone
-                head_on = abs(float(n @ axis)) >= self._cos_cone
-                ax = abs(float((fn * n + lat) @ axis)) if tip and head_on else 0.0
+                if not tip:
+                    ax = 0.0
+                elif self._tip_faces is not None:
+                    # the normal force over the tip zone's area seen along the normal, as the force it would
+                    # take on the end face alone at the same pressure (puncture pressure x tip area)
+                    ax = fn * self._tip_faces[0] / float(np.abs(self._tip_frame @ n) @ self._tip_faces)
+                else:
+                    ax = abs(float((fn * n + lat) @ axis)) if abs(float(n @ axis)) >= self._cos_cone else 0.0
                 fric = float(np.linalg.norm(lat - (lat @ n) * n))
                 if self.by_id[b].sheet:
                     v = self._slip_speed(b, np.array(c[5]), pf, n)
@@ -338,7 +352,8 @@ class _Trial:
         c = p.createConstraint(b, -1, self.fork, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], rel_p,
                                childFrameOrientation=rel_q, physicsClientId=cid)
         p.changeConstraint(c, maxForce=0.0, physicsClientId=cid)
-        self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False, "lost": False}
+        self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False, "lost": False,
+                         "anchor": np.array(rel_p), "slot": np.zeros(3)}
         self.pierced.add(b)
 
     def _update_grip(self, b, pf, tine_world, pf_t, qf, axis):
@@ -370,7 +385,14 @@ class _Trial:
             p.changeConstraint(g["c"], jointChildPivot=rel_p, jointChildFrameOrientation=rel_q,
                                physicsClientId=cid)
             g["slipped"] = not regained   # a slipping grip is not at rest (at_rest), however slow the slide
+            if self.prm.cut_slots and not caught:
+                # the path of the tines through the piece since they broke in (the piece's displacement relative
+                # to the fork, fork frame): where it runs across the tines, they cut a slot behind them
+                g["slot"] += np.array(rel_p) - g["anchor"]
+            g["anchor"] = np.array(rel_p)
         axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
+        if self._in_slot(g, f, body, qf):
+            axial = lateral = 0.0
         fn = math.sqrt(f.dot(f))
         cap = axial
         if fn > 1e-9 and axial > 0:
@@ -388,6 +410,27 @@ class _Trial:
         g["lost"] |= cap <= 0 < g["cap"]   # it held, and now holds nothing
         g["cap"] = cap
         p.changeConstraint(g["c"], maxForce=cap, physicsClientId=cid)
+
+    def _in_slot(self, g, f, body, qf) -> bool:
+        """A tine moving edgewise through a piece (along the fork's X, the way the side of a fork cuts) slices it: a
+        load that takes the tines back along their path meets no material, only the cut's walls, so the grip gives
+        way when the load points back along the path within the friction angle of tine on food (tan = 1 / mu). A
+        tine pushed face first (across its thickness, as a bent tine driven straight down is) ploughs, and the
+        material closes behind it. The cut is open once the path's edgewise part reaches a tine's width (it has
+        left the hole it pierced), and closes when the tines are back within half a width of where they broke in.
+        The constraint's force f is the opposite of where it pushes the piece (it moves along -f relative to the
+        fork)."""
+        s = g["slot"]
+        width = 2 * utensils.TINE_HALF[0]
+        g["open"] = abs(float(s[0])) >= width or (g.get("open", False) and float(s @ s) >= (width / 2) ** 2)
+        fn = math.sqrt(float(f @ f))
+        if not g["open"] or fn < 1e-9:
+            return False
+        Rf = np.array(p.getMatrixFromQuaternion(qf)).reshape(3, 3)
+        u = -(Rf.T @ f) / fn          # where the load moves the piece, fork frame
+        back = -float(u @ s) / math.sqrt(float(s @ s))   # back along the path the piece came (the tines leave)
+        mu = self.food.pairs["tine_food"].friction if self.food.pairs else 0.5
+        return back > mu * math.sqrt(max(0.0, 1.0 - back * back))
 
     # --- judging --------------------------------------------------------------------------------------
     def on_utensil(self) -> tuple[float, list[bool], bool]:

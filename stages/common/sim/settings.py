@@ -83,7 +83,19 @@ class SimParams:
     particle_settle_time: float = _doc(0.6, "s a particle pile settles before the trials")
     release_margin: float = _doc(0.002, "m: a grip lets go when no tine point is within this of the piece")
     tip_zone: float = _doc(0.003, "m behind a tine's tip in which a contact can pierce")
-    pierce_cone: float = _doc(math.radians(60), "rad, largest angle between contact normal and tine axis that pierces")
+    pierce_cone: float = _doc(math.radians(60), "rad, largest angle between contact normal and tine axis that pierces "
+                                                "(pierce_rule cone)")
+    # How a tine-tip contact loads the food toward puncture. cone: the contact's force along the tine axis, counted
+    # only where its normal is within pierce_cone of the axis. pressure: the contact's normal force over the area of
+    # the tine's tip zone seen along that normal (end face 2 x 1.2 mm head-on, the side faces over tip_zone edge-on),
+    # against the food's puncture pressure (pierce_force / 4 over the end face): no cone.
+    pierce_rule: str = _doc("cone", "cone: axial tip force within pierce_cone of the tine axis; pressure: normal "
+                                    "force over the tip zone's projected area (puncture pressure x tip area)",
+                            ("cone", "pressure"))
+    # A tine moving sideways through a pierced piece cuts it: the material it passed through holds nothing against a
+    # load that takes the tines back along that slot (executor._in_slot).
+    cut_slots: bool = _doc(True, "a tine that tore sideways through a piece leaves a cut slot behind it, which "
+                                 "gives no sideways hold against a load back along it (false: the piece stays whole)")
     wedge_speed: float = _doc(0.005, "m/s: a tine slides across a leaf (and its friction can wedge it) when the "
                                      "tangential speed at their contact is at least this")
     trace_time: float = _doc(0.3, "s of F/T reading kept after the fork's first contact with the food")
