@@ -182,6 +182,13 @@ def _limits(fm: pd.DataFrame, actions: pd.DataFrame, params: dict) -> str:
                          " mm of travel, which gathers it into a fold; a straight press, or the slide of a tilted "
                          "press ending on the plate, does not catch it. The leaf's curl, which lets real tines slip "
                          "over it, is not modelled.")
+    if params.get("sim_pierce_rule", "cone") == "cone":
+        items.append(f"A tine breaks in only where its tip meets the food within "
+                     f"{np.degrees(float(params.get('sim_pierce_cone', np.radians(60)))):.0f} degrees of its axis "
+                     "(sim_pierce_cone, an estimate): the side of a tine never pierces.")
+    if params.get("sim_cut_slots", True):
+        items.append("Tines moving edgewise through a pierced piece cut it: a load back along their path frees them "
+                     "(sim_cut_slots). The cut frees the tines; it never parts the piece in two.")
     items.append("Not modelled: a food deforming beyond its contact compliance (a pressed leaf or grain sinks into "
                  "the plate's soft contact instead), a leaf's curl and wrinkles, juice and adhesion, a piece cut "
                  "apart anywhere but at its part bond, and the arm's dynamics beyond sim_arm_stiffness.")
