@@ -286,8 +286,8 @@ def test_sim_settings_load_no_pybullet():
 
 def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     """The limits section is read from the food models and the actions: a round piece's friction angle on the plate
-    against the library's approach angles, a continuous food whose one cluster already makes a success, and the
-    leaf's wedge and pierce rules."""
+    against the library's approach angles, a continuous food whose one cluster already makes a success, the
+    leaf's wedge and pierce rules, and the pierce cone and the cut as the run's parameters set them."""
     from stages.common import schema
     fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     page = report_validation._limits(fm, acts, _params(report_validation))
@@ -299,4 +299,9 @@ def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     assert f"{int((off > grape_angle).sum())} of the {len(lib)} library actions start at a steeper" in page
     assert "mashed_potatoes: one cluster (240 mg) already reaches the 200 mg" in page
     assert "rice: one cluster" not in page and "noodles: one cluster" not in page   # 40 mg clusters; a real noodle
-    assert "spinach: the leaf is caught" in page and page.count("<li>") == 5   # donut, grape, potato, spinach, the rest
+    assert "spinach: the leaf is caught" in page
+    assert "within 60 degrees of its axis (sim_pierce_cone" in page and "(sim_cut_slots)" in page
+    assert page.count("<li>") == 7   # donut, grape, potato, spinach, the cone, the cut, the rest
+    off_page = report_validation._limits(fm, acts, _params(report_validation) | {"sim_cut_slots": False,
+                                                                               "sim_pierce_rule": "pressure"})
+    assert "sim_cut_slots" not in off_page and "sim_pierce_cone" not in off_page
