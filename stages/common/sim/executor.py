@@ -390,10 +390,10 @@ class _Trial:
                 # to the fork, fork frame): where it runs across the tines, they cut a slot behind them
                 g["slot"] += np.array(rel_p) - g["anchor"]
             g["anchor"] = np.array(rel_p)
-        axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
-        if self._in_slot(g, f, body, qf):
-            axial = lateral = 0.0
         fn = math.sqrt(f.dot(f))
+        axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
+        if self._in_slot(g, f, fn):
+            axial = lateral = 0.0
         cap = axial
         if fn > 1e-9 and axial > 0:
             # the grip gives way when the load's component along the tines beats the friction (axial) or the
@@ -411,25 +411,23 @@ class _Trial:
         g["cap"] = cap
         p.changeConstraint(g["c"], maxForce=cap, physicsClientId=cid)
 
-    def _in_slot(self, g, f, body, qf) -> bool:
+    def _in_slot(self, g, f, fn: float) -> bool:
         """A tine moving edgewise through a piece (along the fork's X, the way the side of a fork cuts) slices it: a
         load that takes the tines back along their path meets no material, only the cut's walls, so the grip gives
         way when the load points back along the path within the friction angle of tine on food (tan = 1 / mu). A
         tine pushed face first (across its thickness, as a bent tine driven straight down is) ploughs, and the
         material closes behind it. The cut is open once the path's edgewise part reaches a tine's width (it has
         left the hole it pierced), and closes when the tines are back within half a width of where they broke in.
-        The constraint's force f is the opposite of where it pushes the piece (it moves along -f relative to the
-        fork)."""
+        The constraint's force f (norm fn) is the opposite of where it pushes the piece (it moves along -f relative
+        to the fork)."""
         s = g["slot"]
         width = 2 * utensils.TINE_HALF[0]
         g["open"] = abs(float(s[0])) >= width or (g.get("open", False) and float(s @ s) >= (width / 2) ** 2)
-        fn = math.sqrt(float(f @ f))
         if not g["open"] or fn < 1e-9:
             return False
-        Rf = np.array(p.getMatrixFromQuaternion(qf)).reshape(3, 3)
-        u = -(Rf.T @ f) / fn          # where the load moves the piece, fork frame
+        u = -(self.R_fork.T @ f) / fn          # where the load moves the piece, fork frame (this step's fork pose)
         back = -float(u @ s) / math.sqrt(float(s @ s))   # back along the path the piece came (the tines leave)
-        mu = self.food.pairs["tine_food"].friction if self.food.pairs else 0.5
+        mu = self.food.pairs["tine_food"].friction if self.food.pairs else contacts.TINE_FOOD_FRICTION
         return back > mu * math.sqrt(max(0.0, 1.0 - back * back))
 
     # --- judging --------------------------------------------------------------------------------------
