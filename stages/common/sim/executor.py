@@ -267,9 +267,9 @@ class _Trial:
             elif b in self.by_id and link >= 0 and b not in self.grips:
                 lat = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
                 # force against the tine's axial motion: normal and friction (a sharp tip catches), counted only
-                # where a tip meets the food head-on: a contact behind the tip zone, or one whose normal is more
-                # than pierce_cone off the tine axis, is the side of a tine pressing on the food, which cuts,
-                # not pierces
+                # where a tip meets the food head-on: a contact behind the tip zone, or (pierce_rule "cone") one
+                # whose normal is more than pierce_cone off the tine axis, is the side of a tine pressing on the
+                # food, which cuts, not pierces
                 tip = float((np.array(c[5]) - pf) @ axis) >= -self.prm.tip_zone
                 if not tip:
                     ax = 0.0
@@ -387,7 +387,7 @@ class _Trial:
             g["slipped"] = not regained   # a slipping grip is not at rest (at_rest), however slow the slide
             if self.prm.cut_slots and not caught:
                 # the path of the tines through the piece since they broke in (the piece's displacement relative
-                # to the fork, fork frame): where it runs across the tines, they cut a slot behind them
+                # to the fork, fork frame): where it runs edgewise, they cut the piece behind them (_in_slot)
                 g["slot"] += np.array(rel_p) - g["anchor"]
             g["anchor"] = np.array(rel_p)
         fn = math.sqrt(f.dot(f))

@@ -92,10 +92,11 @@ class SimParams:
     pierce_rule: str = _doc("cone", "cone: axial tip force within pierce_cone of the tine axis; pressure: normal "
                                     "force over the tip zone's projected area (puncture pressure x tip area)",
                             ("cone", "pressure"))
-    # A tine moving sideways through a pierced piece cuts it: the material it passed through holds nothing against a
-    # load that takes the tines back along that slot (executor._in_slot).
-    cut_slots: bool = _doc(True, "a tine that tore sideways through a piece leaves a cut slot behind it, which "
-                                 "gives no sideways hold against a load back along it (false: the piece stays whole)")
+    # A tine moving edgewise through a pierced piece (along the fork's X) cuts it: the material it passed through
+    # holds nothing against a load that takes the tines back along their path; face first it ploughs, and the
+    # material closes behind it (executor._Trial._in_slot).
+    cut_slots: bool = _doc(True, "tines that moved edgewise through a piece by a tine's width leave a cut behind "
+                                 "them: a load back along their path frees them (false: the piece stays whole)")
     wedge_speed: float = _doc(0.005, "m/s: a tine slides across a leaf (and its friction can wedge it) when the "
                                      "tangential speed at their contact is at least this")
     trace_time: float = _doc(0.3, "s of F/T reading kept after the fork's first contact with the food")
