@@ -8,6 +8,8 @@ and a PNG plot of the curve to --out.
     python3 benchmarks/bench_scale.py --noop 16 [--repeat 5]   # only the no-op rerun on an existing data root
     python3 benchmarks/bench_scale.py --s3-only                # only the 1x set local and on S3, with the CPU
                                                                # time of each process and the S3 requests made
+    python3 benchmarks/bench_scale.py --s3-only --floor        # then the S3 run's raw GETs again, alone: the part
+                                                               # of its cost no change to acqlib's artifacts removes
 
 The 1x set is synthesised once (`acqlib synth --size paper --scene clean`, not timed). The 4x and 16x sets are the
 1x trials again under other participant numbers (subject{N + 9k}_{food}: another trial to discovery, ingest and every
@@ -147,6 +149,42 @@ def requests(log: Path, start: int) -> dict:
             "total": sum(by_method.values())}
 
 
+FETCH = """
+import json, os, sys
+import fsspec
+from pipeline.fs import cat
+filesystem = fsspec.filesystem("s3")
+keys = open(sys.argv[1]).read().split()
+t0 = os.times()
+for key in keys:
+    cat(filesystem, key)   # one plain GET, no HEAD: the call the raw reader fetches a file whole with
+t1 = os.times()
+print(json.dumps({"cpu_s": (t1.user + t1.system) - (t0.user + t0.system), "gets": len(keys)}))
+"""
+
+
+def raw_floor(log: Path, start: int, env: dict, server: int, tmp: Path) -> dict:
+    """The raw GETs an S3 run made (the server's log from byte `start` on), made again alone, split between two
+    processes as between the run's two workers: the part of an S3 run's cost that no change to acqlib's own
+    artifacts or stages can remove (a trial's two CSVs and its first RGB and depth image have to be fetched)."""
+    with open(log, "rb") as f:
+        f.seek(start)
+        text = f.read().decode(errors="replace")
+    keys = re.findall(r'"GET /(bench/raw/[^ ?]+) HTTP/', text)
+    files = []
+    for i in range(2):
+        files.append(tmp / f"keys{i}.txt")
+        files[-1].write_text("\n".join(keys[i::2]))
+    before = _cpu(server)
+    t0 = time.perf_counter()
+    env = {**env, "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))}
+    procs = [subprocess.Popen([sys.executable, "-c", FETCH, str(f)], env=env, stdout=subprocess.PIPE, text=True)
+             for f in files]
+    outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+    return {"gets": len(keys), "wall_s": time.perf_counter() - t0, "clients_cpu_s": sum(o["cpu_s"] for o in outs),
+            "server_cpu_s": _cpu(server) - before}
+
+
 def acqlib(raw: str, data: str, extra=()) -> list[str]:
     exe = Path(sys.executable).with_name("acqlib")
     return [str(exe) if exe.exists() else "acqlib", "run", "schema_points", "--raw", raw, "--data", data,
@@ -193,6 +231,8 @@ def main() -> int:
     ap.add_argument("--noop", type=int, metavar="SCALE", help="only time the no-op rerun on that scale's data root")
     ap.add_argument("--repeat", type=int, default=5, help="with --noop: how many timed runs")
     ap.add_argument("--s3-only", action="store_true", help="only the 1x set, local and on S3 (no table or plot)")
+    ap.add_argument("--floor", action="store_true",
+                    help="with --s3-only: then make the S3 run's raw GETs again alone (the floor of its cost)")
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}   # bytecode cached, as users run
     if args.noop:
@@ -218,9 +258,18 @@ def main() -> int:
             fs = fsspec.filesystem("s3")
             fs.mkdir("bench")
             upload(fs, sets[1], "bench/raw")
+            start = log.stat().st_size if log.exists() else 0
             rows.append(measure("S3 (moto, localhost) 1x", 524, "s3://bench/raw", "s3://bench/data", {**env, **s3env},
                                 lambda: fs.rm("bench/data", recursive=True) if fs.exists("bench/data") else None,
                                 server=server, log=log))
+            if args.floor:
+                floor = raw_floor(log, start, {**env, **s3env}, server, args.out)
+                local = rows[0]
+                cpu = local["driver_cpu_s"] + local["workers_cpu_s"]
+                bound = max(local["wall_s"], (cpu + floor["clients_cpu_s"] + floor["server_cpu_s"]) / 2)
+                floor.update(local_cpu_s=cpu, bound_wall_s=bound, bound_ratio=bound / local["wall_s"])
+                print(json.dumps({"floor": floor}), flush=True)
+                rows.append({"what": "raw GETs alone", **floor})
     if args.s3_only:
         for r in rows:
             print(json.dumps({k: r.get(k) for k in ("what", "wall_s", "driver_cpu_s", "workers_cpu_s",
