@@ -17,6 +17,7 @@ import json
 import os
 import stat
 import tempfile
+from collections import OrderedDict
 from pathlib import Path
 
 import pandas as pd
@@ -60,6 +61,33 @@ def part_name(i: int, digest: str) -> str:
     return f"part-{i:05d}-{digest[:16]}.parquet"
 
 
+# The bytes of parts on an object store that this process wrote or read, by URL. A part is named by its content
+# hash and never overwritten, so what is kept under a name cannot go stale: a worker's next stage reads a part it
+# made or read before from here instead of the store (on moto at 1x, the trials table alone was fetched 227 times
+# for its 33 parts). Oldest out first beyond PART_MEMO_BYTES. Local parts are not kept: the OS caches them.
+_PART_MEMO: OrderedDict[str, bytes] = OrderedDict()
+PART_MEMO_BYTES = 256 << 20
+
+
+def _memo_put(url: str, data: bytes) -> None:
+    _PART_MEMO[url] = data
+    _PART_MEMO.move_to_end(url)
+    total = sum(len(v) for v in _PART_MEMO.values())
+    while total > PART_MEMO_BYTES and len(_PART_MEMO) > 1:
+        total -= len(_PART_MEMO.popitem(last=False)[1])
+
+
+def _part_bytes(path) -> bytes:
+    """A remote part's bytes: from this process's memo, else one GET (then kept)."""
+    url = str(path)
+    data = _PART_MEMO.get(url)
+    if data is None:
+        filesystem, key = fs.parts(path)
+        data = fs.cat(filesystem, key)
+    _memo_put(url, data)
+    return data
+
+
 def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
     """Write one part of a partitioned table (on the worker that made it) if not there already; what the index
     records of it: file, sha256, rows, and the distinct values of the key column it holds, sorted."""
@@ -72,6 +100,7 @@ def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
         # Named by its content hash, so put without asking first (on S3 a HEAD, and for an absent object a listing
         # to tell it from a folder): the same bytes put again make the same object, with the same ETag.
         write_atomic(path, data)
+        _memo_put(str(path), data)
     else:
         write_if_changed(path, data)
     keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None
@@ -171,15 +200,21 @@ def read_arrow(path: Path, columns: list[str] | None = None, small: bool = False
     small (a part of a partitioned table: one task's keys), so not even its size is asked for (no HEAD)."""
     opts = {}
     if fs.is_url(path) or fs.is_remote(path):
-        found = None if small else fs.info(path)   # from the listing cache when the folder was listed, else a HEAD
-        filesystem, path = fs.parts(path)
-        if small or (found is not None and found.get("size") is not None and found["size"] <= WHOLE_GET_BYTES):
-            data = pa.py_buffer(fs.cat(filesystem, path))
+        data = None
+        if small:   # a part: this process's memo, else one GET
+            data = _part_bytes(path)
+        else:
+            found = fs.info(path)   # from the listing cache when the folder was listed, else a HEAD
+            filesystem, path = fs.parts(path)
+            if found is not None and found.get("size") is not None and found["size"] <= WHOLE_GET_BYTES:
+                data = fs.cat(filesystem, path)
+            opts = {"filesystem": filesystem}
+        if data is not None:
+            buffer = pa.py_buffer(data)
             if not columns:
-                return pq.read_table(pa.BufferReader(data))
-            have = set(pq.read_schema(pa.BufferReader(data)).names)
-            return pq.read_table(pa.BufferReader(data), columns=[c for c in columns if c in have])
-        opts = {"filesystem": filesystem}
+                return pq.read_table(pa.BufferReader(buffer))
+            have = set(pq.read_schema(pa.BufferReader(buffer)).names)
+            return pq.read_table(pa.BufferReader(buffer), columns=[c for c in columns if c in have])
     if not columns:
         return pq.read_table(path, **opts)
     have = set(pq.read_schema(path, **opts).names)

@@ -155,3 +155,28 @@ def test_an_edited_index_is_read_again(runs, raw, tmp_path):
     fewer = {**index, "parts": index["parts"][:1]}
     store.write_atomic(path, store.index_bytes(fewer["parts"], fewer["key"]))
     assert cat.table("smoothed_poses").index()["parts"] == index["parts"][:1]
+
+
+def test_a_part_on_a_store_is_read_back_from_the_process_that_wrote_it(monkeypatch):
+    """A part is named by its content hash, so the process that wrote (or read) it keeps its bytes and reads it
+    again without a request; the memo is bounded, oldest out first."""
+    import fsspec
+    folder = f"memory://memo-{os.getpid()}/poses"
+    df = pd.DataFrame({"trial": ["a", "a", "b"], "x": [1.0, 2.0, 3.0]})
+    part = store.write_part(folder, 0, df, "trial")
+    gets = []
+    memory = fsspec.filesystem("memory")
+    real = type(memory).cat_file
+    monkeypatch.setattr(type(memory), "cat_file", lambda self, path, *a, **k: gets.append(path) or real(self, path, *a, **k))
+    table = datasets.PartitionedTable(folder, {"format": 1, "key": "trial", "parts": [part]})
+    pd.testing.assert_frame_equal(table.load(), df)
+    assert gets == []                                      # written here: no GET
+    store._PART_MEMO.clear()
+    pd.testing.assert_frame_equal(table.load(partition="b"), df.iloc[[2]].reset_index(drop=True))
+    assert len(gets) == 1                                  # read once from the store, then kept
+    table.load()
+    assert len(gets) == 1
+    monkeypatch.setattr(store, "PART_MEMO_BYTES", 1)       # a bound below one part: only the newest is kept
+    store.write_part(folder, 1, df.iloc[:1], "trial")
+    assert len(store._PART_MEMO) == 1 and next(iter(store._PART_MEMO)).endswith(
+        store.part_name(1, store.sha256(store.parquet_bytes(store.arrow_table(df.iloc[:1])))))
