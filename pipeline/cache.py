@@ -8,7 +8,9 @@ Layout under the artifact root:
                                        so an interrupted stage resumes at its first unfinished task
 
 Every file is written atomically (store.write_atomic), an entry after the objects it names, so a run killed at any
-moment leaves at most unreferenced objects. The cache is bounded (max_bytes): the entries used least recently go
+moment leaves at most unreferenced objects. A run hands its writes to one background thread (later), in order, so
+the scheduler does not wait on them between tasks nor the next stage on a stage's copies; the run drains it before
+it ends (drain), also when it is interrupted. The cache is bounded (max_bytes): the entries used least recently go
 first (`acqlib gc`, and after every run).
 """
 from __future__ import annotations
@@ -18,6 +20,7 @@ import json
 import os
 import pickle
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from pipeline import fs, store
@@ -42,6 +45,26 @@ class RunCache:
         self.root = fs.path(data_root) / CACHE_DIR
         self.max_bytes = int(max_bytes)
         self._listed: dict[str, set[str]] = {}   # stage key -> its task results on an object store (_stored_tasks)
+        self._writer = None   # the background thread of `later`, while it has work
+        self._pending = []
+
+    # --- writes in the background
+
+    def later(self, fn, *args) -> None:
+        """fn(*args) on this cache's one background thread, after every write handed over before it."""
+        if self._writer is None:
+            self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="run-cache")
+        self._pending.append(self._writer.submit(fn, *args))
+
+    def drain(self) -> list[BaseException]:
+        """Wait for every write handed to `later`; the errors they raised (a write that failed loses only what the
+        cache would have kept: the artifacts are committed already)."""
+        errors = [e for e in (f.exception() for f in self._pending) if e is not None]
+        self._pending = []
+        if self._writer is not None:
+            self._writer.shutdown(wait=True)
+            self._writer = None
+        return errors
 
     # --- stage runs
 
@@ -143,7 +166,11 @@ class RunCache:
         return found
 
     def task_put(self, stage_key: str, tkey: str, result) -> None:
-        store.write_atomic(self._tasks(stage_key) / f"{tkey}.pkl", pickle.dumps(result, protocol=5))
+        """Keep a finished task's result (pickled now, written in the background: later)."""
+        self.later(self._task_write, stage_key, tkey, pickle.dumps(result, protocol=5))
+
+    def _task_write(self, stage_key: str, tkey: str, data: bytes) -> None:
+        store.write_atomic(self._tasks(stage_key) / f"{tkey}.pkl", data)
         self._listed.get(stage_key, set()).add(f"{tkey}.pkl")
 
     def tasks_done(self, stage_key: str) -> None:

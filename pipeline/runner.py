@@ -240,6 +240,8 @@ class Runner(Staleness, Execution):
             completed = True
         finally:
             executor.close()
+            for error in self.run_cache.drain():   # the run cache's background writes, done before the run ends
+                self.log(f"  warning: the run cache did not keep a write: {type(error).__name__}: {error}")
             try:   # before the lock is saved: it remembers the summary (exclusion_summary)
                 summary = self.exclusion_summary()
             except Exception:  # noqa: BLE001 - a summary must never hide the run's own outcome
