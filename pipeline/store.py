@@ -17,6 +17,7 @@ import json
 import os
 import stat
 import tempfile
+import threading
 from collections import OrderedDict
 from pathlib import Path
 
@@ -61,30 +62,56 @@ def part_name(i: int, digest: str) -> str:
     return f"part-{i:05d}-{digest[:16]}.parquet"
 
 
-# The bytes of parts on an object store that this process wrote or read, by URL. A part is named by its content
-# hash and never overwritten, so what is kept under a name cannot go stale: a worker's next stage reads a part it
-# made or read before from here instead of the store (on moto at 1x, the trials table alone was fetched 227 times
-# for its 33 parts). Oldest out first beyond PART_MEMO_BYTES. Local parts are not kept: the OS caches them.
-_PART_MEMO: OrderedDict[str, bytes] = OrderedDict()
-PART_MEMO_BYTES = 256 << 20
+class _PartMemo:
+    """The bytes of parts on an object store that this process wrote or read, by URL. A part is named by its content
+    hash and never overwritten, so what is kept under a name cannot go stale: a worker's next stage reads a part it
+    made or read before from here instead of the store (on moto at 1x, the trials table alone was fetched 227 times
+    for its 33 parts). Oldest out first beyond `limit` bytes; a lock, for a dask worker's threads. Local parts are
+    not kept: the OS caches them."""
+
+    def __init__(self, limit: int):
+        self.limit, self.size = limit, 0
+        self._bytes: OrderedDict[str, bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, url: str) -> bytes | None:
+        with self._lock:
+            data = self._bytes.get(url)
+            if data is not None:
+                self._bytes.move_to_end(url)
+            return data
+
+    def put(self, url: str, data: bytes) -> None:
+        with self._lock:
+            self.size += len(data) - len(self._bytes.pop(url, b""))
+            self._bytes[url] = data
+            while self.size > self.limit and len(self._bytes) > 1:
+                self.size -= len(self._bytes.popitem(last=False)[1])
+
+    def __len__(self) -> int:
+        return len(self._bytes)
+
+    def urls(self) -> list[str]:
+        with self._lock:
+            return list(self._bytes)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._bytes.clear()
+            self.size = 0
 
 
-def _memo_put(url: str, data: bytes) -> None:
-    _PART_MEMO[url] = data
-    _PART_MEMO.move_to_end(url)
-    total = sum(len(v) for v in _PART_MEMO.values())
-    while total > PART_MEMO_BYTES and len(_PART_MEMO) > 1:
-        total -= len(_PART_MEMO.popitem(last=False)[1])
+PART_MEMO = _PartMemo(256 << 20)
 
 
 def _part_bytes(path) -> bytes:
     """A remote part's bytes: from this process's memo, else one GET (then kept)."""
     url = str(path)
-    data = _PART_MEMO.get(url)
+    data = PART_MEMO.get(url)
     if data is None:
         filesystem, key = fs.parts(path)
         data = fs.cat(filesystem, key)
-    _memo_put(url, data)
+        PART_MEMO.put(url, data)
     return data
 
 
@@ -100,7 +127,7 @@ def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
         # Named by its content hash, so put without asking first (on S3 a HEAD, and for an absent object a listing
         # to tell it from a folder): the same bytes put again make the same object, with the same ETag.
         write_atomic(path, data)
-        _memo_put(str(path), data)
+        PART_MEMO.put(str(path), data)
     else:
         write_if_changed(path, data)
     keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None

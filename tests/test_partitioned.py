@@ -171,12 +171,12 @@ def test_a_part_on_a_store_is_read_back_from_the_process_that_wrote_it(monkeypat
     table = datasets.PartitionedTable(folder, {"format": 1, "key": "trial", "parts": [part]})
     pd.testing.assert_frame_equal(table.load(), df)
     assert gets == []                                      # written here: no GET
-    store._PART_MEMO.clear()
+    store.PART_MEMO.clear()
     pd.testing.assert_frame_equal(table.load(partition="b"), df.iloc[[2]].reset_index(drop=True))
     assert len(gets) == 1                                  # read once from the store, then kept
     table.load()
     assert len(gets) == 1
-    monkeypatch.setattr(store, "PART_MEMO_BYTES", 1)       # a bound below one part: only the newest is kept
+    monkeypatch.setattr(store.PART_MEMO, "limit", 1)       # a bound below one part: only the newest is kept
     store.write_part(folder, 1, df.iloc[:1], "trial")
-    assert len(store._PART_MEMO) == 1 and next(iter(store._PART_MEMO)).endswith(
-        store.part_name(1, store.sha256(store.parquet_bytes(store.arrow_table(df.iloc[:1])))))
+    newest = store.part_name(1, store.sha256(store.parquet_bytes(store.arrow_table(df.iloc[:1]))))
+    assert len(store.PART_MEMO) == 1 and store.PART_MEMO.urls()[0].endswith(newest)
