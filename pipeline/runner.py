@@ -39,6 +39,7 @@ class Runner(Staleness, Execution):
         self.log = log
         self.verbose = verbose   # also log the stages that are up to date
         self._cache_grew = False
+        self._input_hashes = None   # while a step runs: its inputs' hashes (Staleness.input_hash)
         stages = graph.load_stages()
         self.order = [s.name for s in stages]  # recorded in the lock, so the catalog need not import stages
         self._reload_lock()
@@ -263,6 +264,13 @@ class Runner(Staleness, Execution):
     def _step(self, st: Stage, executor: Executor) -> dict:
         """One planned stage: left alone when up to date, restored from the run cache when it holds this run of it,
         else run; its manifest entry (a failure's carries the StageError under "exception")."""
+        self._input_hashes = {}   # each input hashed once this step (Staleness.input_hash)
+        try:
+            return self._step_once(st, executor)
+        finally:
+            self._input_hashes = None
+
+    def _step_once(self, st: Stage, executor: Executor) -> dict:
         # Inputs are hashed from disk here, after their producers ran: an upstream rerun that wrote identical bytes
         # does not make this stage stale.
         reasons = self.stale_reasons(st)

@@ -23,7 +23,16 @@ class Staleness:
         return self.catalog.dataset(name)
 
     def input_hash(self, name: str, stage: Stage | None = None) -> str | None:
-        return self.input(name, stage).hash(self.cache)
+        """The input's hash; within a runner's step (its `_input_hashes` set) made once for the staleness check, the
+        run cache's key and the record alike: a stage never writes its own inputs (on an object store each hash is a
+        listing of the table's parts)."""
+        memo = self._input_hashes
+        if memo is None:
+            return self.input(name, stage).hash(self.cache)
+        key = (name, stage.name if stage is not None else None)
+        if key not in memo:
+            memo[key] = self.input(name, stage).hash(self.cache)
+        return memo[key]
 
     def code_hash(self, stage: Stage) -> str:
         """The stage's code, with the code its input datasets read through (the raw readers for recordings)."""
