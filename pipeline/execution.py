@@ -207,9 +207,10 @@ class Execution:
                 paths.update({f"outputs/{n}/{p.name}": (p, h) for p, h in ds.part_paths().items()})
         paths["exclusions"] = (self.catalog.exclusions(stage.name).path, entry["exclusions"])
         paths.update({f"files/{rel}": (self.catalog.files.path(rel), h) for rel, h in entry["files"].items()})
-        kept = {"stage": stage.name, "lock": json.loads(json.dumps(entry)), "excluded": record["excluded"],
-                "rows": {n: o["rows"] for n, o in record["outputs"].items()}, "wall_time_s": record["wall_time_s"]}
-        self.run_cache.later(self._keep_now, key, kept, paths)   # the next stage need not wait for the copies
+        cache_entry = {"stage": stage.name, "lock": json.loads(json.dumps(entry)), "excluded": record["excluded"],
+                       "rows": {n: o["rows"] for n, o in record["outputs"].items()},
+                       "wall_time_s": record["wall_time_s"]}
+        self.run_cache.later(self._keep_now, key, cache_entry, paths)   # the next stage need not wait for the copies
         self._cache_grew = True
 
     def _keep_now(self, key: str, entry: dict, paths: dict) -> None:
