@@ -241,6 +241,8 @@ class PartitionedTable(Dataset):
         """The index's hash (it names every part's sha256), when every part it names is still what it records (each
         part's hash from the stat cache, read only when its stat changed); None without an index."""
         cache = _cache(cache)
+        if (written := cache.table_written(self.folder)) is not None:   # committed by this run (HashCache.written)
+            return written
         if fs.is_remote(self.folder):   # one listing: the index's and every part's info come from it
             try:
                 fs.fresh(self.folder).fs.ls(self.folder.path, detail=True)
@@ -313,6 +315,8 @@ class Files(Dataset):
         if self.hash(rel, cache) != digest:
             return False
         self.path(rel).unlink()
+        if cache is not None:
+            cache.forget(self.path(rel))
         return True
 
     def leftovers(self) -> list[Path]:

@@ -162,6 +162,7 @@ class Execution:
             record["outputs"][name] = {"hash": table.commit(parts, by), "rows": sum(p["rows"] for p in parts),
                                        "path": str(table.folder), "parts": len(parts)}
             parts_written.update(table.part_paths())
+            self.cache.wrote_table(table.folder, record["outputs"][name]["hash"])
         exc_hash = self.catalog.exclusions(stage.name).save(exc)
         empty = [name for name in stage.nonempty if not record["outputs"][name]["rows"]]
         if empty:   # its tables are saved, to be read, but not recorded in the lock: the stage stays stale, and fails
@@ -248,6 +249,7 @@ class Execution:
         for table, index in indexes.values():   # the index last: it commits the parts
             table.commit(index["parts"], index.get("key"))
             targets[table.path] = lock_entry["outputs"][table.folder.name]
+            self.cache.wrote_table(table.folder, targets[table.path])
         for path, digest in targets.items():
             self.cache.remember(path, digest)
         for rel, digest in (self.lock["stages"].get(stage.name) or {}).get("files", {}).items():

@@ -141,6 +141,10 @@ class Parts:
     def __init__(self, folder, parts: list[dict], key: str):
         self.folder, self.parts, self.key = str(folder), parts, key
 
+    def paths(self) -> list:
+        from pipeline import fs
+        return [fs.path(self.folder) / p["file"] for p in self.parts]
+
     def load(self, keys: list) -> pd.DataFrame:
         from pipeline import datasets, fs
         return datasets.PartitionedTable(fs.path(self.folder), {"key": self.key, "parts": self.parts}).load(keys=keys)
@@ -157,15 +161,11 @@ class Out:
         """The result with each non-empty output table written as a part and replaced by what the index records
         of it (under "parts"); empty tables stay (the driver needs their columns only if no part has a row)."""
         from pipeline import fs, store
-        parts = {}
-        for name in self.outputs:
-            df = result.get(name)
-            if df is not None and len(df):
-                parts[name] = store.write_part(store.parts_dir(fs.path(self.root), name), self.position, df,
-                                               self.key)
-                del result[name]
-        if parts:
-            result["parts"] = parts
+        names = [n for n in self.outputs if result.get(n) is not None and len(result[n])]
+        records = store.write_parts([(store.parts_dir(fs.path(self.root), n), self.position, result.pop(n), self.key)
+                                     for n in names])
+        if names:
+            result["parts"] = dict(zip(names, records))
         return result
 
 
@@ -174,6 +174,8 @@ def _resolve_parts(tables: dict, offsets: dict, keys: list, key: str) -> tuple[d
     if not any(isinstance(t, Parts) for t in tables.values()):
         return tables, offsets
     tables, offsets = dict(tables), dict(offsets)
+    from pipeline import store   # every remote part the task reads, fetched in one round first
+    store.fetch_parts([p for t in tables.values() if isinstance(t, Parts) for p in t.paths()])
     for name, t in list(tables.items()):
         if isinstance(t, Parts):
             df = t.load(keys)
@@ -211,8 +213,11 @@ def run_sources(item):
     from pipeline import graph
     module, name, reader, found, params, *rest = item
     out = rest[0] if rest else None
-    read = graph.resolve(reader).read
+    reader = graph.resolve(reader)
+    read = reader.read
     run = importlib.import_module(module).run
+    if hasattr(reader, "prefetch"):   # a reader may fetch the task's objects together first (raw.prefetch)
+        found = reader.prefetch(found)
     with one_thread(), fewer_collections():  # as in run_chunk
         merged = merge([call(name, source["path"], lambda s=source: run(read(s, params), params))
                         for source in found])

@@ -106,6 +106,65 @@ def cat(filesystem, path: str) -> bytes:
     return filesystem.cat_file(path, **({"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}))
 
 
+CONCURRENT = 16   # requests in flight at once from one process (cat_many, pipe_many)
+
+
+def cat_many(filesystem, paths: list[str], at_once: int = CONCURRENT) -> dict:
+    """{path: its bytes, or the exception fetching it raised}: each object as cat() gets it, on an asynchronous
+    store (s3fs, gcsfs) up to `at_once` of them concurrently in one round on the filesystem's event loop, instead of
+    one blocking call each; other filesystems fetch them in turn."""
+    if not getattr(filesystem, "async_impl", False):
+        out = {}
+        for p in paths:
+            try:
+                out[p] = cat(filesystem, p)
+            except Exception as e:  # noqa: BLE001 - handed back, as the asynchronous path does
+                out[p] = e
+        return out
+    import asyncio
+
+    from fsspec.asyn import sync
+    kw = {"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}
+
+    async def fetch_all():
+        gate = asyncio.Semaphore(at_once)
+
+        async def one(p):
+            async with gate:
+                return await filesystem._cat_file(p, **kw)
+        return await asyncio.gather(*(one(p) for p in paths), return_exceptions=True)
+    return dict(zip(paths, sync(filesystem.loop, fetch_all)))
+
+
+def pipe_many(objects: dict) -> None:
+    """write_whole(p, data) for every {location: data}; on an asynchronous store (s3fs, gcsfs) the objects of one
+    filesystem are put concurrently in one round. Each object is still one whole put. Raises the first error after
+    every put has ended (the objects written are content-named parts: one left over is never read)."""
+    by_fs: dict = {}
+    for p, data in objects.items():
+        p = path(p)
+        if getattr(getattr(p, "fs", None), "async_impl", False):
+            by_fs.setdefault(id(p.fs), (p.fs, {}))[1][p.path] = data
+        else:
+            write_whole(p, data)
+    import asyncio
+
+    from fsspec.asyn import sync
+    for filesystem, puts in by_fs.values():
+        async def put_all(filesystem=filesystem, puts=puts):
+            gate = asyncio.Semaphore(CONCURRENT)
+
+            async def one(key, data):
+                async with gate:
+                    return await filesystem._pipe_file(key, data)
+            return await asyncio.gather(*(one(k, d) for k, d in puts.items()), return_exceptions=True)
+        errors = [e for e in sync(filesystem.loop, put_all) if isinstance(e, BaseException)]
+        for key in puts:
+            filesystem.invalidate_cache(key)
+        if errors:
+            raise errors[0]
+
+
 def write_whole(p, data: bytes) -> None:
     """Put an object in one write (object stores: the object appears complete or not at all)."""
     p = path(p)

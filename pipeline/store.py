@@ -115,23 +115,51 @@ def _part_bytes(path) -> bytes:
     return data
 
 
+def fetch_parts(paths) -> None:
+    """The remote parts among paths that this process's memo lacks, fetched together in one concurrent round
+    (fs.cat_many) and kept in the memo, so that the reads that follow make no request. A part that fails to come
+    is left to its own read, which raises the error. Local paths are left alone."""
+    missing = {}
+    for path in paths:
+        if fs.is_remote(path) and PART_MEMO.get(str(path)) is None:
+            filesystem, key = fs.parts(path)
+            missing[key] = (str(path), filesystem)
+    if len(missing) < 2:
+        return
+    filesystem = next(iter(missing.values()))[1]
+    for key, data in fs.cat_many(filesystem, list(missing)).items():
+        if isinstance(data, bytes):
+            PART_MEMO.put(missing[key][0], data)
+
+
 def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
     """Write one part of a partitioned table (on the worker that made it) if not there already; what the index
     records of it: file, sha256, rows, and the distinct values of the key column it holds, sorted."""
-    table = arrow_table(df)
-    data = parquet_bytes(table)
-    digest = sha256(data)
-    name = part_name(i, digest)
-    path = fs.path(folder) / name
-    if fs.is_remote(path):
-        # Named by its content hash, so put without asking first (on S3 a HEAD, and for an absent object a listing
-        # to tell it from a folder): the same bytes put again make the same object, with the same ETag.
-        write_atomic(path, data)
-        PART_MEMO.put(str(path), data)
-    else:
-        write_if_changed(path, data)
-    keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None
-    return {"file": name, "sha256": digest, "rows": len(df), "keys": keys}
+    return write_parts([(folder, i, df, key)])[0]
+
+
+def write_parts(parts: list[tuple]) -> list[dict]:
+    """write_part for each (folder, i, df, key), the remote ones put together in one concurrent round
+    (fs.pipe_many: a task's tables cost one round trip on a store, not one each)."""
+    records, remote = [], {}
+    for folder, i, df, key in parts:
+        data = parquet_bytes(arrow_table(df))
+        digest = sha256(data)
+        name = part_name(i, digest)
+        path = fs.path(folder) / name
+        if fs.is_remote(path):
+            # Named by its content hash, so put without asking first (on S3 a HEAD, and for an absent object a
+            # listing to tell it from a folder): the same bytes put again make the same object, with the same ETag.
+            remote[path] = data
+        else:
+            write_if_changed(path, data)
+        keys = sorted(df[key].dropna().unique().tolist()) if key and key in df.columns else None
+        records.append({"file": name, "sha256": digest, "rows": len(df), "keys": keys})
+    if remote:
+        fs.pipe_many(remote)
+        for path, data in remote.items():
+            PART_MEMO.put(str(path), data)
+    return records
 
 
 def index_bytes(parts: list[dict], key: str | None) -> bytes:
@@ -412,11 +440,30 @@ class HashCache:
 
     def __init__(self, lock: dict):
         self.entries = lock.setdefault("files", {})
+        # On a store, what this run wrote: object (or partitioned table folder) URL -> sha256. The run holds the
+        # root's lock (run_lock), so nobody else writes there meanwhile, and an object it wrote is taken as written
+        # for the rest of the run without asking the store again (a HEAD or a listing each, 4 s of a 1x S3 run).
+        # Not kept in the lock: the next run checks every object against the store.
+        self.written: dict[str, str] = {}
 
     def __call__(self, path: Path) -> str | None:
         if fs.is_url(path) or fs.is_remote(path):
-            return self._object(fs.path(path))
+            hit = self.written.get(str(fs.resolve(path)))
+            return hit if hit is not None else self._object(fs.path(path))
         return self.local(os.fspath(path))
+
+    def wrote_table(self, folder, digest: str) -> None:
+        """A partitioned table on a store that this run has just committed (its index's hash: see written)."""
+        if fs.is_url(folder) or fs.is_remote(folder):
+            self.written[str(fs.resolve(folder))] = digest
+
+    def forget(self, path) -> None:
+        """A file this run removed is no longer what it wrote."""
+        if self.written:
+            self.written.pop(str(fs.resolve(path)), None)
+
+    def table_written(self, folder) -> str | None:
+        return self.written.get(str(fs.resolve(folder))) if self.written else None
 
     def local(self, path: str, key: str | None = None) -> str | None:
         """__call__ for a local file named by a string: no pathlib on the way (the raw hash of a large dataset
@@ -475,10 +522,12 @@ class HashCache:
     def remember(self, path: Path, digest: str) -> None:
         """The hash of a file this process has just written from bytes it hashed (write_if_changed's digest), so it
         is not read back to hash it. (Runs on one root are serialised by run_lock, so nobody writes in between.)"""
+        remote = fs.is_url(path) or fs.is_remote(path)
         found = stamp(path)
         if found is not None:
-            self.entries[_key(path) if not (fs.is_url(path) or fs.is_remote(path)) else str(fs.resolve(path))] = {
-                **found, "sha256": digest}
+            self.entries[_key(path) if not remote else str(fs.resolve(path))] = {**found, "sha256": digest}
+        if remote:
+            self.written[str(fs.resolve(path))] = digest
 
 
 @contextlib.contextmanager

@@ -293,3 +293,53 @@ def test_raw_reader_on_a_store_asks_only_for_the_bytes_it_reads(raw, tmp_path, m
         assert any(len(w["raw_problems"]) for w in want)
     finally:
         mem.rm("/acqlib-reader", recursive=True)
+
+
+def test_a_task_fetches_its_raw_objects_together_and_reads_them_from_memory(raw, tmp_path, monkeypatch):
+    """raw.prefetch fetches every object a task's trials will read in one round (fs.cat_many), in copies of the
+    sources; read() then asks the store for nothing but the intrinsics (memory:// has no checksum to know them by),
+    and gives the tables it gives without the prefetch. An object gone since the listing is left to the reader,
+    which excludes the trial as before."""
+    import fsspec
+    import pandas as pd
+    from stages.common import raw as reader
+    local = tmp_path / "raw"
+    shutil.copytree(raw, local)
+    mem = fsspec.filesystem("memory")
+    upload(mem, local, "/acqlib-prefetch/raw")
+    try:
+        found = reader.discover("memory://acqlib-prefetch/raw")
+        gone = next(k for k in found[1]["listing"] if k.endswith("_static_transforms.csv"))
+        mem.rm(f"/acqlib-prefetch/raw/{gone}")   # after the listing: the store no longer has it
+        want = [reader.read(s) for s in found]
+        fetched = []
+        cat = type(mem).cat_file
+        monkeypatch.setattr(type(mem), "cat_file", lambda self, p, *a, **k: fetched.append(p) or cat(self, p, *a, **k))
+        ahead = reader.prefetch(found)
+        assert all("fetched" not in s for s in found)   # the caller's sources are left as they were
+        assert len(fetched) == len(set(fetched)) == 4 * N_TRIALS   # two CSVs, the first RGB and depth image each
+        assert sum(len(s["fetched"]) for s in ahead) == 4 * N_TRIALS - 1   # all but the one gone
+        fetched.clear()
+        got = [reader.read(s) for s in ahead]
+        asked = {p.rsplit("/", 1)[1] for p in fetched}
+        assert asked == {"camera_intrinsics.csv", gone.rsplit("/")[-1]}   # only those; the gone one fails again
+        for g, w in zip(got, want):
+            for name in reader.RAW_TABLES:
+                pd.testing.assert_frame_equal(g[name], w[name])
+        assert len(want[1]["raw_problems"])   # the trial whose file went is excluded, naming it
+    finally:
+        mem.rm("/acqlib-prefetch", recursive=True)
+
+
+def test_objects_are_put_and_fetched_concurrently_on_s3(s3):
+    """fs.pipe_many puts objects whole in one concurrent round and fs.cat_many fetches them back byte for byte; an
+    object that is not there comes back as its error, without failing the others."""
+    from pipeline import fs
+    objs = {f"s3://acqlib-test/many/obj-{i:02d}": os.urandom(1000 + 37 * i) for i in range(40)}
+    fs.pipe_many(objs)
+    filesystem = fs.path("s3://acqlib-test/many").fs
+    keys = [fs.path(u).path for u in objs] + ["acqlib-test/many/absent"]
+    got = fs.cat_many(filesystem, keys)
+    assert [got[k] for k in keys[:-1]] == list(objs.values())
+    assert isinstance(got["acqlib-test/many/absent"], FileNotFoundError)
+    filesystem.rm("acqlib-test/many", recursive=True)

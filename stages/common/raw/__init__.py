@@ -133,8 +133,9 @@ class Listed:
     read (no HEAD) and kept for the next read of the same object. What the listing says is what the raw input's
     hash was made from (the same listing), so a reader sees the state the run's staleness check saw."""
 
-    def __init__(self, root, rel: str, listing: dict):
+    def __init__(self, root, rel: str, listing: dict, fetched: dict | None = None):
         self.root, self.rel, self.listing = root, rel, listing
+        self.fetched = fetched if fetched is not None else {}   # rel -> bytes fetched ahead (prefetch)
         self.name = rel.rpartition("/")[2]
         self.fs, self.path = root.fs, f"{root.path.rstrip('/')}/{rel}"
         self._data = None
@@ -146,7 +147,7 @@ class Listed:
         return str(self) < str(other)
 
     def __truediv__(self, name: str) -> "Listed":
-        return Listed(self.root, f"{self.rel}/{name}" if self.rel else name, self.listing)
+        return Listed(self.root, f"{self.rel}/{name}" if self.rel else name, self.listing, self.fetched)
 
     def exists(self) -> bool:
         return self.rel in self.listing
@@ -173,7 +174,8 @@ class Listed:
         if self._data is None:
             if not self.is_file():
                 raise FileNotFoundError(str(self))
-            self._data = fs.cat(self.fs, self.path)
+            ahead = self.fetched.get(self.rel)
+            self._data = ahead if ahead is not None else fs.cat(self.fs, self.path)
         return self._data
 
     def open(self, mode: str = "r", encoding: str | None = None):
@@ -371,6 +373,34 @@ def _empty_tables(source: dict, problems: list[dict]) -> dict[str, pd.DataFrame]
     tables = {name: pd.DataFrame(columns=cols) for name, cols in COLS.items()}
     tables["raw_problems"] = pd.DataFrame(problems, columns=COLS["raw_problems"])
     return tables
+
+
+def prefetch(sources: list[dict]) -> list[dict]:
+    """The sources of one task, each with the bytes its reader will read ("fetched": {relative path: bytes}) when
+    they are on an object store: every object of the task fetched in one concurrent round (fs.cat_many) instead of
+    one GET at a time, which on a store costs a round trip each (4 a CSV trial). Copies: the caller's sources are
+    left as they were. An object that fails to come is left out; the reader's own read of it then fails as it would
+    have, naming the file. Local sources (no listing) and MCAP recordings are returned as they are."""
+    from stages.common.raw import csv_layout
+    wanted = {}   # full store path -> (source index, path relative to its root)
+    filesystem = None
+    for i, s in enumerate(sources):
+        if s.get("source") != "csv" or "listing" not in s or s.get("duplicate_of"):
+            continue
+        root = fs.path(s["root"])
+        filesystem = root.fs
+        for rel in csv_layout.files_read(Listed(root, "", s["listing"]), s["path"]):
+            wanted[f"{root.path.rstrip('/')}/{rel}"] = (i, rel)
+    if not wanted:
+        return sources
+    out = [dict(s) for s in sources]
+    for s in out:
+        s["fetched"] = {}
+    for path, data in fs.cat_many(filesystem, list(wanted)).items():
+        if isinstance(data, bytes):
+            i, rel = wanted[path]
+            out[i]["fetched"][rel] = data
+    return out
 
 
 def read(source: dict, params: dict | None = None):

@@ -309,28 +309,48 @@ def _read_bytes(path: Path) -> bytes:
         return b""
 
 
-def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -> pd.DataFrame:
-    cols = ["kind", "stamp", "t", "ref", "encoded", "width", "height", "error"]
-    if not img_dir.is_dir():
-        problems.add(img_dir, "missing_image_dir")
-        return pd.DataFrame(columns=cols)
-    found = []  # (kind, stamp, file name)
+def _image_files(img_dir: Path, problems: _Problems) -> list[tuple[str, int, str]]:
+    """A trial's images as (kind, stamp, file name), sorted by kind, then stamp (ties in the folder's order)."""
+    found = []
     for f in sorted(img_dir.iterdir()):
         if (m := IMAGE_FILE.match(f.name)):
             if int(m.group(1)) >= 2 ** 63:  # a stamp no int64 column holds: not one of this trial's images
                 problems.add(f, "image_stamp_out_of_range", m.group(1), fatal=False)
                 continue
             found.append(("rgb" if m.group(2).startswith("rgb") else "depth", int(m.group(1)), f.name))
+    return sorted(found, key=lambda r: (r[0], r[1]))
+
+
+def _first_of_each_kind(kinds: list[str]) -> list[int]:
+    """Only the first image of each kind is used downstream, so only it is read and checked."""
+    return [kinds.index(kind) for kind in ("rgb", "depth") if kind in kinds]
+
+
+def files_read(root: Path, rel: str) -> list[str]:
+    """The files read() reads for the trial at rel (relative to root, posix), as far as the layout on disk tells
+    (raw.prefetch fetches them together ahead of it); the intrinsics are left out (parsed once per process)."""
+    sub, trial = rel.rsplit("/", 1)
+    out = [f"{sub}/{trial}_wrenches_poses.csv", f"{sub}/{trial}_static_transforms.csv"]
+    img_dir = root / sub / str(trial)
+    if img_dir.is_dir():
+        found = _image_files(img_dir, _Problems())
+        out += [f"{rel}/{found[i][2]}" for i in _first_of_each_kind([f[0] for f in found])]
+    return [f for f in out if (root / f).is_file()]
+
+
+def _images(img_dir: Path, rel: str, t_ref: float | None, problems: _Problems) -> pd.DataFrame:
+    cols = ["kind", "stamp", "t", "ref", "encoded", "width", "height", "error"]
+    if not img_dir.is_dir():
+        problems.add(img_dir, "missing_image_dir")
+        return pd.DataFrame(columns=cols)
+    found = _image_files(img_dir, problems)
     if not found:
         return pd.DataFrame(columns=cols)
-    found.sort(key=lambda r: (r[0], r[1]))  # stable: ties keep the directory's order
     kinds, stamps, names = (list(c) for c in zip(*found))
     n = len(found)
     encoded, width, height, error = [None] * n, [0] * n, [0] * n, [""] * n
-    for kind in ("rgb", "depth"):
-        if kind not in kinds:
-            continue
-        i = kinds.index(kind)  # only the first image of each kind is used downstream, so only it is checked
+    for i in _first_of_each_kind(kinds):
+        kind = kinds[i]
         # The file's own bytes are kept (JPEG for colour, PNG for depth) and checked from the header (0.03 ms against
         # 1-4 ms for a 640x480 decode); first_frame decodes them, once.
         data = _read_bytes(img_dir / names[i])
@@ -353,7 +373,7 @@ def read(source: dict, params: dict | None = None) -> dict[str, pd.DataFrame]:
     root = fs.path(source["root"])
     sub, trial = source["path"].rsplit("/", 1)
     if "listing" in source:   # on a store: what discovery's listing said of the trial's files (no request)
-        root = Listed(root, "", source["listing"])
+        root = Listed(root, "", source["listing"], source.get("fetched"))
     problems = _Problems()
     poses, wrenches = _wrenches_poses(root / sub / f"{trial}_wrenches_poses.csv", problems)
     if poses is None:
