@@ -10,6 +10,8 @@ and a PNG plot of the curve to --out.
                                                                # time of each process and the S3 requests made
     python3 benchmarks/bench_scale.py --s3-only --floor        # then the S3 run's raw GETs again, alone: the part
                                                                # of its cost no change to acqlib's artifacts removes
+    python3 benchmarks/bench_scale.py --s3-only --before-ref REF --pairs 2
+                                     # REF's code and this checkout's in turn (local, then S3, each), twice; a table
 
 The 1x set is synthesised once (`acqlib synth --size paper --scene clean`, not timed). The 4x and 16x sets are the
 1x trials again under other participant numbers (subject{N + 9k}_{food}: another trial to discovery, ingest and every
@@ -191,6 +193,17 @@ def acqlib(raw: str, data: str, extra=()) -> list[str]:
             "--reports", f"{data}/reports", "--manifests", f"{data}/manifests", "--workers", "2", *extra]
 
 
+def exported(ref: str) -> Path:
+    """The source tree of git ref `ref` (or ref itself, if it is a directory), to run with PYTHONPATH."""
+    if Path(ref).is_dir():
+        return Path(ref).resolve()
+    import tempfile
+    tree = Path(tempfile.mkdtemp(prefix="acqlib-bench-ref-"))
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", ref], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+    return tree
+
+
 def measure(label: str, trials: int, raw: str, data: str, env: dict, fresh, server=None, log=None) -> dict:
     fresh()
     start = log.stat().st_size if log else 0
@@ -222,6 +235,40 @@ def noop_only(out: Path, scale: int, repeat: int, env: dict) -> int:
     return 0
 
 
+def before_and_after(args, raw: Path, env: dict) -> int:
+    """--s3-only --before-ref: REF's code and this checkout's in turn, `pairs` times, each a local 1x run then an
+    S3 one on a server of its own (a new moto, so no run lists objects another left); a Markdown table."""
+    from objectstore import moto_server, upload
+    codes = {f"before ({args.before_ref})": exported(args.before_ref), "this checkout": REPO}
+    rows = []
+    for turn in range(args.pairs):
+        for label, tree in codes.items():
+            code_env = {**env, "PYTHONPATH": str(tree)}
+            data = args.out / "x1" / "data"
+            local = measure(f"local 1x, {label}", 524, str(raw), str(data), code_env,
+                            lambda d=data: shutil.rmtree(d, ignore_errors=True))
+            log = args.out / "moto.log"
+            with moto_server(log=log) as s3env:
+                server = s3env.pop("MOTO_PID")
+                os.environ.update(s3env)
+                import fsspec
+                fs = fsspec.filesystem("s3", skip_instance_cache=True)
+                fs.mkdir("bench")
+                upload(fs, raw, "bench/raw")
+                s3 = measure(f"S3 1x, {label}", 524, "s3://bench/raw", "s3://bench/data", {**code_env, **s3env},
+                             lambda: None, server=server, log=log)
+            rows.append((turn + 1, label, local, s3))
+    lines = ["| turn | code | local s | S3 s | S3 / local | S3 CPU s: driver, workers, moto | requests |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for turn, label, local, s3 in rows:
+        lines.append(f"| {turn} | {label} | {local['wall_s']:.1f} | {s3['wall_s']:.1f} | "
+                     f"{s3['wall_s'] / local['wall_s']:.2f} | {s3['driver_cpu_s']:.1f}, {s3['workers_cpu_s']:.1f}, "
+                     f"{s3['server_cpu_s']:.1f} | {s3['requests']['total']} |")
+    print("\n".join(lines))
+    (args.out / "s3_pairs.md").write_text("\n".join(lines) + "\n")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("/tmp/acqlib-bench/scale"))
@@ -233,6 +280,9 @@ def main() -> int:
     ap.add_argument("--s3-only", action="store_true", help="only the 1x set, local and on S3 (no table or plot)")
     ap.add_argument("--floor", action="store_true",
                     help="with --s3-only: then make the S3 run's raw GETs again alone (the floor of its cost)")
+    ap.add_argument("--before-ref", default="",
+                    help="with --s3-only: also run git ref REF's code (or a source folder's), in turn with this one")
+    ap.add_argument("--pairs", type=int, default=1, help="with --before-ref: how many turns of the two codes")
     args = ap.parse_args()
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}   # bytecode cached, as users run
     if args.noop:
@@ -243,6 +293,8 @@ def main() -> int:
     sets = make_sets(args.out, scales)
     if args.prepare:
         return 0
+    if args.before_ref:
+        return before_and_after(args, sets[1], env)
     rows = []
     for k in scales:
         data = args.out / f"x{k}" / "data"

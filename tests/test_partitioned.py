@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from conftest import copy_trials
-from pipeline import catalog, datasets, store
+from pipeline import catalog, datasets, fs, store
 from pipeline.runner import RunConfig, Runner
 
 N_TRIALS = 8
@@ -180,3 +180,28 @@ def test_a_part_on_a_store_is_read_back_from_the_process_that_wrote_it(monkeypat
     store.write_part(folder, 1, df.iloc[:1], "trial")
     newest = store.part_name(1, store.sha256(store.parquet_bytes(store.arrow_table(df.iloc[:1]))))
     assert len(store.PART_MEMO) == 1 and store.PART_MEMO.urls()[0].endswith(newest)
+
+
+def test_a_table_a_run_committed_on_a_store_is_not_listed_again_within_the_run(monkeypatch):
+    """On a store, the run's hash cache takes a table it committed (and an object it wrote) as written for the rest
+    of the run, without a listing or a HEAD; a new run's cache asks the store again and finds the same hash, and a
+    part changed behind the index is seen by it."""
+    import fsspec
+    folder = f"memory://written-{os.getpid()}/poses"
+    df = pd.DataFrame({"trial": ["a", "b"], "x": [1.0, 2.0]})
+    table = datasets.PartitionedTable(folder, None)
+    digest = table.commit([store.write_part(folder, 0, df, "trial")], "trial")
+    run_cache = store.HashCache({})
+    run_cache.wrote_table(table.folder, digest)
+    memory = fsspec.filesystem("memory")
+    asked = []
+    for name in ("ls", "info", "cat_file"):
+        real = getattr(type(memory), name)
+        monkeypatch.setattr(type(memory), name, lambda self, *a, _r=real, _n=name, **k: asked.append(_n) or _r(self, *a, **k))
+    assert table.hash(run_cache) == digest and asked == []
+    fresh = store.HashCache({})
+    assert table.hash(fresh) == digest and "ls" in asked   # the next run lists it
+    part = table.folder / table.index()["parts"][0]["file"]
+    memory.pipe_file(fs.parts(part)[1], store.parquet_bytes(df.iloc[:1]))   # changed behind the index
+    assert table.hash(store.HashCache({})) == f"modified:{digest}"
+    assert table.hash(run_cache) == digest   # (only this run's own cache trusts it: nobody writes during a run)
