@@ -119,17 +119,17 @@ def fetch_parts(paths) -> None:
     """The remote parts among paths that this process's memo lacks, fetched together in one concurrent round
     (fs.cat_many) and kept in the memo, so that the reads that follow make no request. A part that fails to come
     is left to its own read, which raises the error. Local paths are left alone."""
-    missing = {}
+    missing: dict = {}   # filesystem id -> (filesystem, {key: url})
     for path in paths:
         if fs.is_remote(path) and PART_MEMO.get(str(path)) is None:
             filesystem, key = fs.parts(path)
-            missing[key] = (str(path), filesystem)
-    if len(missing) < 2:
-        return
-    filesystem = next(iter(missing.values()))[1]
-    for key, data in fs.cat_many(filesystem, list(missing)).items():
-        if isinstance(data, bytes):
-            PART_MEMO.put(missing[key][0], data)
+            missing.setdefault(id(filesystem), (filesystem, {}))[1][key] = str(path)
+    for filesystem, urls in missing.values():
+        if len(urls) < 2:
+            continue   # one part: its own read is the same single GET
+        for key, data in fs.cat_many(filesystem, list(urls)).items():
+            if isinstance(data, bytes):
+                PART_MEMO.put(urls[key], data)
 
 
 def write_part(folder: Path, i: int, df: pd.DataFrame, key: str | None) -> dict:
