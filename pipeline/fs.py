@@ -109,10 +109,27 @@ def cat(filesystem, path: str) -> bytes:
 CONCURRENT = 16   # requests in flight at once from one process (cat_many, pipe_many)
 
 
-def cat_many(filesystem, paths: list[str], at_once: int = CONCURRENT) -> dict:
+def _in_rounds(filesystem, calls: list) -> list:
+    """Each call() (it makes one coroutine of an asynchronous filesystem) run on the filesystem's event loop,
+    CONCURRENT at once; their results, or the exceptions they raised, in order."""
+    import asyncio
+
+    from fsspec.asyn import sync
+
+    async def run_all():
+        gate = asyncio.Semaphore(CONCURRENT)
+
+        async def one(call):
+            async with gate:
+                return await call()
+        return await asyncio.gather(*(one(c) for c in calls), return_exceptions=True)
+    return sync(filesystem.loop, run_all)
+
+
+def cat_many(filesystem, paths: list[str]) -> dict:
     """{path: its bytes, or the exception fetching it raised}: each object as cat() gets it, on an asynchronous
-    store (s3fs, gcsfs) up to `at_once` of them concurrently in one round on the filesystem's event loop, instead of
-    one blocking call each; other filesystems fetch them in turn."""
+    store (s3fs, gcsfs) concurrently in rounds (_in_rounds) instead of one blocking call each; other filesystems
+    fetch them in turn."""
     if not getattr(filesystem, "async_impl", False):
         out = {}
         for p in paths:
@@ -121,25 +138,14 @@ def cat_many(filesystem, paths: list[str], at_once: int = CONCURRENT) -> dict:
             except Exception as e:  # noqa: BLE001 - handed back, as the asynchronous path does
                 out[p] = e
         return out
-    import asyncio
-
-    from fsspec.asyn import sync
     kw = {"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}
-
-    async def fetch_all():
-        gate = asyncio.Semaphore(at_once)
-
-        async def one(p):
-            async with gate:
-                return await filesystem._cat_file(p, **kw)
-        return await asyncio.gather(*(one(p) for p in paths), return_exceptions=True)
-    return dict(zip(paths, sync(filesystem.loop, fetch_all)))
+    return dict(zip(paths, _in_rounds(filesystem, [lambda p=p: filesystem._cat_file(p, **kw) for p in paths])))
 
 
 def pipe_many(objects: dict) -> None:
     """write_whole(p, data) for every {location: data}; on an asynchronous store (s3fs, gcsfs) the objects of one
-    filesystem are put concurrently in one round. Each object is still one whole put. Raises the first error after
-    every put has ended (the objects written are content-named parts: one left over is never read)."""
+    filesystem are put concurrently in rounds (_in_rounds). Each object is still one whole put. Raises the first error
+    after every put has ended (the objects written are content-named parts: one left over is never read)."""
     by_fs: dict = {}
     for p, data in objects.items():
         p = path(p)
@@ -147,20 +153,11 @@ def pipe_many(objects: dict) -> None:
             by_fs.setdefault(id(p.fs), (p.fs, {}))[1][p.path] = data
         else:
             write_whole(p, data)
-    import asyncio
-
-    from fsspec.asyn import sync
     for filesystem, puts in by_fs.values():
-        async def put_all(filesystem=filesystem, puts=puts):
-            gate = asyncio.Semaphore(CONCURRENT)
-
-            async def one(key, data):
-                async with gate:
-                    return await filesystem._pipe_file(key, data)
-            return await asyncio.gather(*(one(k, d) for k, d in puts.items()), return_exceptions=True)
-        errors = [e for e in sync(filesystem.loop, put_all) if isinstance(e, BaseException)]
+        done = _in_rounds(filesystem, [lambda k=k, d=d, f=filesystem: f._pipe_file(k, d) for k, d in puts.items()])
         for key in puts:
             filesystem.invalidate_cache(key)
+        errors = [e for e in done if isinstance(e, BaseException)]
         if errors:
             raise errors[0]
 
