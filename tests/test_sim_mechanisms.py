@@ -9,7 +9,7 @@ import pybullet as p
 import pytest
 
 from stages.common import frames, schema
-from stages.common.sim import executor, foods
+from stages.common.sim import executor, foods, utensils
 
 PRM = executor.SimParams(hold_time=1.0, pos_range=0.0, yaw_range=0.0, size_range=0.0, friction_range=0.0,
                          frame_pos_noise=0.0, frame_yaw_noise=0.0)
@@ -150,9 +150,11 @@ def test_jello_slides_off_a_straight_pull_and_stays_when_the_extraction_rotates(
     """A gel whose grip along the tines is below its weight slides off straight tines (the viscous slip_damping
     slows it to cm/s) and stays when the extraction turns the fork, taking the load across the tines. The shipped
     jello: its grip through its whole 15 mm (hold_per_cm 0.008 N/cm on 4 tines, from a gel's modulus and wet
-    friction: 0.05 N) is a third of its 0.14 N weight (foods.toml)."""
+    friction: 0.05 N) is a third of its 0.14 N weight (foods.toml). Turned by 3 rad, VS's tines end 15 degrees above
+    level and carry the slice like a tray. (At 2.5 rad they end 13 degrees below level, where the wet gel's friction
+    of 0.05 leaves the weight's share along them at the grip's limit: the slice slides off 2 of 3 times.)"""
     straight = vs | {E + "Linear_Z": 0.04}   # lifted at 4 cm/s for the 1 s extraction
-    rotated = straight | {E + "Angular_X": 2.5}   # turning the fork meanwhile: the load goes across the tines
+    rotated = straight | {E + "Angular_X": 3.0}   # turning the fork meanwhile: the load goes across the tines
     gel = _food("jello")
     s = _outcomes_of(cid, straight, "jello", gel)
     r = _outcomes_of(cid, rotated, "jello", gel)
@@ -255,7 +257,6 @@ def test_the_fork_is_bent_like_the_robots_tv_tines_vertical_vs_handle_vertical(p
     library's TV (tines orthogonal to the table) points its tines straight down and VS (handle orthogonal) its
     handle; with straight tines TV's tines would be 29 degrees off vertical."""
     from scipy.spatial.transform import Rotation
-    from stages.common.sim import utensils
     acts = paper_actions.set_index("action")
     for name, down in (("TV", utensils.TINE_AXIS), ("VS", np.array([0.0, 0.0, 1.0]))):
         r = Rotation.from_euler("XYZ", [acts.loc[name, c] for c in schema.INITIAL_ROTATION])
@@ -425,3 +426,38 @@ def test_a_fork_driven_edge_first_through_a_slice_cuts_it_and_face_first_ploughs
     assert all(r["pierced"] for r in cut + whole + plough)
     assert not any(r["success"] for r in cut)
     assert all(r["success"] for r in whole) and all(r["success"] for r in plough)
+
+
+def _pushed(cid, vs, direction: str, force: float, coulomb: bool) -> tuple[float, bool]:
+    """A firm box skewered by VS and lifted, then pushed for 0.5 s with `force` N across the tines (along the fork's
+    X) or along them toward their tips: how far it moved on the fork (mm) and whether it is still held."""
+    prm = dataclasses.replace(PRM, grip_coulomb=coulomb, substeps=1)   # one physics step a control step: the push
+    r = executor._Rollout(cid, vs, "firm", firm_piece(hold_per_cm=0.05), 1, prm, None, False, (64, 64))
+    r.settle_and_tare()
+    r.approach()
+    r.twists()
+    tr, b = r.tr, r.tr.food.bodies[0].id
+    _, Rf, qf, pft = tr._fork_pose()
+    d = Rf @ (np.array([1.0, 0.0, 0.0]) if direction == "across" else utensils.TINE_AXIS)
+    start = np.array(tr._relative(b, pft, qf)[0])
+    for _ in range(int(0.5 / prm.time_step)):
+        at = p.getBasePositionAndOrientation(b, physicsClientId=cid)[0]
+        p.applyExternalForce(b, -1, (force * d).tolist(), at, p.WORLD_FRAME, physicsClientId=cid)
+        tr.step()
+    _, _, qf, pft = tr._fork_pose()
+    moved = float(np.linalg.norm(np.array(tr._relative(b, pft, qf)[0]) - start))
+    return 1000.0 * moved, b in tr.grips
+
+
+def test_a_grip_slides_along_the_tines_and_holds_across_them_to_the_materials_strength(cid, vs):
+    """The grip is friction along the tines (hold 0.05 N/cm here: about 0.4 N) and the material across them
+    (1 N/cm: about 8 N). Pushed across by 4 N the box stays where it is on the tines; pushed along by 1 N it slides
+    off. The grip before stop 40 (sim_grip_coulomb=false) re-anchored a slipping piece wherever it had moved, and
+    its limit lagged the load's direction by a step: the same push across carried the box off the fork."""
+    moved, held = _pushed(cid, vs, "across", 4.0, coulomb=True)
+    assert held and moved < 1.0
+    moved_before, held_before = _pushed(cid, vs, "across", 4.0, coulomb=False)
+    assert not held_before and moved_before > 20.0
+    for coulomb in (True, False):
+        moved, held = _pushed(cid, vs, "along", 1.0, coulomb=coulomb)
+        assert not held and moved > 20.0

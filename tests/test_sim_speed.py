@@ -72,13 +72,13 @@ def test_a_settled_pile_skips_the_free_approach_and_the_old_spin_bound_skips_not
 
 
 def test_a_steady_load_near_the_grip_limit_ends_the_hold_with_the_same_row(acts):
-    """rest_steady_loads: a sandwich held on A5's tines (trial 1) has a grip loaded near its limit but steady. The
-    hold ends early instead of running the full 3 s, and the row is the same but for the time held. Without the rule
-    that rollout never counts as at rest. (Jello's A4 showed it before foods other than rice and mashed potatoes
+    """rest_steady_loads: a sandwich held on VS's tines (trial 1) has a grip loaded near its limit (0.92 of it) but
+    steady. The hold ends early instead of running the full 3 s, and the row is the same but for the time held.
+    Without the rule that rollout never counts as at rest. (Jello's A4 showed it before foods other than rice and mashed potatoes
     ran at the 1/480 s step, A3 before jello's grip came from the gel's modulus and wet friction, A5 before
-    approaches started 5 cm out.)"""
-    steady = _rows("sandwich", acts["A5"], trials=2)
-    never = _rows("sandwich", acts["A5"], trials=2, rest_steady_loads=False)
+    approaches started 5 cm out, sandwich's A5 before stop 40's grip.)"""
+    steady = _rows("sandwich", acts["VS"], trials=2)
+    never = _rows("sandwich", acts["VS"], trials=2, rest_steady_loads=False)
     assert never["sim_duration"].iloc[1] - steady["sim_duration"].iloc[1] > 2.0   # 3 s hold against ~0.5 s
     assert steady["success"].iloc[1]
     pd.testing.assert_frame_equal(steady.drop(columns="sim_duration"), never.drop(columns="sim_duration"))

@@ -287,8 +287,7 @@ def test_sim_settings_load_no_pybullet():
 def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     """The limits section is read from the food models and the actions: a round piece's friction angle on the plate
     against the library's approach angles, a continuous food whose one cluster already makes a success, the
-    leaf's wedge and pierce rules, the pierce cone and the cut as the run's parameters set them, and the grip's one
-    constraint."""
+    leaf's wedge and pierce rules, the pierce cone and the cut as the run's parameters set them, and the grip as the run sets it."""
     from stages.common import schema
     fm = run_stage(food_models, {}, food_models.STAGE["params"])["food_models"]
     page = report_validation._limits(fm, acts, _params(report_validation))
@@ -302,8 +301,10 @@ def test_the_report_says_what_the_simulation_does_not_reproduce(acts):
     assert "rice: one cluster" not in page and "noodles: one cluster" not in page   # 40 mg clusters; a real noodle
     assert "spinach: the leaf is caught" in page
     assert "within 60 degrees of its axis (sim_pierce_cone" in page and "(sim_cut_slots)" in page
-    assert "clamps each of its rows" in page
+    assert "rows (world x, y, z and three turns) at that one limit" in page and "slips along the tines only" in page
     assert page.count("<li>") == 8   # donut, grape, potato, spinach, the cone, the cut, the grip, the rest
     off_page = report_validation._limits(fm, acts, _params(report_validation) | {"sim_cut_slots": False,
                                                                                "sim_pierce_rule": "pressure"})
     assert "sim_cut_slots" not in off_page and "sim_pierce_cone" not in off_page
+    old_grip = report_validation._limits(fm, acts, _params(report_validation) | {"sim_grip_coulomb": False})
+    assert "a slip lets it move every way" in old_grip and "slips along the tines only" not in old_grip

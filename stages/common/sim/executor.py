@@ -18,8 +18,10 @@ Mechanisms (never per-action outcomes):
 - slow slip: a gel's grip also resists slipping in proportion to the slip speed (slip_damping), so a heavy
   slippery piece slides off over seconds, and a rotation that takes the load across the tines in time keeps it;
 - holding: the grip's strength is hold_per_cm (along the tines) and lateral_per_cm (across) times the tine length
-  inside the piece; it gives way when either component of the load (along / across the tines) exceeds its limit; a saturated grip slips (its anchor is
-  moved to where the piece is), and when no tine is inside any more the piece is released;
+  inside the piece, and along the tines also the tine-food friction of the load pressing across them (Coulomb);
+  it gives way when either component of the load (along / across the tines) exceeds its limit; a grip saturated
+  along the tines slips along them (its anchor moves along the tines to where the piece is), one torn across them
+  slips every way, and when no tine is inside any more the piece is released;
 - fragility: the halves of a two-part piece are joined with strength part_strength; saturating it breaks the piece;
 - thin sheets: the tines catch a sheet only when they drag across it with lateral force >= wedge_force.
 """
@@ -352,7 +354,7 @@ class _Trial:
                                childFrameOrientation=rel_q, physicsClientId=cid)
         p.changeConstraint(c, maxForce=0.0, physicsClientId=cid)
         self.grips[b] = {"c": c, "cap": 0.0, "zero": 0, "had": False, "lost": False,
-                         "anchor": np.array(rel_p), "slot": np.zeros(3)}
+                         "anchor": np.array(rel_p), "slot": np.zeros(3), "torn": False}
         self.pierced.add(b)
 
     def _update_grip(self, b, pf, tine_world, pf_t, qf, axis):
@@ -381,25 +383,39 @@ class _Trial:
         g["lost"] &= not regained
         if regained or (g["cap"] > 0 and max(abs(f[0]), abs(f[1]), abs(f[2])) >= 0.97 * g["cap"]):
             rel_p, rel_q = self._relative(b, pf_t, qf)   # slip: re-anchor where the piece now is
-            p.changeConstraint(g["c"], jointChildPivot=rel_p, jointChildFrameOrientation=rel_q,
+            rel_p = np.array(rel_p)
+            if not regained and self.prm.grip_coulomb and not g["torn"]:
+                # friction along the tines gave way, not the material across them: the piece slides along the
+                # tines only (it moves across them once the load across tears it, lateral_per_cm)
+                a = self.ut["tine_axis"]
+                rel_p = g["anchor"] + float((rel_p - g["anchor"]) @ a) * a
+            p.changeConstraint(g["c"], jointChildPivot=rel_p.tolist(), jointChildFrameOrientation=rel_q,
                                physicsClientId=cid)
             g["slipped"] = not regained   # a slipping grip is not at rest (at_rest), however slow the slide
             if self.prm.cut_slots and not caught:
                 # the path of the tines through the piece since they broke in (the piece's displacement relative
                 # to the fork, fork frame): where it runs edgewise, they cut the piece behind them (_in_slot)
-                g["slot"] += np.array(rel_p) - g["anchor"]
-            g["anchor"] = np.array(rel_p)
+                g["slot"] += rel_p - g["anchor"]
+            g["anchor"] = rel_p
         fn = math.sqrt(f.dot(f))
         axial, lateral = body.hold_per_cm * cm, body.lateral_per_cm * cm
         if self._in_slot(g, f, fn):
             axial = lateral = 0.0
-        cap = axial
+        cap, g["torn"] = axial, False
         if fn > 1e-9 and axial > 0:
             # the grip gives way when the load's component along the tines beats the friction (axial) or the
             # component across them tears the material (lateral): the larger load the weaker limit allows
             c = abs(float(f @ axis)) / fn
             s = math.sqrt(max(0.0, 1.0 - c * c))
-            cap = min(axial / max(c, 1e-9), lateral / max(s, 1e-9))
+            along = axial / max(c, 1e-9)
+            if self.prm.grip_coulomb:
+                # Coulomb: the load across presses the material onto the tines, so the friction along them is
+                # axial + mu * load * s; a load at or within the friction angle of across them never slides
+                # along (the limit is that of the load's direction, not of last step's magnitude)
+                mu = self._tine_mu()
+                along = axial / (c - mu * s) if c > mu * s else math.inf
+            across = lateral / max(s, 1e-9)
+            cap, g["torn"] = min(along, across), across < along
         if body.slip_damping > 0 and cm > 0:
             # a gel (jello) slides along the tines against viscous drag: the grip's limit grows with slip speed
             vb = np.array(p.getBaseVelocity(b, physicsClientId=cid)[0])
@@ -426,8 +442,11 @@ class _Trial:
             return False
         u = -(self.R_fork.T @ f) / fn          # where the load moves the piece, fork frame (this step's fork pose)
         back = -float(u @ s) / math.sqrt(float(s @ s))   # back along the path the piece came (the tines leave)
-        mu = self.food.pairs["tine_food"].friction if self.food.pairs else contacts.TINE_FOOD_FRICTION
+        mu = self._tine_mu()
         return back > mu * math.sqrt(max(0.0, 1.0 - back * back))
+
+    def _tine_mu(self) -> float:
+        return self.food.pairs["tine_food"].friction if self.food.pairs else contacts.TINE_FOOD_FRICTION
 
     # --- judging --------------------------------------------------------------------------------------
     def on_utensil(self) -> tuple[float, list[bool], bool]:

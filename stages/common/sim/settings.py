@@ -92,6 +92,15 @@ class SimParams:
     pierce_rule: str = _doc("cone", "cone: axial tip force within pierce_cone of the tine axis; pressure: normal "
                                     "force over the tip zone's projected area (puncture pressure x tip area)",
                             ("cone", "pressure"))
+    # A grip is friction along the tines and the material across them. Along: the material's hold (hold_per_cm)
+    # plus the tine-food friction of the load pressing the material across the tines (Coulomb). A slip moves the
+    # piece along the tines only; across them it moves once the load across tears the material (lateral_per_cm).
+    # Before stop 40 the hold along did not grow with the load across, and a slip re-anchored the piece wherever it
+    # had moved, so a fork moving at an angle to its tines passed sideways through a piece at the friction's load
+    # (executor._Trial._update_grip).
+    grip_coulomb: bool = _doc(True, "a grip's hold along the tines grows with the load across them (tine-food "
+                                    "friction) and a slip moves the piece along the tines only, until the load "
+                                    "across tears it (false: a fixed hold, and a slip lets the piece move every way)")
     # A tine moving edgewise through a pierced piece (along the fork's X) cuts it: the material it passed through
     # holds nothing against a load that takes the tines back along their path; face first it ploughs, and the
     # material closes behind it (executor._Trial._in_slot).
