@@ -20,7 +20,7 @@ class RunConfig:
     def __init__(self, data: Path | None = None, reports: Path | None = None, manifests: Path | None = None,
                  scheduler: str | None = None, workers: int | None = None, overrides: dict | None = None,
                  force: set | None = None, workspace: Path | None = None, settings=None, use_cache: bool = True,
-                 chunk_size: int = 16, min_tasks: int = 32, **locations):
+                 chunk_size: int = 64, min_tasks: int = 8, **locations):
         sources.check_names(locations)
         self.data, self.reports, self.manifests = data, reports, manifests   # default: <workspace>/data, ...
         self.scheduler = scheduler               # a dask.distributed address, or None for local processes
@@ -33,7 +33,10 @@ class RunConfig:
         self.given = {k: v for k, v in locations.items() if v is not None}   # the locations named by the caller
         # Fan-out granularity: keys per task, at most chunk_size, but few enough per task that there are at least
         # min_tasks tasks (a stage with few heavy keys still spreads over the workers). It depends only on the keys,
-        # never on the workers, so task boundaries are the same on every scheduler.
+        # never on the workers, so task boundaries are the same on every scheduler. A task costs its own requests on
+        # an object store (its result kept, a part per output table) and its scheduling: tasks of 16 trials spent
+        # 0.1-0.2 s each per extraction stage; 64 (at least 8 a stage) keep that cost small and parts fewer
+        # (README "Running on a cluster", task size).
         self.chunk_size, self.min_tasks = chunk_size, min_tasks
         self._resolve()
 

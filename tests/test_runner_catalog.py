@@ -197,7 +197,7 @@ def test_keys_per_task_sets_the_task_size_and_is_checked(probe_stage, tmp_path):
     assert rollouts.keys_per_task == 1 and first_frame.keys_per_task is None
     assert runner._chunks(keys, rollouts) == [[k] for k in keys]
     chunks = runner._chunks(keys, first_frame)
-    assert len(chunks) == 33 and max(map(len, chunks)) == 6 and sum(chunks, []) == keys
+    assert len(chunks) == 9 and max(map(len, chunks)) == 24 and sum(chunks, []) == keys   # 196 // 8
     for bad in ('"keys_per_task": 1', '"fan_out_by": "trial_id", "keys_per_task": 0'):
         probe_stage(f"""
             STAGE = {{"name": "probe_catalog", "inputs": ["x"], "outputs": ["probe_out"], {bad}}}
