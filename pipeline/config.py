@@ -34,9 +34,9 @@ class RunConfig:
         # Fan-out granularity: keys per task, at most chunk_size, but few enough per task that there are at least
         # min_tasks tasks (a stage with few heavy keys still spreads over the workers). It depends only on the keys,
         # never on the workers, so task boundaries are the same on every scheduler. A task costs its own requests on
-        # an object store (its result kept, a part per output table) and its scheduling: tasks of 16 trials spent
-        # 0.1-0.2 s each per extraction stage; 64 (at least 8 a stage) keep that cost small and parts fewer
-        # (README "Running on a cluster", task size).
+        # an object store (its result kept, a part per output table) and its scheduling: tasks of 16 trials had
+        # about 0.13 s of work each per extraction stage; 64 (at least 8 a stage) pay that cost a quarter as often
+        # and leave a quarter of the parts (README "Running on a cluster", Task size).
         self.chunk_size, self.min_tasks = chunk_size, min_tasks
         self._resolve()
 

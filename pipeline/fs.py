@@ -100,10 +100,15 @@ def md5_etag(found: dict | None) -> str | None:
     return v if len(v) == 32 and "-" not in v else None
 
 
+def _one_get(filesystem) -> dict:
+    """cat_file's keywords for one plain GET of a whole object: s3fs would first ask for the size (a HEAD) to split
+    a large object into concurrent range reads, unless max_concurrency=1."""
+    return {"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}
+
+
 def cat(filesystem, path: str) -> bytes:
-    """An object's bytes in one GET. s3fs would first ask for the size (a HEAD) to split a large object into
-    concurrent range reads; max_concurrency=1 makes it one plain GET of the whole object."""
-    return filesystem.cat_file(path, **({"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}))
+    """An object's bytes in one GET (_one_get)."""
+    return filesystem.cat_file(path, **_one_get(filesystem))
 
 
 CONCURRENT = 16   # requests in flight at once from one process (cat_many, pipe_many)
@@ -138,7 +143,7 @@ def cat_many(filesystem, paths: list[str]) -> dict:
             except Exception as e:  # noqa: BLE001 - handed back, as the asynchronous path does
                 out[p] = e
         return out
-    kw = {"max_concurrency": 1} if hasattr(filesystem, "max_concurrency") else {}
+    kw = _one_get(filesystem)
     return dict(zip(paths, _in_rounds(filesystem, [lambda p=p: filesystem._cat_file(p, **kw) for p in paths])))
 
 
