@@ -189,19 +189,18 @@ def _limits(fm: pd.DataFrame, actions: pd.DataFrame, params: dict) -> str:
     if params.get("sim_cut_slots", True):
         items.append("Tines moving edgewise through a pierced piece cut it: a load back along their path frees them "
                      "(sim_cut_slots). The cut frees the tines; it never parts the piece in two.")
+    clamp = "PyBullet clamps each of the constraint's rows (world x, y, z and three turns) at that one limit"
     if params.get("sim_grip_coulomb", True):
         items.append("A pierced piece hangs on one constraint whose limit follows the load's direction: along the "
                      "tines, friction (hold_per_cm, plus the tine-food friction of the load pressing across them); "
                      "across them, the material's strength (lateral_per_cm). A piece slips along the tines only, "
-                     "until the load across tears it (sim_grip_coulomb). PyBullet clamps each of the constraint's "
-                     "rows (world x, y, z and three turns) at that one limit, set from the last step's load "
+                     f"until the load across tears it (sim_grip_coulomb). {clamp}, set from the last step's load "
                      "(README, The grip).")
     else:
         items.append("A pierced piece hangs on one constraint whose limit is set each step for the last step's "
                      "load: the friction along the tines (hold_per_cm) or the strength across them "
-                     "(lateral_per_cm), and a slip lets it move every way (sim_grip_coulomb off). PyBullet clamps "
-                     "each of its rows (world x, y, z and three turns) at that one limit, so a load that turns meets "
-                     "the limit of its previous direction (README, The grip).")
+                     "(lateral_per_cm), and a slip lets it move every way (sim_grip_coulomb off). "
+                     f"{clamp}, so a load that turns meets the limit of its previous direction (README, The grip).")
     items.append("Not modelled: a food deforming beyond its contact compliance (a pressed leaf or grain sinks into "
                  "the plate's soft contact instead), a leaf's curl and wrinkles, juice and adhesion, a piece cut "
                  "apart anywhere but at its part bond, and the arm's dynamics beyond sim_arm_stiffness.")
